@@ -1,0 +1,14 @@
+"""Agents sharing one pure policy signature, and the drivers that run them."""
+
+from mbalchemy.agents.base import Policy
+from mbalchemy.agents.baselines import random_heuristic, stone_action, uniform_random
+from mbalchemy.agents.oracle import oracle, trial_plan
+from mbalchemy.agents.report import summarize
+from mbalchemy.agents.rollout import EpisodeResults, evaluate_fixed, evaluate_random, rollout
+
+BASELINES = {p.name: p for p in (uniform_random, random_heuristic, oracle)}
+
+__all__ = [
+    "BASELINES", "EpisodeResults", "Policy", "evaluate_fixed", "evaluate_random", "oracle",
+    "random_heuristic", "rollout", "stone_action", "summarize", "trial_plan", "uniform_random",
+]

@@ -1,0 +1,27 @@
+"""The policy signature shared by every agent (baselines, oracle, planner).
+
+A `Policy` is a pair of pure, unbatched functions:
+
+    init(key, env_params) -> agent_state
+    act(key, agent_state, obs, reward, t, env_state, env_params) -> (action, agent_state)
+
+`obs` float32[39] is the current observation, `reward` float32[] the reward
+received for the previous action (0 at the first step), `t` int32[] the number
+of steps taken so far in the episode. Rollouts vmap `act` over episodes with
+`t` *unbatched* (all episodes advance in lockstep), so agents may branch on it
+with `lax.cond` at no select cost (e.g. plan once per trial). `env_state` is
+the true simulator state: only privileged agents (oracles) may read it; an
+agent that reads it must say so in its docstring (`Policy.privileged`).
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable, NamedTuple
+
+
+class Policy(NamedTuple):
+  """A named pair of pure functions; see the module docstring."""
+  name: str
+  init: Callable[..., Any]
+  act: Callable[..., Any]
+  privileged: bool = False  # True if `act` reads the true env state.
