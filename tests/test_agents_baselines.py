@@ -85,10 +85,10 @@ def test_random_heuristic_on_evaluation_set():
 def test_random_heuristic_uses_only_the_observation():
   obs, state = aenv.reset(jax.random.key(2), PARAMS)
   _, other = aenv.reset(jax.random.key(3), PARAMS)
-  act = jax.jit(agents.random_heuristic.act, static_argnums=6)
+  act = jax.jit(agents.random_heuristic.act, static_argnums=7)
   k = jax.random.key(4)
-  a1, _ = act(k, (), obs, 0.0, 5, state, PARAMS)
-  a2, _ = act(k, (), obs, 0.0, 5, other, PARAMS)
+  a1, _ = act(None, k, (), obs, 0.0, 5, state, PARAMS)
+  a2, _ = act(None, k, (), obs, 0.0, 5, other, PARAMS)
   assert int(a1) == int(a2)
   assert not agents.random_heuristic.privileged and agents.oracle.privileged
 

@@ -2,13 +2,17 @@
 
 A `Policy` is a pair of pure, unbatched functions:
 
-    init(key, env_params) -> agent_state
-    act(key, agent_state, obs, reward, t, env_state, env_params) -> (action, agent_state)
+    init(params, key, env_params) -> agent_state
+    act(params, key, agent_state, obs, reward, t, env_state, env_params) -> (action, agent_state)
+
+`params` is the policy's (unbatched, shared) parameter pytree, e.g. a world
+model's weights for a planner; `None` for the baselines. Rollouts pass it
+unbatched, so B episodes share one copy.
 
 `obs` float32[39] is the current observation, `reward` float32[] the reward
 received for the previous action (0 at the first step), `t` int32[] the number
 of steps taken so far in the episode. Rollouts vmap `act` over episodes with
-`t` *unbatched* (all episodes advance in lockstep), so agents may branch on it
+`params` and `t` *unbatched* (all episodes advance in lockstep), so agents may branch on it
 with `lax.cond` at no select cost (e.g. plan once per trial). `env_state` is
 the true simulator state: only privileged agents (oracles) may read it; an
 agent that reads it must say so in its docstring (`Policy.privileged`).

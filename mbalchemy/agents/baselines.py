@@ -11,13 +11,13 @@ from mbalchemy.env import constants as C
 _EMPTY = ()
 
 
-def _no_state(key, env_params):
-  del key, env_params
+def _no_state(params, key, env_params):
+  del params, key, env_params
   return _EMPTY
 
 
-def _uniform_act(key, agent_state, obs, reward, t, env_state, env_params):
-  del obs, reward, t, env_state
+def _uniform_act(params, key, agent_state, obs, reward, t, env_state, env_params):
+  del params, obs, reward, t, env_state
   return jax.random.randint(key, (), 0, env_params.num_actions), agent_state
 
 
@@ -31,14 +31,14 @@ def stone_action(stone, potion, env_params):
   return offset + 1 + C.ACTIONS_PER_STONE * stone + 1 + potion
 
 
-def _heuristic_act(key, agent_state, obs, reward, t, env_state, env_params):
+def _heuristic_act(params, key, agent_state, obs, reward, t, env_state, env_params):
   """dm_alchemy's RandomActionBot (threshold 2), from the observation only (spec §10).
 
   While some remaining stone has reward < 2 (indicator < 1) and some potion
   remains, dip a uniformly random such stone into a uniformly random remaining
   potion; otherwise cash one remaining positive stone per step, then no-op.
   """
-  del reward, t, env_state
+  del params, reward, t, env_state
   stones = obs[:C.NUM_STONES * C.STONE_FEATURES].reshape(C.NUM_STONES, C.STONE_FEATURES)
   potions = obs[C.NUM_STONES * C.STONE_FEATURES:].reshape(C.NUM_POTIONS, C.POTION_FEATURES)
   stone_left = stones[:, 4] == 0

@@ -157,13 +157,13 @@ def trial_plan(chemistry, stones, potions, env_params):
   return jnp.where(plan < 0, noop, plan).astype(jnp.int32), best
 
 
-def _init(key, env_params):
-  del key, env_params
+def _init(params, key, env_params):
+  del params, key, env_params
   return OraclePlan(actions=jnp.zeros(C.STEPS_PER_TRIAL, jnp.int32))
 
 
-def _act(key, agent_state, obs, reward, t, env_state, env_params):
-  del key, obs, reward
+def _act(params, key, agent_state, obs, reward, t, env_state, env_params):
+  del params, key, obs, reward
   step_in_trial = t % C.STEPS_PER_TRIAL
 
   def replan(_):

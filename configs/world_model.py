@@ -1,0 +1,43 @@
+"""World-model training configs. Presets: paper | cpu | smoke.
+
+  python experiments/train_world_model.py --config=configs/world_model.py:cpu --workdir=runs/cpu
+  ... --config.train.batch_size=64   # any field can be overridden
+"""
+
+import ml_collections
+
+PRESETS = ("paper", "cpu", "smoke")
+
+
+def get_config(preset: str = "smoke") -> ml_collections.ConfigDict:
+  if preset not in PRESETS:
+    raise ValueError(f"unknown preset {preset!r}; expected one of {PRESETS}")
+  c = ml_collections.ConfigDict()
+  c.preset = preset
+  # Architecture (paper Table 3); see mbalchemy.model.ModelConfig.
+  c.model = ml_collections.ConfigDict(dict(
+      backbone="transformer", obs_head="gru+linear", num_layers=3, d_model=256, num_heads=4,
+      mlp_dim=256, dropout_rate=0.1, layer_norm="post", head_mlp_dim=512, gru_hidden=32,
+      rnn_layers=3, rnn_dim=512, dtype="float32"))
+  c.data = ml_collections.ConfigDict(dict(
+      seed=0, level="perceptual_mapping_randomized_with_random_bottleneck",
+      num_episodes=1_000_000, source="generate", files_dir=""))
+  c.train = ml_collections.ConfigDict(dict(
+      seed=0, batch_size=250, num_steps=750_000, learning_rate=1e-4, warmup_steps=0, grad_clip=0.0,
+      log_every=100, eval_every=10_000, eval_episodes=1000, eval_batch_size=50,
+      checkpoint_every=5_000, keep_checkpoints=3))
+  if preset == "cpu":
+    # About one hour on 2 CPU cores (~0.4 s/step): the paper's heads (GRU hidden 32) on a
+    # narrower, 2-layer Transformer, small batches, a higher learning rate with warmup.
+    c.model.update(num_layers=2, d_model=64, num_heads=4, mlp_dim=128, head_mlp_dim=128)
+    c.train.update(batch_size=16, num_steps=8_000, learning_rate=1e-3, warmup_steps=200,
+                   grad_clip=1.0, log_every=50, eval_every=1_000, eval_episodes=200,
+                   checkpoint_every=500)
+  elif preset == "smoke":
+    # Seconds: for tests and the demo pipeline.
+    c.model.update(num_layers=1, d_model=32, num_heads=2, mlp_dim=64, head_mlp_dim=64, gru_hidden=16,
+                   dropout_rate=0.0)
+    c.data.num_episodes = 2_000
+    c.train.update(batch_size=8, num_steps=60, learning_rate=1e-3, log_every=10, eval_every=60,
+                   eval_episodes=20, eval_batch_size=10, checkpoint_every=20, keep_checkpoints=2)
+  return c

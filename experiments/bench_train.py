@@ -1,0 +1,86 @@
+"""Benchmark: world-model train-step throughput and achieved FLOP/s.
+
+For each preset (default paper and cpu): train-step time (best of --repeats), tokens/s, the
+model FLOPs per step from XLA's cost analysis of the compiled step, achieved FLOP/s as a
+fraction of a `jnp.dot` peak measured in the same run, and the share of the step spent on
+generating the batch on the device.
+
+  python experiments/bench_train.py --presets=paper,cpu
+"""
+
+from __future__ import annotations
+
+import time
+
+import jax
+import jax.numpy as jnp
+from absl import app, flags
+
+from configs.world_model import get_config
+from mbalchemy import data, train
+from mbalchemy.train import state as sl
+
+_PRESETS = flags.DEFINE_list("presets", ["paper", "cpu"], "Config presets to measure.")
+_REPEATS = flags.DEFINE_integer("repeats", 3, "Timed steps per preset (best reported).")
+_BATCH = flags.DEFINE_integer("batch_size", None, "Override the preset's batch size.")
+
+
+def best_of(fn, repeats):
+  out = fn()
+  jax.block_until_ready(out)
+  times = []
+  for _ in range(repeats):
+    start = time.perf_counter()
+    jax.block_until_ready(fn())
+    times.append(time.perf_counter() - start)
+  return min(times)
+
+
+def dot_peak(n=2048, repeats=5) -> float:
+  """FLOP/s of a square float32 matmul (the machine's practical peak)."""
+  a = jax.random.normal(jax.random.key(0), (n, n))
+  f = jax.jit(lambda x: x @ x)
+  return 2 * n**3 / best_of(lambda: f(a), repeats)
+
+
+def flops_of(compiled) -> float:
+  cost = compiled.cost_analysis()
+  cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+  return float(cost.get("flops", float("nan")))
+
+
+def main(argv):
+  del argv
+  peak = dot_peak()
+  print(f"jax {jax.__version__} on {jax.devices()}; jnp.dot peak {peak / 1e9:.1f} GFLOP/s")
+  print("| preset | batch | step (s) | tokens/s | model GFLOP/step | achieved GFLOP/s | fraction of dot peak | data gen share |")
+  print("|---|---:|---:|---:|---:|---:|---:|---:|")
+  for preset in _PRESETS.value:
+    config = get_config(preset)
+    if _BATCH.value:
+      config.train.batch_size = _BATCH.value
+    b = config.train.batch_size
+    net, tx, spec = train.build(config)
+    mesh = sl.data_mesh()
+    state = jax.device_put(train.init_state(net, tx, jax.random.key(0)), sl.replicated(mesh))
+    step = train.make_train_step(net, tx, spec, b, mesh)
+    key = jax.random.key(1)
+    compiled = step.lower(state, key).compile()
+    holder = {"s": state}
+
+    def run():
+      holder["s"], m = compiled(holder["s"], key)
+      return m
+
+    t_step = best_of(run, _REPEATS.value)
+    gen = jax.jit(lambda s: data.train_batch(spec, s, b).obs.sum())
+    t_gen = best_of(lambda: gen(0), _REPEATS.value)
+    # FLOPs of the model alone (cost analysis of the step minus the data generation).
+    flops = flops_of(compiled) - flops_of(gen.lower(0).compile())
+    tokens = b * 200
+    print(f"| {preset} | {b} | {t_step:.3f} | {tokens / t_step:,.0f} | {flops / 1e9:.1f} | "
+          f"{flops / t_step / 1e9:.1f} | {flops / t_step / peak:.3f} | {t_gen / t_step:.1%} |", flush=True)
+
+
+if __name__ == "__main__":
+  app.run(main)

@@ -1,0 +1,102 @@
+"""World model of Pinon et al. 2022: categorical encoding, a causal Transformer
+(or GRU) backbone with a reward head and an autoregressive GRU+linear
+observation head, and a pure inference API for planning.
+
+Typical use:
+
+    from mbalchemy import model as wm
+    net = wm.WorldModel(wm.ModelConfig())
+    params = wm.init_params(net, key)
+    loss = wm.sequence_nll(net, params, obs, rewards, actions, dropout_key=k).total.mean()
+    e, cache = wm.append(net, params, wm.init_cache(net, B, 201), o_t, r_t, a_t)
+    next_obs_ids, next_reward_ids = wm.sample_next(net, params, key, e[0], 16)
+"""
+
+from mbalchemy.model.config import BACKBONES, LAYER_NORMS, OBS_HEADS, ModelConfig
+from mbalchemy.model.encoding import (
+    MAX_VOCAB,
+    NUM_REWARDS,
+    OBS_OFFSETS,
+    OBS_VALUES,
+    OBS_VOCAB_MASK,
+    OBS_VOCAB_SIZES,
+    OBS_VOCAB_TOTAL,
+    OBS_VOCABS,
+    REWARD_VALUES,
+    ZERO_REWARD_ID,
+    check_actions,
+    check_obs_ids,
+    check_reward_ids,
+    decode_obs,
+    decode_reward,
+    encode_obs,
+    encode_obs_checked,
+    encode_reward,
+    encode_reward_checked,
+    obs_ids_valid,
+)
+from mbalchemy.model.inference import (
+    Cache,
+    KVCache,
+    RNNCache,
+    SequenceNLL,
+    append,
+    apply,
+    cache_context,
+    encode,
+    init_cache,
+    init_params,
+    log_prob,
+    nll_from_logits,
+    prefill,
+    sample_next,
+    sequence_nll,
+    step,
+)
+from mbalchemy.model.layers import sinusoidal_positions
+from mbalchemy.model.world_model import WorldModel
+
+__all__ = [
+    "BACKBONES",
+    "Cache",
+    "KVCache",
+    "LAYER_NORMS",
+    "MAX_VOCAB",
+    "ModelConfig",
+    "NUM_REWARDS",
+    "OBS_HEADS",
+    "OBS_OFFSETS",
+    "OBS_VALUES",
+    "OBS_VOCABS",
+    "OBS_VOCAB_MASK",
+    "OBS_VOCAB_SIZES",
+    "OBS_VOCAB_TOTAL",
+    "REWARD_VALUES",
+    "RNNCache",
+    "SequenceNLL",
+    "WorldModel",
+    "ZERO_REWARD_ID",
+    "append",
+    "apply",
+    "cache_context",
+    "check_actions",
+    "check_obs_ids",
+    "check_reward_ids",
+    "decode_obs",
+    "decode_reward",
+    "encode",
+    "encode_obs",
+    "encode_obs_checked",
+    "encode_reward",
+    "encode_reward_checked",
+    "init_cache",
+    "init_params",
+    "log_prob",
+    "nll_from_logits",
+    "obs_ids_valid",
+    "prefill",
+    "sample_next",
+    "sequence_nll",
+    "sinusoidal_positions",
+    "step",
+]

@@ -1,0 +1,159 @@
+"""Prediction heads: reward MLP and the autoregressive observation head.
+
+Observation head (paper Fig. 3 and 6): h = ReLU(Dense_512(e_t)); the logits of
+dimension i of o_{t+1} are
+
+    logits_i = linear_i(h) + readout_i(s_i)        (obs_head = "gru+linear")
+    logits_i = linear_i(h)                         (obs_head = "linear")
+    logits_i = readout_i(s_i)                      (obs_head = "gru")
+
+where linear_i is the i-th block of a dense layer h -> [39, V], readout_i is a
+per-dimension dense layer [H_gru] -> [V], and s_i is the state of a GRU that
+walks the dimensions in index order:
+
+    s_{-1} = tanh(Dense_{H_gru}(h))                 (h enters only here)
+    s_i    = GRU(s_{i-1}, x_i),  x_0 = <start>,  x_i = onehot(o_{t+1}[i-1])
+
+The GRU input x_i is the one-hot of the (dimension, value) pair of the true
+previous dimension (teacher forcing), i.e. a row of a table indexed by global
+ids; dimension 0 gets a dedicated start row. So logits_i depend on o_{t+1}[:i]
+only. Impossible categories (padding beyond a dimension's vocabulary) get -inf.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import flax.linen as nn
+
+from mbalchemy.model import encoding as enc
+from mbalchemy.model.config import ModelConfig
+from mbalchemy.model.layers import gru_cell
+
+START_ID = enc.OBS_VOCAB_TOTAL  # Global id of the GRU's start input (row 165).
+_LOGIT_MASK = jnp.asarray(enc.OBS_VOCAB_MASK)  # [39, V]
+
+
+def mask_logits(logits: jax.Array) -> jax.Array:
+  """Sets the padded categories of [..., 39, V] logits to -inf."""
+  return jnp.where(_LOGIT_MASK, logits, -jnp.inf)
+
+
+class RewardHead(nn.Module):
+  """e_t [..., E] -> reward logits float32[..., 5] (one hidden ReLU layer)."""
+
+  config: ModelConfig
+
+  @nn.compact
+  def __call__(self, e: jax.Array) -> jax.Array:
+    dtype = jnp.dtype(self.config.dtype)
+    h = nn.relu(nn.Dense(self.config.head_mlp_dim, dtype=dtype, name="hidden")(e))
+    return nn.Dense(enc.NUM_REWARDS, dtype=dtype, name="logits")(h).astype(jnp.float32)
+
+
+class ObsHead(nn.Module):
+  """e_t -> logits of the 39 dimensions of o_{t+1}; teacher-forced or sampled."""
+
+  config: ModelConfig
+
+  def setup(self):
+    c = self.config
+    dtype = jnp.dtype(c.dtype)
+    self.use_linear = c.obs_head in ("gru+linear", "linear")
+    self.use_gru = c.obs_head in ("gru+linear", "gru")
+    self.hidden = nn.Dense(c.head_mlp_dim, dtype=dtype, name="hidden")
+    if self.use_linear:
+      self.linear = nn.DenseGeneral((enc.OBS_DIM, enc.MAX_VOCAB), dtype=dtype, name="linear")
+    if self.use_gru:
+      g = c.gru_hidden
+      self.init_state = nn.Dense(g, dtype=dtype, name="init_state")
+      # One-hot input times the GRU input kernel == a row of this table (+ b_i).
+      self.gru_input = self.param("gru_input", nn.initializers.normal(g ** -0.5),
+                                  (START_ID + 1, 3 * g))
+      self.gru_w_h = self.param("gru_w_h", nn.initializers.orthogonal(), (g, 3 * g))
+      self.gru_b_h = self.param("gru_b_h", nn.initializers.zeros, (3 * g,))
+      self.readout_w = self.param("readout_w", nn.initializers.lecun_normal(batch_axis=(0,)),
+                                  (enc.OBS_DIM, g, enc.MAX_VOCAB))
+      self.readout_b = self.param("readout_b", nn.initializers.zeros,
+                                  (enc.OBS_DIM, enc.MAX_VOCAB))
+
+  def _base(self, e):
+    """h [..., 512], direct logits [..., 39, V] (zeros without the linear part), s_{-1}."""
+    h = nn.relu(self.hidden(e))
+    base = (self.linear(h).astype(jnp.float32) if self.use_linear
+            else jnp.zeros(h.shape[:-1] + (enc.OBS_DIM, enc.MAX_VOCAB), jnp.float32))
+    s0 = jnp.tanh(self.init_state(h)).astype(jnp.float32) if self.use_gru else None
+    return base, s0
+
+  def __call__(self, e: jax.Array, next_obs_ids: jax.Array) -> jax.Array:
+    """Teacher-forced logits.
+
+    Args:
+      e: [..., E] encodings e_t.
+      next_obs_ids: int[..., 39] true ids of o_{t+1} (only dims < i reach dim i).
+
+    Returns:
+      float32[..., 39, V] logits, -inf on padded categories. An invalid id in
+      next_obs_ids makes the logits of the following dimensions NaN.
+    """
+    base, s0 = self._base(e)
+    if not self.use_gru:
+      return mask_logits(base)
+    valid = enc.obs_ids_valid(next_obs_ids)[..., :-1]  # [..., 38]
+    start = jnp.zeros(valid.shape[:-1] + (1,), jnp.int32)
+    # Local id of the previous dimension (dimension 0: slot 0 of the start row).
+    prev = jnp.concatenate([start, jnp.where(valid, next_obs_ids[..., :-1], 0)], axis=-1)
+    poison = jnp.concatenate([jnp.zeros(start.shape, jnp.float32),
+                              jnp.where(valid, 0.0, jnp.nan)], axis=-1)
+    # Rows of gru_input per (dimension, previous local id): a small static gather of the
+    # parameter, then a one-hot contraction. Equal to gru_input[global id of prev], but its
+    # gradient is dense (a gather over [..., 39] indices back-propagates as a slow scatter).
+    rows = jnp.minimum(jnp.asarray(enc.OBS_OFFSETS)[:-1, None] + jnp.arange(enc.MAX_VOCAB), START_ID - 1)
+    start_rows = jnp.where(jnp.arange(enc.MAX_VOCAB)[:, None] == 0, self.gru_input[START_ID], 0.0)
+    table = jnp.concatenate([start_rows[None], self.gru_input[rows]], axis=0)  # [39, V, 3G]
+    onehot = jax.nn.one_hot(prev, enc.MAX_VOCAB, dtype=table.dtype)
+    x_proj = jnp.einsum("...dv,dvg->...dg", onehot, table) + poison[..., None]  # [..., 39, 3G]
+    w_h, b_h = self.gru_w_h, self.gru_b_h
+
+    def body(s, xp):
+      s = gru_cell(s, xp, w_h, b_h)
+      return s, s
+
+    _, states = jax.lax.scan(body, s0, jnp.moveaxis(x_proj, -2, 0))  # [39, ..., G]
+    gru_logits = jnp.einsum("d...g,dgv->...dv", states, self.readout_w) + self.readout_b
+    return mask_logits(base + gru_logits)
+
+  def sample(self, e: jax.Array, key: jax.Array, num_samples: int) -> jax.Array:
+    """Samples o_{t+1} ids autoregressively over the dimensions.
+
+    Args:
+      e: [E] one encoding e_t.
+      key: PRNG key.
+      num_samples: K.
+
+    Returns:
+      int32[K, 39] ids, dimension i drawn from softmax(logits_i | sampled dims < i).
+    """
+    base, s0 = self._base(e)  # [39, V], [G]
+    keys = jax.random.split(key, enc.OBS_DIM)
+    base = mask_logits(base)
+    if not self.use_gru:
+      draw = jax.vmap(lambda k, l: jax.random.categorical(k, l, shape=(num_samples,)))
+      return draw(keys, base).T.astype(jnp.int32)  # [K, 39]
+    table, w_h, b_h = self.gru_input, self.gru_w_h, self.gru_b_h
+    mask = _LOGIT_MASK
+    offsets = jnp.asarray(enc.OBS_OFFSETS)
+
+    def body(carry, xs):
+      s, prev = carry  # [K, G], int32[K] global id of the previous dimension
+      key_d, base_d, rw_d, rb_d, mask_d, offset_d = xs
+      s = gru_cell(s, table[prev], w_h, b_h)
+      logits = jnp.where(mask_d, base_d + s @ rw_d + rb_d, -jnp.inf)  # [K, V]
+      ids = jax.random.categorical(key_d, logits).astype(jnp.int32)  # [K]
+      return (s, offset_d + ids), ids
+
+    carry0 = (jnp.broadcast_to(s0, (num_samples,) + s0.shape),
+              jnp.full((num_samples,), START_ID, jnp.int32))
+    xs = (keys, base, self.readout_w, self.readout_b, mask, offsets)
+    _, ids = jax.lax.scan(body, carry0, xs)  # [39, K]
+    return ids.T

@@ -1,0 +1,356 @@
+"""Pure functions around `WorldModel`: init, training loss, and the inference
+API for planning (single-token step, batched KV cache, sampling, log-probs).
+
+Every function takes the (unbound, hashable) `model` first, then `params`;
+bind it with `functools.partial` and `jax.jit` / `jax.vmap` the rest.
+
+Inputs may be values or ids, told apart by dtype: floating obs/rewards are
+values (encoded with `encoding.encode_obs` / `encode_reward`), integer ones are
+ids. Actions are always int in [0, 40). Outside of tracing, a bad value raises
+`ValueError` (naming index, dimension, value and the expected set); under
+jit/vmap it turns the affected outputs into NaN (never a silent category).
+
+Timing convention: token t = (o_t, r_t, a_t) (r_0 = 0) yields e_t, which
+predicts (o_{t+1}, r_{t+1}).
+
+Planner tree cache (Transformer backbone). One token's K/V ("token_kv") is
+`[num_layers, 2, num_heads, head_dim]` (2 = K, V); a context is token-major,
+`[L, num_layers, 2, num_heads, head_dim]` with a `bool[L]` mask. A tree node
+stores only its own token_kv; to expand a node at depth d below a root whose
+history cache holds n tokens:
+
+    context_kv   = concat([root_kv [L_root, ...], ancestors_kv [D, ...]], 0)
+    context_mask = concat([arange(L_root) < n, ancestor_valid [D]], 0)
+    e, token_kv  = step(model, params, obs, reward, action, context_kv,
+                        context_mask, position=n + d)
+
+where ancestors_kv gathers the node array `[N, num_layers, 2, H, Dh]` at the
+node's ancestor indices (root-side first or any order: attention does not
+depend on the order of context entries) and `d` is the number of ancestors.
+`cache_context(cache)` returns the root's (context_kv, context_mask).
+"""
+
+from __future__ import annotations
+
+from typing import Optional, Union
+
+import numpy as np
+import jax
+import jax.numpy as jnp
+import chex
+from flax import struct
+
+from mbalchemy.model import encoding as enc
+from mbalchemy.model.world_model import WorldModel
+
+_DUMMY_T = 2
+
+
+def _traced(x) -> bool:
+  return isinstance(x, jax.core.Tracer)
+
+
+def _dtype(x):
+  return x.dtype if hasattr(x, "dtype") else np.asarray(x).dtype
+
+
+def as_obs_ids(obs) -> jax.Array:
+  """obs values (float) or ids (int) [..., 39] -> int32 ids (-1 where invalid under tracing)."""
+  dtype = _dtype(obs)
+  if jnp.issubdtype(dtype, jnp.floating):
+    if not _traced(obs):
+      return jnp.asarray(enc.encode_obs_checked(np.asarray(obs)))
+    return enc.encode_obs(obs)[0]
+  if jnp.issubdtype(dtype, jnp.integer):
+    if not _traced(obs):
+      enc.check_obs_ids(obs)
+    return jnp.asarray(obs, jnp.int32)
+  raise ValueError(f"obs must be float values or int ids, got dtype {dtype}")
+
+
+def as_reward_ids(reward) -> jax.Array:
+  """reward values (float) or ids (int) [...] -> int32 ids (-1 where invalid under tracing)."""
+  dtype = _dtype(reward)
+  if jnp.issubdtype(dtype, jnp.floating):
+    if not _traced(reward):
+      return jnp.asarray(enc.encode_reward_checked(np.asarray(reward)))
+    return enc.encode_reward(reward)[0]
+  if jnp.issubdtype(dtype, jnp.integer):
+    if not _traced(reward):
+      enc.check_reward_ids(reward)
+    return jnp.asarray(reward, jnp.int32)
+  raise ValueError(f"rewards must be float values or int ids, got dtype {dtype}")
+
+
+def as_actions(actions) -> jax.Array:
+  """Checks (outside tracing) and casts actions to int32."""
+  if not _traced(actions):
+    enc.check_actions(actions)
+  elif not jnp.issubdtype(actions.dtype, jnp.integer):
+    raise ValueError(f"actions must be integers, got dtype {actions.dtype}")
+  return jnp.asarray(actions, jnp.int32)
+
+
+def _rngs(dropout_key):
+  return None if dropout_key is None else {"dropout": dropout_key}
+
+
+# ---------------------------------------------------------------------------- training
+
+
+def init_params(model: WorldModel, key: jax.Array):
+  """Initial parameters ({'params': ...}) of `model`."""
+  o = jnp.zeros((1, _DUMMY_T, enc.OBS_DIM), jnp.int32)
+  z = jnp.zeros((1, _DUMMY_T), jnp.int32)
+  return model.init(key, o, z, z, o)
+
+
+def apply(model: WorldModel, params, obs, rewards, actions, next_obs, *,
+          dropout_key: Optional[jax.Array] = None):
+  """Teacher-forced logits of a batch of sequences.
+
+  Args:
+    model, params: the world model.
+    obs: [B, T, 39] o_0..o_{T-1} (values or ids).
+    rewards: [B, T] r_0..r_{T-1} (values or ids).
+    actions: int[B, T] a_0..a_{T-1}.
+    next_obs: [B, T, 39] o_1..o_T (values or ids).
+    dropout_key: None for evaluation mode (no dropout), else a PRNG key for
+      training-mode dropout.
+
+  Returns:
+    obs_logits float32[B, T, 39, V] (-inf on padded categories),
+    reward_logits float32[B, T, 5].
+  """
+  obs_ids, next_ids = as_obs_ids(obs), as_obs_ids(next_obs)
+  reward_ids, actions = as_reward_ids(rewards), as_actions(actions)
+  chex.assert_rank([obs_ids, next_ids, reward_ids, actions], [3, 3, 2, 2])
+  chex.assert_equal_shape([obs_ids, next_ids])
+  chex.assert_equal_shape([reward_ids, actions, obs_ids[..., 0]])
+  return model.apply(params, obs_ids, reward_ids, actions, next_ids,
+                     deterministic=dropout_key is None, rngs=_rngs(dropout_key))
+
+
+@struct.dataclass
+class SequenceNLL:
+  """Negative log-likelihoods in nats of each predicted (o_{t+1}, r_{t+1})."""
+
+  obs: jax.Array  # [B, T, 39] per observation dimension
+  reward: jax.Array  # [B, T]
+  total: jax.Array  # [B, T] = obs.sum(-1) + reward (the paper's unit per step)
+
+
+def nll_from_logits(obs_logits, reward_logits, next_obs_ids, next_reward_ids) -> SequenceNLL:
+  """NLL of targets under logits.
+
+  Args:
+    obs_logits: [..., 39, V] (-inf on padded categories).
+    reward_logits: [..., 5].
+    next_obs_ids: int[..., 39] target ids (NaN NLL where out of vocabulary).
+    next_reward_ids: int[...] target ids.
+
+  Returns:
+    SequenceNLL with leading shape [...].
+  """
+  obs_lp = jax.nn.log_softmax(obs_logits.astype(jnp.float32), axis=-1)
+  safe = jnp.clip(next_obs_ids, 0, enc.MAX_VOCAB - 1)
+  # One-hot selection instead of take_along_axis: its gradient is elementwise, not a scatter.
+  obs_nll = -jnp.where(jax.nn.one_hot(safe, enc.MAX_VOCAB, dtype=bool), obs_lp, 0.0).sum(-1)
+  obs_nll = jnp.where(enc.obs_ids_valid(next_obs_ids), obs_nll, jnp.nan)
+  rew_lp = jax.nn.log_softmax(reward_logits.astype(jnp.float32), axis=-1)
+  rsafe = jnp.clip(next_reward_ids, 0, enc.NUM_REWARDS - 1)
+  rew_nll = -jnp.where(jax.nn.one_hot(rsafe, enc.NUM_REWARDS, dtype=bool), rew_lp, 0.0).sum(-1)
+  rew_valid = (next_reward_ids >= 0) & (next_reward_ids < enc.NUM_REWARDS)
+  rew_nll = jnp.where(rew_valid, rew_nll, jnp.nan)
+  return SequenceNLL(obs=obs_nll, reward=rew_nll, total=obs_nll.sum(-1) + rew_nll)
+
+
+def sequence_nll(model: WorldModel, params, obs, rewards, actions, *,
+                 dropout_key: Optional[jax.Array] = None) -> SequenceNLL:
+  """Per-step NLL of whole trajectories (the training loss before averaging).
+
+  Args:
+    model, params: the world model.
+    obs: [B, T + 1, 39] o_0..o_T (values or ids).
+    rewards: [B, T + 1] r_0..r_T, r_0 = 0 (values or ids).
+    actions: int[B, T] a_0..a_{T-1}.
+    dropout_key: None (evaluation) or a key (training-mode dropout).
+
+  Returns:
+    SequenceNLL with obs [B, T, 39], reward [B, T], total [B, T]: nats of
+    (o_{t+1}, r_{t+1}) given the history up to token t.
+  """
+  obs_ids, reward_ids, actions = as_obs_ids(obs), as_reward_ids(rewards), as_actions(actions)
+  chex.assert_rank([obs_ids, reward_ids, actions], [3, 2, 2])
+  b, t1 = reward_ids.shape
+  if obs_ids.shape[:2] != (b, t1) or actions.shape != (b, t1 - 1):
+    raise ValueError(f"expected obs [B, T+1, 39], rewards [B, T+1], actions [B, T]; got "
+                     f"{obs_ids.shape}, {reward_ids.shape}, {actions.shape}")
+  obs_logits, reward_logits = model.apply(
+      params, obs_ids[:, :-1], reward_ids[:, :-1], actions, obs_ids[:, 1:],
+      deterministic=dropout_key is None, rngs=_rngs(dropout_key))
+  return nll_from_logits(obs_logits, reward_logits, obs_ids[:, 1:], reward_ids[:, 1:])
+
+
+# ---------------------------------------------------------------------------- inference
+
+
+def encode(model: WorldModel, params, obs, rewards, actions):
+  """Full causal forward (no dropout): [B, T, 39], [B, T], [B, T] ->
+  (e float32[B, T, E], kv [B, T, num_layers, 2, H, Dh] or None for the GRU backbone)."""
+  return model.apply(params, as_obs_ids(obs), as_reward_ids(rewards), as_actions(actions),
+                     method=WorldModel.encode)
+
+
+def step(model: WorldModel, params, obs, reward, action, context_kv, context_mask, position):
+  """One token against an explicit K/V context (Transformer; unbatched, vmap it).
+
+  Args:
+    model, params: the world model.
+    obs: [39] o_t (values or ids).
+    reward: [] r_t (value or id).
+    action: int[] a_t.
+    context_kv: [L, num_layers, 2, H, Dh] K/V of the tokens before t.
+    context_mask: bool[L], True for real context entries.
+    position: int[] t, the absolute position of this token.
+
+  Returns:
+    e_t float32[E], token_kv [num_layers, 2, H, Dh].
+  """
+  chex.assert_rank([context_kv, context_mask], [5, 1])
+  return model.apply(params, as_obs_ids(obs), as_reward_ids(reward), as_actions(action),
+                     context_kv, context_mask, position, method=WorldModel.step)
+
+
+@struct.dataclass
+class KVCache:
+  """Keys/values of a batch of histories (Transformer backbone)."""
+
+  kv: jax.Array  # [B, max_len, num_layers, 2, H, Dh]; entries >= length are unused
+  length: jax.Array  # int32[B] tokens appended so far (= next position)
+
+
+@struct.dataclass
+class RNNCache:
+  """Recurrent state of a batch of histories (GRU backbone)."""
+
+  state: jax.Array  # [B, rnn_layers, rnn_dim]
+  length: jax.Array  # int32[B] tokens appended so far
+
+
+Cache = Union[KVCache, RNNCache]
+
+
+def init_cache(model: WorldModel, batch: int, max_len: int) -> Cache:
+  """Empty cache for `batch` histories of up to `max_len` tokens."""
+  c = model.config
+  length = jnp.zeros((batch,), jnp.int32)
+  if c.backbone == "transformer":
+    kv = jnp.zeros((batch, max_len) + c.token_kv_shape, jnp.dtype(c.dtype))
+    return KVCache(kv=kv, length=length)
+  return RNNCache(state=jnp.zeros((batch, c.rnn_layers, c.rnn_dim), jnp.float32), length=length)
+
+
+def cache_context(cache: KVCache) -> tuple[jax.Array, jax.Array]:
+  """(context_kv [B, L, num_layers, 2, H, Dh], context_mask bool[B, L]) of a KVCache."""
+  if not isinstance(cache, KVCache):
+    raise NotImplementedError("cache_context needs a KVCache (Transformer backbone)")
+  max_len = cache.kv.shape[1]
+  return cache.kv, jnp.arange(max_len)[None, :] < cache.length[:, None]
+
+
+def append(model: WorldModel, params, cache: Cache, obs, reward, action):
+  """Appends one token per history and returns its encoding.
+
+  Args:
+    model, params: the world model.
+    cache: KVCache (Transformer) or RNNCache (GRU) with batch B.
+    obs: [B, 39] o_t (values or ids); reward: [B] r_t; action: int[B] a_t.
+
+  Returns:
+    e_t float32[B, E]; the cache with the token appended. A full KVCache
+    (length == max_len) is an error outside tracing; under jit the write is
+    dropped and e_t is NaN.
+  """
+  obs_ids, reward_ids, action = as_obs_ids(obs), as_reward_ids(reward), as_actions(action)
+  chex.assert_rank([obs_ids, reward_ids, action], [2, 1, 1])
+  if isinstance(cache, RNNCache):
+    fn = lambda o, r, a, s: model.apply(params, o, r, a, s, method=WorldModel.rnn_step)
+    e, state = jax.vmap(fn)(obs_ids, reward_ids, action, cache.state)
+    return e, RNNCache(state=state, length=cache.length + 1)
+  max_len = cache.kv.shape[1]
+  if not _traced(cache.length) and bool(np.any(np.asarray(cache.length) >= max_len)):
+    raise ValueError(f"KVCache is full: lengths {np.asarray(cache.length).tolist()} with "
+                     f"max_len={max_len}; create it with a larger max_len")
+  context_kv, context_mask = cache_context(cache)
+  fn = lambda o, r, a, kv, m, p: model.apply(params, o, r, a, kv, m, p, method=WorldModel.step)
+  e, token_kv = jax.vmap(fn)(obs_ids, reward_ids, action, context_kv, context_mask, cache.length)
+  batch_idx = jnp.arange(cache.kv.shape[0])
+  kv = cache.kv.at[batch_idx, cache.length].set(token_kv.astype(cache.kv.dtype), mode="drop")
+  e = jnp.where((cache.length < max_len)[:, None], e, jnp.nan)
+  return e, KVCache(kv=kv, length=cache.length + 1)
+
+
+def prefill(model: WorldModel, params, obs, rewards, actions, max_len: int):
+  """Encodes whole histories and returns a cache holding them.
+
+  Args:
+    obs: [B, T, 39], rewards: [B, T], actions: int[B, T] (tokens 0..T-1).
+    max_len: capacity of the returned cache (>= T).
+
+  Returns:
+    e float32[B, T, E] and a cache of length T. The Transformer uses one full
+    forward; the GRU backbone scans `append`.
+  """
+  obs_ids, reward_ids, actions = as_obs_ids(obs), as_reward_ids(rewards), as_actions(actions)
+  b, t = actions.shape
+  if t > max_len:
+    raise ValueError(f"prefill of {t} tokens does not fit max_len={max_len}")
+  if model.config.backbone == "transformer":
+    e, kv = model.apply(params, obs_ids, reward_ids, actions, method=WorldModel.encode)
+    kv = jnp.pad(kv, [(0, 0), (0, max_len - t)] + [(0, 0)] * (kv.ndim - 2))
+    return e, KVCache(kv=kv.astype(jnp.dtype(model.config.dtype)),
+                      length=jnp.full((b,), t, jnp.int32))
+
+  def body(cache, xs):
+    e, cache = append(model, params, cache, *xs)
+    return cache, e
+
+  xs = (jnp.swapaxes(obs_ids, 0, 1), reward_ids.T, actions.T)
+  cache, e = jax.lax.scan(body, init_cache(model, b, max_len), xs)
+  return jnp.swapaxes(e, 0, 1), cache
+
+
+def sample_next(model: WorldModel, params, key: jax.Array, e_t: jax.Array, num_samples: int):
+  """K draws of (o_{t+1}, r_{t+1}) from one encoding (unbatched; vmap for more).
+
+  Args:
+    key: PRNG key.
+    e_t: float32[E].
+    num_samples: K (static).
+
+  Returns:
+    next_obs ids int32[K, 39] (dimensions drawn in order, each conditioned on
+    the drawn earlier ones) and next_reward ids int32[K]; `encoding.decode_obs`
+    / `decode_reward` give the values.
+  """
+  chex.assert_rank(e_t, 1)
+  return model.apply(params, e_t, key, num_samples, method=WorldModel.sample)
+
+
+def log_prob(model: WorldModel, params, e_t, next_obs, next_reward) -> jax.Array:
+  """log p(o_{t+1}, r_{t+1} | e_t) in nats.
+
+  Args:
+    e_t: float32[..., E].
+    next_obs: [..., 39] (values or ids); next_reward: [...] (values or ids),
+      with the same leading shape as e_t.
+
+  Returns:
+    float32[...]: sum over the 39 dimensions and the reward.
+  """
+  next_ids, rew_ids = as_obs_ids(next_obs), as_reward_ids(next_reward)
+  chex.assert_equal_shape_prefix([e_t, next_ids], e_t.ndim - 1)
+  obs_logits = model.apply(params, e_t, next_ids, method=WorldModel.obs_logits)
+  reward_logits = model.apply(params, e_t, method=WorldModel.reward_logits)
+  return -nll_from_logits(obs_logits, reward_logits, next_ids, rew_ids).total

@@ -1,0 +1,184 @@
+"""Building blocks: sinusoidal positions, a causal Transformer layer with an
+explicit key/value interface, and a GRU written as a pure cell function.
+
+Key/value layout (used by `WorldModel.step` and the planner's tree cache): a
+token's keys and values in one layer are `[2, num_heads, head_dim]` (index 0 =
+K, 1 = V); over all layers `[num_layers, 2, num_heads, head_dim]`; a context of
+L tokens is token-major, `[L, num_layers, 2, num_heads, head_dim]`, so that
+stacking or concatenating token K/Vs along axis 0 builds a context.
+Attention is permutation invariant over its keys (positions enter through the
+input embeddings), so context entries may come in any order.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import flax.linen as nn
+
+from mbalchemy.model.config import ModelConfig
+
+LN_EPSILON = 1e-5  # PyTorch's LayerNorm default.
+
+
+def sinusoidal_positions(positions: jax.Array, dim: int) -> jax.Array:
+  """Vaswani et al. positions: PE[p, 2i] = sin(p / 10000^(2i/dim)), PE[p, 2i+1] = cos(.).
+
+  Args:
+    positions: int[...] absolute positions (any shape, may be traced).
+    dim: even embedding width.
+
+  Returns:
+    float32[..., dim].
+  """
+  inv_freq = jnp.exp(-math.log(10000.0) * jnp.arange(0, dim, 2, dtype=jnp.float32) / dim)
+  angles = jnp.asarray(positions, jnp.float32)[..., None] * inv_freq  # [..., dim / 2]
+  return jnp.stack([jnp.sin(angles), jnp.cos(angles)], axis=-1).reshape(angles.shape[:-1] + (dim,))
+
+
+def _softmax_f32(logits: jax.Array) -> jax.Array:
+  return jax.nn.softmax(logits.astype(jnp.float32), axis=-1)
+
+
+class TransformerLayer(nn.Module):
+  """One encoder layer (self-attention + ReLU feed-forward), post- or pre-LN.
+
+  Post-LN: a = LN1(x + drop(attn(x))), y = LN2(a + drop(ffn(a))).
+  Pre-LN:  a = x + drop(attn(LN1(x))), y = a + drop(ffn(LN2(a))).
+  Keys and values are computed from the attention input (x, or LN1(x) pre-LN).
+  """
+
+  config: ModelConfig
+
+  def setup(self):
+    c = self.config
+    dtype = jnp.dtype(c.dtype)
+    hd = (c.num_heads, c.head_dim)
+    self.query = nn.DenseGeneral(hd, dtype=dtype, name="query")
+    self.key = nn.DenseGeneral(hd, dtype=dtype, name="key")
+    self.value = nn.DenseGeneral(hd, dtype=dtype, name="value")
+    self.out = nn.DenseGeneral(c.d_model, axis=(-2, -1), dtype=dtype, name="out")
+    self.ffn_in = nn.Dense(c.mlp_dim, dtype=dtype, name="ffn_in")
+    self.ffn_out = nn.Dense(c.d_model, dtype=dtype, name="ffn_out")
+    self.ln1 = nn.LayerNorm(epsilon=LN_EPSILON, dtype=dtype, name="ln1")
+    self.ln2 = nn.LayerNorm(epsilon=LN_EPSILON, dtype=dtype, name="ln2")
+    self.drop = nn.Dropout(c.dropout_rate)
+
+  def _ffn(self, x, deterministic):
+    h = nn.relu(self.ffn_in(x))
+    return self.ffn_out(self.drop(h, deterministic=deterministic))
+
+  def _finish(self, x, attn_out, deterministic):
+    """Residual adds, norms and feed-forward after the attention output."""
+    if self.config.layer_norm == "post":
+      a = self.ln1(x + self.drop(attn_out, deterministic=deterministic))
+      return self.ln2(a + self.drop(self._ffn(a, deterministic), deterministic=deterministic))
+    a = x + self.drop(attn_out, deterministic=deterministic)
+    return a + self.drop(self._ffn(self.ln2(a), deterministic), deterministic=deterministic)
+
+  def _attn_input(self, x):
+    return x if self.config.layer_norm == "post" else self.ln1(x)
+
+  def __call__(self, x_BxTxD: jax.Array, deterministic: bool) -> tuple[jax.Array, jax.Array]:
+    """Causal self-attention over a full sequence.
+
+    Args:
+      x_BxTxD: [B, T, D] input tokens.
+      deterministic: disables dropout when True (else needs a 'dropout' rng).
+
+    Returns:
+      y: [B, T, D] output tokens.
+      kv: [B, T, 2, H, Dh] keys (index 0) and values (index 1) of every token.
+    """
+    u = self._attn_input(x_BxTxD)
+    q, k, v = self.query(u), self.key(u), self.value(u)  # [B, T, H, Dh]
+    t = x_BxTxD.shape[-2]
+    logits = jnp.einsum("bqhd,bkhd->bhqk", q, k) / math.sqrt(self.config.head_dim)
+    causal = jnp.tril(jnp.ones((t, t), bool))
+    logits = jnp.where(causal, logits.astype(jnp.float32), jnp.finfo(jnp.float32).min)
+    probs = self.drop(_softmax_f32(logits), deterministic=deterministic).astype(v.dtype)
+    attn = self.out(jnp.einsum("bhqk,bkhd->bqhd", probs, v))
+    return self._finish(x_BxTxD, attn, deterministic), jnp.stack([k, v], axis=-3)
+
+  def step(self, x_D: jax.Array, context_kv: jax.Array,
+           context_mask: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """One token attending to an explicit context and to itself (no dropout).
+
+    Args:
+      x_D: [D] the new token.
+      context_kv: [L, 2, H, Dh] keys/values of the context tokens in this layer.
+      context_mask: bool[L], True for valid context entries.
+
+    Returns:
+      y: [D] output token.
+      token_kv: [2, H, Dh] this token's key and value in this layer.
+    """
+    u = self._attn_input(x_D)
+    q, k, v = self.query(u), self.key(u), self.value(u)  # [H, Dh]
+    scale = 1.0 / math.sqrt(self.config.head_dim)
+    ctx_k = context_kv[:, 0].astype(q.dtype)  # [L, H, Dh]
+    # Zeroed where masked: probs there are 0, but 0 * (NaN or inf garbage) would not be.
+    ctx_v = jnp.where(context_mask[:, None, None], context_kv[:, 1].astype(v.dtype), 0)
+    logits_ctx = jnp.einsum("hd,lhd->hl", q, ctx_k).astype(jnp.float32) * scale  # [H, L]
+    logits_ctx = jnp.where(context_mask, logits_ctx, jnp.finfo(jnp.float32).min)
+    logit_self = jnp.einsum("hd,hd->h", q, k).astype(jnp.float32) * scale  # [H]
+    probs = _softmax_f32(jnp.concatenate([logits_ctx, logit_self[:, None]], axis=-1))
+    probs = probs.astype(v.dtype)
+    mixed = jnp.einsum("hl,lhd->hd", probs[:, :-1], ctx_v) + probs[:, -1:] * v  # [H, Dh]
+    y = self._finish(x_D, self.out(mixed), deterministic=True)
+    return y, jnp.stack([k, v], axis=0)
+
+
+def gru_cell(h: jax.Array, x_proj: jax.Array, w_h: jax.Array, b_h: jax.Array) -> jax.Array:
+  """GRU update (gates ordered r, z, n; the formulation of PyTorch and Flax).
+
+  r = s(xr + W_hr h + b_hr), z = s(xz + W_hz h + b_hz),
+  n = tanh(xn + r * (W_hn h + b_hn)), h' = (1 - z) * n + z * h.
+
+  Args:
+    h: [..., H] previous state.
+    x_proj: [..., 3H] input projection x W_i + b_i (precomputed, so callers
+      can project a whole sequence at once or gather it from a table).
+    w_h: [H, 3H] recurrent kernel.
+    b_h: [3H] recurrent bias.
+
+  Returns:
+    [..., H] new state.
+  """
+  hh = jnp.dot(h, w_h.astype(h.dtype)) + b_h.astype(h.dtype)
+  xr, xz, xn = jnp.split(x_proj.astype(h.dtype), 3, axis=-1)
+  hr, hz, hn = jnp.split(hh, 3, axis=-1)
+  r = jax.nn.sigmoid(xr + hr)
+  z = jax.nn.sigmoid(xz + hz)
+  n = jnp.tanh(xn + r * hn)
+  return (1.0 - z) * n + z * h
+
+
+class GRULayer(nn.Module):
+  """A GRU over the time axis, with its cell exposed for single steps."""
+
+  hidden: int
+
+  def setup(self):
+    h = self.hidden
+    self.w_i = nn.Dense(3 * h, name="input")  # x -> [3H] (kernel and bias b_i).
+    self.w_h = self.param("w_h", nn.initializers.orthogonal(), (h, 3 * h))
+    self.b_h = self.param("b_h", nn.initializers.zeros, (3 * h,))
+
+  def __call__(self, x_BxTxI: jax.Array, h0_BxH: jax.Array) -> jax.Array:
+    """Runs over T. Returns [B, T, H], the state after each input."""
+    x_proj = self.w_i(x_BxTxI)  # [B, T, 3H]
+    w_h, b_h = self.w_h, self.b_h
+
+    def body(h, xp):
+      h = gru_cell(h, xp, w_h, b_h)
+      return h, h
+
+    _, hs = jax.lax.scan(body, h0_BxH, jnp.swapaxes(x_proj, 0, 1))
+    return jnp.swapaxes(hs, 0, 1)
+
+  def step(self, x_I: jax.Array, h: jax.Array) -> jax.Array:
+    """One step: x [..., I], h [..., H] -> new h [..., H]."""
+    return gru_cell(h, self.w_i(x_I), self.w_h, self.b_h)

@@ -1,0 +1,214 @@
+"""The world model of Pinon et al. 2022 (§2.3, Fig. 3, Table 3) as a Flax module.
+
+Token t is Dense([onehot(o_t) over the 39 padded vocabularies, onehot(r_t),
+onehot(a_t)]) (plus sinusoidal positions for the Transformer). The backbone
+turns tokens 0..t into e_t, from which the heads predict (o_{t+1}, r_{t+1}).
+The reward and the observation are independent given e_t.
+
+All inputs here are ids (see `encoding`); the public functions in `inference`
+also accept values. A token containing an id outside its vocabulary (e.g. -1
+from `encoding.encode_obs`) makes its encoding and those of all later tokens
+NaN, so an out-of-vocabulary value can never pass as a silent category.
+
+Methods (call with `model.apply(params, ..., method=...)`):
+  __call__  training forward, teacher-forced logits of the whole sequence;
+  encode    ids -> e [B, T, E] and every token's K/V;
+  backbone  token embeddings -> e (used by the gradient-causality test);
+  step      one token against an explicit K/V context (Transformer);
+  rnn_step  one token against a recurrent state (GRU backbone);
+  obs_logits / reward_logits / sample   the heads on given encodings.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import flax.linen as nn
+
+from mbalchemy.model import encoding as enc
+from mbalchemy.model.config import ModelConfig
+from mbalchemy.model.heads import ObsHead, RewardHead
+from mbalchemy.model.layers import LN_EPSILON, GRULayer, TransformerLayer, sinusoidal_positions
+
+
+class WorldModel(nn.Module):
+  """p(o_{t+1}, r_{t+1} | o_<=t, r_<=t, a_<=t) with a causal backbone.
+
+  Attributes:
+    config: the architecture (`ModelConfig`).
+  """
+
+  config: ModelConfig
+
+  def setup(self):
+    c = self.config
+    dtype = jnp.dtype(c.dtype)
+    self.token_embed = nn.Dense(c.embed_dim, dtype=dtype)
+    self.input_drop = nn.Dropout(c.dropout_rate)
+    if c.backbone == "transformer":
+      self.layers = [TransformerLayer(c) for _ in range(c.num_layers)]
+      if c.layer_norm == "pre":
+        self.final_norm = nn.LayerNorm(epsilon=LN_EPSILON, dtype=dtype)
+    else:
+      self.rnn = [GRULayer(c.rnn_dim) for _ in range(c.rnn_layers)]
+    self.reward_head = RewardHead(c)
+    self.obs_head = ObsHead(c)
+
+  # -- inputs -------------------------------------------------------------------------------
+
+  def embed(self, obs_ids: jax.Array, reward_ids: jax.Array, actions: jax.Array) -> jax.Array:
+    """Token embeddings without positions: Dense of the concatenated one-hots.
+
+    Args:
+      obs_ids: int[..., 39] ids of o_t.
+      reward_ids: int[...] ids of r_t.
+      actions: int[...] a_t in [0, 40).
+
+    Returns:
+      [..., E] tokens (finite even for out-of-range ids; see `token_valid`).
+    """
+    dtype = jnp.dtype(self.config.dtype)
+    onehot = jnp.concatenate([
+        jax.nn.one_hot(obs_ids, enc.MAX_VOCAB, dtype=dtype).reshape(
+            obs_ids.shape[:-1] + (enc.OBS_DIM * enc.MAX_VOCAB,)),
+        jax.nn.one_hot(reward_ids, enc.NUM_REWARDS, dtype=dtype),
+        jax.nn.one_hot(actions, enc.NUM_ACTIONS, dtype=dtype),
+    ], axis=-1)  # [..., 39 * V + 5 + 40]
+    return self.token_embed(onehot)
+
+  @staticmethod
+  def token_valid(obs_ids: jax.Array, reward_ids: jax.Array, actions: jax.Array) -> jax.Array:
+    """bool[...]: every id of the token is inside its vocabulary."""
+    return (enc.obs_ids_valid(obs_ids).all(-1)
+            & (reward_ids >= 0) & (reward_ids < enc.NUM_REWARDS)
+            & (actions >= 0) & (actions < enc.NUM_ACTIONS))
+
+  # -- backbone -----------------------------------------------------------------------------
+
+  def backbone(self, x_BxTxE: jax.Array, deterministic: bool = True):
+    """Causal backbone over token embeddings (positions are added here).
+
+    Args:
+      x_BxTxE: [B, T, E] token embeddings of positions 0..T-1.
+      deterministic: no dropout when True (else needs a 'dropout' rng).
+
+    Returns:
+      e: float32[B, T, E] encodings.
+      kv: [B, T, num_layers, 2, H, Dh] keys/values of every token (Transformer),
+        None for the GRU backbone.
+    """
+    c = self.config
+    if c.backbone == "transformer":
+      t = x_BxTxE.shape[-2]
+      x = x_BxTxE + sinusoidal_positions(jnp.arange(t), c.d_model).astype(x_BxTxE.dtype)
+      x = self.input_drop(x, deterministic=deterministic)
+      kvs = []
+      for layer in self.layers:
+        x, kv = layer(x, deterministic)
+        kvs.append(kv)
+      if c.layer_norm == "pre":
+        x = self.final_norm(x)
+      return x.astype(jnp.float32), jnp.stack(kvs, axis=2)
+    x = self.input_drop(x_BxTxE, deterministic=deterministic)
+    for i, layer in enumerate(self.rnn):
+      x = layer(x, jnp.zeros(x.shape[:-2] + (c.rnn_dim,), x.dtype))
+      if i + 1 < len(self.rnn):
+        x = self.input_drop(x, deterministic=deterministic)
+    return x.astype(jnp.float32), None
+
+  def encode(self, obs_ids, reward_ids, actions, deterministic: bool = True):
+    """ids [B, T, 39], [B, T], [B, T] -> (e [B, T, E], kv or None); see `backbone`.
+
+    A token with an out-of-range id makes e and kv NaN from that token on
+    (poisoning the outputs rather than the input keeps earlier, valid tokens
+    finite: masked attention would otherwise multiply NaN values by 0).
+    """
+    e, kv = self.backbone(self.embed(obs_ids, reward_ids, actions), deterministic)
+    bad = jnp.cumsum(~self.token_valid(obs_ids, reward_ids, actions), axis=-1) > 0  # [B, T]
+    e = jnp.where(bad[..., None], jnp.nan, e)
+    if kv is not None:
+      kv = jnp.where(bad.reshape(bad.shape + (1,) * (kv.ndim - 2)), jnp.nan, kv)
+    return e, kv
+
+  def step(self, obs_ids, reward_id, action, context_kv, context_mask, position):
+    """One token of the Transformer against an explicit per-layer K/V context.
+
+    Args:
+      obs_ids: int[39] ids of o_t.
+      reward_id: int[] id of r_t.
+      action: int[] a_t.
+      context_kv: [L, num_layers, 2, H, Dh] K/V of the context tokens (any
+        order; e.g. a root history cache concatenated with tree ancestors).
+      context_mask: bool[L], True where context_kv holds a real token.
+      position: int[] absolute position t of this token (= number of real
+        tokens before it in its sequence).
+
+    Returns:
+      e_t: float32[E].
+      token_kv: [num_layers, 2, H, Dh] this token's own keys/values. Both are
+        NaN if an id of the token is out of range (and then so is every
+        descendant that attends to it). Masked-out context entries never
+        matter, whatever they hold (even NaN).
+    """
+    c = self.config
+    if c.backbone != "transformer":
+      raise NotImplementedError(
+          "WorldModel.step needs the Transformer backbone (explicit K/V context); "
+          "the GRU backbone steps a recurrent state with rnn_step / append instead.")
+    x = self.embed(obs_ids, reward_id, action)
+    x = x + sinusoidal_positions(position, c.d_model).astype(x.dtype)
+    token_kv = []
+    for i, layer in enumerate(self.layers):
+      x, kv = layer.step(x, context_kv[:, i], context_mask)
+      token_kv.append(kv)
+    if c.layer_norm == "pre":
+      x = self.final_norm(x)
+    valid = self.token_valid(obs_ids, reward_id, action)
+    e = jnp.where(valid, x.astype(jnp.float32), jnp.nan)
+    return e, jnp.where(valid, jnp.stack(token_kv, axis=0), jnp.nan)
+
+  def rnn_step(self, obs_ids, reward_id, action, state):
+    """One token of the GRU backbone: state [rnn_layers, rnn_dim] -> (e_t [E], state)."""
+    if self.config.backbone != "gru":
+      raise NotImplementedError("rnn_step needs the GRU backbone; use step for the Transformer")
+    x = self.embed(obs_ids, reward_id, action)
+    x = x + jnp.where(self.token_valid(obs_ids, reward_id, action), 0.0, jnp.nan).astype(x.dtype)
+    new = []
+    for i, layer in enumerate(self.rnn):
+      x = layer.step(x, state[i].astype(x.dtype))
+      new.append(x)
+    return x.astype(jnp.float32), jnp.stack(new, axis=0).astype(state.dtype)
+
+  # -- heads --------------------------------------------------------------------------------
+
+  def obs_logits(self, e: jax.Array, next_obs_ids: jax.Array) -> jax.Array:
+    """e [..., E], ids of o_{t+1} [..., 39] -> teacher-forced logits float32[..., 39, V]."""
+    return self.obs_head(e, next_obs_ids)
+
+  def reward_logits(self, e: jax.Array) -> jax.Array:
+    """e [..., E] -> logits of r_{t+1}, float32[..., 5]."""
+    return self.reward_head(e)
+
+  def sample(self, e: jax.Array, key: jax.Array, num_samples: int):
+    """e [E] -> K draws of (o_{t+1} ids int32[K, 39], r_{t+1} ids int32[K])."""
+    k_obs, k_rew = jax.random.split(key)
+    obs = self.obs_head.sample(e, k_obs, num_samples)
+    rew = jax.random.categorical(k_rew, self.reward_head(e), shape=(num_samples,))
+    return obs, rew.astype(jnp.int32)
+
+  def __call__(self, obs_ids, reward_ids, actions, next_obs_ids, deterministic: bool = True):
+    """Training forward: token t predicts (o_{t+1}, r_{t+1}).
+
+    Args:
+      obs_ids: int[B, T, 39] ids of o_0..o_{T-1}.
+      reward_ids: int[B, T] ids of r_0..r_{T-1}.
+      actions: int[B, T] a_0..a_{T-1}.
+      next_obs_ids: int[B, T, 39] ids of o_1..o_T (teacher forcing and targets).
+      deterministic: no dropout when True (else needs a 'dropout' rng).
+
+    Returns:
+      obs_logits: float32[B, T, 39, V] (-inf on padded categories).
+      reward_logits: float32[B, T, 5].
+    """
+    e, _ = self.encode(obs_ids, reward_ids, actions, deterministic)
+    return self.obs_head(e, next_obs_ids), self.reward_head(e)

@@ -1,0 +1,66 @@
+"""Static hyperparameters of the tree search (paper Table 'tree search')."""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Mapping
+
+from mbalchemy.env import constants
+
+
+@dataclasses.dataclass(frozen=True)
+class SearchConfig:
+  """Hyperparameters of Algorithm 1; hashable, so it can be a static jit arg.
+
+  Attributes:
+    num_samples: K, model samples per chance node (paper: 3).
+    discount: gamma (paper: 0.99).
+    c1: exploration constant C1 of the selection score (paper: 0.57).
+    c2: exploration constant C2 of the selection score (paper: 16.15).
+    temperature: T of the root action probabilities N^(1/T) (paper: 0.55);
+      0 means argmax with ties broken uniformly at random.
+    episode_length: number of agent steps of an episode; a decision node at
+      step `episode_length` is terminal (value 0, never expanded).
+    max_depth: static length D of the path buffer: the most chance nodes on a
+      root-to-leaf path. A decision node at depth D is treated like a terminal
+      one (value 0). None means `episode_length`, so only the horizon binds.
+  """
+  num_samples: int = 3
+  discount: float = 0.99
+  c1: float = 0.57
+  c2: float = 16.15
+  temperature: float = 0.55
+  episode_length: int = constants.EPISODE_LENGTH
+  max_depth: int | None = None
+
+  def __post_init__(self):
+    def _check(ok, name, expected):
+      if not ok:
+        raise ValueError(
+            f"SearchConfig.{name}={getattr(self, name)!r}: expected {expected}.")
+    _check(isinstance(self.num_samples, int) and self.num_samples >= 1,
+           "num_samples", "an int >= 1")
+    _check(0.0 <= self.discount <= 1.0, "discount", "a float in [0, 1]")
+    _check(self.c2 > 0.0, "c2", "a float > 0")
+    _check(self.temperature >= 0.0, "temperature", "a float >= 0")
+    _check(isinstance(self.episode_length, int) and self.episode_length >= 1,
+           "episode_length", "an int >= 1")
+    _check(self.max_depth is None
+           or (isinstance(self.max_depth, int) and self.max_depth >= 1),
+           "max_depth", "None or an int >= 1")
+
+  @property
+  def path_length(self) -> int:
+    """D, the static length of path buffers."""
+    return self.episode_length if self.max_depth is None else self.max_depth
+
+  @classmethod
+  def from_mapping(cls, config: Mapping[str, Any]) -> "SearchConfig":
+    """Builds a config from a dict / `ml_collections.ConfigDict`."""
+    values = dict(config.items())
+    fields = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(values) - fields)
+    if unknown:
+      raise ValueError(f"Unknown SearchConfig fields {unknown}; "
+                       f"expected a subset of {sorted(fields)}.")
+    return cls(**values)

@@ -1,0 +1,62 @@
+"""The oracle `SearchModel`: the real simulator with the episode's true chemistry.
+
+The decision payload is the full `mbalchemy.env.EnvState` of the history. The
+oracle knows the chemistry and the items of the current trial (both visible or
+fixed for the episode) but must not know the items of later trials: before
+every sample it redraws them with `resample_future_items`, so at a trial
+boundary the K samples show K independent draws of the next trial's items,
+while inside a trial (deterministic dynamics) they coincide and are merged
+into one child of weight K. Samples are merged on the next observation (and
+reward), i.e. on the history, which is the state of the planning MDP.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+
+from mbalchemy import env as aenv
+from mbalchemy.search import protocol
+
+
+@functools.lru_cache(maxsize=None)
+def oracle_model(env_params: aenv.EnvParams) -> protocol.SearchModel:
+  """A `SearchModel` that simulates with `mbalchemy.env.step`.
+
+  Cached: equal `env_params` give the same object, so jitted searches are reused.
+
+  Args:
+    env_params: the level's static `EnvParams` (closed over; pass `params=()`
+      to `search`).
+
+  Returns:
+    A `SearchModel` with |A| = `env_params.num_actions`, decision payload
+    `EnvState`, no chance payload and no root context. Children are marked
+    terminal when the simulator reports `done`.
+  """
+
+  def expand(params, key, root_context, node: protocol.NodeView, action,
+             num_samples: int) -> protocol.Expansion:
+    del params, root_context
+
+    def sample(k):
+      state = aenv.resample_future_items(k, node.payload, env_params)
+      # `step` is deterministic and ignores its key; reusing k costs nothing.
+      obs, state, reward, done, _ = aenv.step(k, state, action, env_params)
+      return state, reward, obs, done
+
+    states, rewards, obs, done = jax.vmap(sample)(jax.random.split(key, num_samples))
+    return protocol.Expansion(child_payloads=states,
+                              rewards=rewards.astype(jnp.float32),
+                              chance_payload=(), merge_keys=obs, terminal=done)
+
+  return protocol.SearchModel(num_actions=env_params.num_actions, expand=expand,
+                              init_chance_payload=protocol.no_chance_payload)
+
+
+def oracle_root(states: aenv.EnvState) -> protocol.Root:
+  """`Root` of a batch of real episode states (leading axis B)."""
+  return protocol.Root(payload=states, step=jnp.asarray(states.t, jnp.int32),
+                       context=())

@@ -1,0 +1,346 @@
+"""Batched stochastic tree search: Algorithm 1 of Pinon et al. 2022.
+
+Each expansion runs Select -> Expand -> Backup. The search is written for one
+tree and `jax.vmap`ped once, in `search`, so B searches advance in lockstep:
+
+* the `lax.fori_loop` over expansions has a static trip count, so under vmap it
+  stays a plain loop whose carry (the tree) is updated in place;
+* the selection descent is a `lax.while_loop` whose carry holds only the
+  current node, the depth and two path buffers of static length D (the tree is
+  read from the closure, never carried), so vmap's per-iteration select only
+  touches O(D) numbers;
+* the model is called unconditionally once per expansion (B x K samples);
+  a search whose selection ended on a terminal node just discards the result;
+* every tree write is an O(1) or O(K) slice/scatter, and the backup is one
+  O(D) scatter, so the cost of an expansion does not depend on the tree size.
+
+Terminal nodes. A decision node at step `episode_length`, at depth
+`max_depth`, or marked terminal by the model (`Expansion.terminal`) is
+terminal: value 0, never expanded. When selection reaches one, nothing is
+created and the path above it is backed up as in Algorithm 1 with G = 0 at the
+terminal node, i.e. its parent's Q is updated with G = r (the reward on
+entering the terminal node), and so on up to the root.
+
+Unvisited actions have Q = 0 (the paper's zero value function), so the
+selection score of an unvisited action is its exploration bonus alone.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mbalchemy.search import action_selection
+from mbalchemy.search import config as config_lib
+from mbalchemy.search import protocol
+from mbalchemy.search import tree as tree_lib
+
+Tree = tree_lib.Tree
+
+
+class SearchOutput(NamedTuple):
+  """Result of `search` for a batch of B searches.
+
+  Attributes:
+    action: int32 `[B]`, the action sampled from `action_probs`.
+    action_probs: float32 `[B, A]`, N(a)^(1/T) normalised at the root.
+    root_visits: int32 `[B, A]`, N(a) at the root.
+    root_values: float32 `[B, A]`, Q(a) at the root (0 where N(a) = 0).
+    tree: the batched `Tree` (every field has a leading B axis).
+  """
+  action: chex.Array  # [B] int32
+  action_probs: chex.Array  # [B, A] float32
+  root_visits: chex.Array  # [B, A] int32
+  root_values: chex.Array  # [B, A] float32
+  tree: Tree  # [B, ...]
+
+
+class _Path(NamedTuple):
+  """Carry of the selection descent (small: O(D))."""
+  node: chex.Array  # [] int32, current decision node
+  depth: chex.Array  # [] int32, its depth
+  action: chex.Array  # [] int32, a* chosen at `node`
+  chance: chex.Array  # [D] int32, chance node taken at each depth
+  reward: chex.Array  # [D] float32, reward of the decision node reached below
+  terminal: chex.Array  # [] bool, `node` is terminal
+  done: chex.Array  # [] bool
+
+
+def _select(seed: chex.Array, tree: Tree, config: config_lib.SearchConfig) -> _Path:
+  """Descends from the root to a leaf (unexpanded action) or a terminal node.
+
+  `seed` (uint32 [2]) feeds `hash_bits`: A tie-break words and one child
+  uniform per level, counters (A + 1) * depth + [0, A].
+  """
+  path_len = config.path_length
+  num_samples = tree.num_samples
+  num_actions = tree.num_actions
+  levels = jnp.arange(path_len)
+  action_ids = jnp.arange(num_actions + 1)
+
+  def cond(p: _Path):
+    return ~p.done
+
+  def body(p: _Path) -> _Path:
+    terminal = ((tree.root_step + p.depth >= config.episode_length)
+                | (p.depth >= path_len) | tree.decision_terminal[p.node])
+    bits = action_selection.hash_bits(seed, (num_actions + 1) * p.depth + action_ids)
+    visits, values = tree.action_stats(p.node)
+    action = action_selection.select_action(visits, values, bits[:num_actions],
+                                            config.c1, config.c2)
+    chance = tree.decision_children[p.node, action]
+    expanded = chance != Tree.UNVISITED
+    safe_chance = jnp.where(expanded, chance, 0)
+    slot = action_selection.sample_weighted(
+        tree.chance_weights[safe_chance],
+        action_selection.bits_to_uniform(bits[num_actions]))
+    child = 1 + safe_chance * num_samples + slot
+    descend = expanded & ~terminal
+    write = descend & (levels == p.depth)  # One-hot: no scatter in the loop.
+    return _Path(
+        node=jnp.where(descend, child, p.node),
+        depth=jnp.where(descend, p.depth + 1, p.depth),
+        action=action,
+        chance=jnp.where(write, chance, p.chance),
+        reward=jnp.where(write, tree.decision_reward[child], p.reward),
+        terminal=terminal,
+        done=~descend,
+    )
+
+  init = _Path(
+      node=jnp.int32(Tree.ROOT_INDEX), depth=jnp.int32(0), action=jnp.int32(0),
+      chance=jnp.full((path_len,), Tree.NO_PARENT, jnp.int32),
+      reward=jnp.zeros((path_len,), jnp.float32),
+      terminal=jnp.bool_(False), done=jnp.bool_(False))
+  return jax.lax.while_loop(cond, body, init)
+
+
+def _node_view(tree: Tree, path: _Path, config: config_lib.SearchConfig
+               ) -> protocol.NodeView:
+  """Gathers what the model sees of the leaf: payload and ancestors' payloads."""
+  mask = jnp.arange(config.path_length) < path.depth
+  safe = jnp.where(mask, path.chance, 0)
+  ancestors = jax.tree.map(lambda x: x[safe], tree.chance_payload)
+  payload = jax.tree.map(lambda x: x[path.node], tree.decision_payload)
+  return protocol.NodeView(
+      payload=payload, step=tree.root_step + path.depth, depth=path.depth,
+      ancestor_chance=ancestors, ancestor_mask=mask)
+
+
+def _check_expansion(tree: Tree, out: protocol.Expansion) -> None:
+  """Trace-time shape check of a model's answer (a clear error, not a crash)."""
+  num_samples = tree.num_samples
+
+  def fail(what, got, expected):
+    raise ValueError(f"SearchModel.expand returned {what} with shape {got}; "
+                     f"expected {expected} (K = num_samples = {num_samples}).")
+
+  if not isinstance(out, protocol.Expansion):
+    raise TypeError(f"SearchModel.expand returned a {type(out).__name__}; "
+                    "expected an Expansion.")
+  if jnp.shape(out.rewards) != (num_samples,):
+    fail("rewards", jnp.shape(out.rewards), (num_samples,))
+  if out.terminal is not None and jnp.shape(out.terminal) != (num_samples,):
+    fail("terminal", jnp.shape(out.terminal), (num_samples,))
+  for leaf in jax.tree.leaves(out.merge_keys):
+    if jnp.shape(leaf)[:1] != (num_samples,):
+      fail("a merge_keys leaf", jnp.shape(leaf), "[K, ...]")
+  for name, got, stored in (
+      ("child_payloads", out.child_payloads, tree.decision_payload),
+      ("chance_payload", out.chance_payload, tree.chance_payload)):
+    got_leaves, stored_leaves = jax.tree.leaves(got), jax.tree.leaves(stored)
+    if jax.tree.structure(got) != jax.tree.structure(stored):
+      raise ValueError(f"SearchModel.expand returned {name} with structure "
+                       f"{jax.tree.structure(got)}; expected "
+                       f"{jax.tree.structure(stored)}.")
+    for g, t in zip(got_leaves, stored_leaves):
+      expected = ((num_samples,) if name == "child_payloads" else ()) + t.shape[1:]
+      if jnp.shape(g) != expected:
+        fail(f"a {name} leaf", jnp.shape(g), expected)
+
+
+def _write_expansion(tree: Tree, index: chex.Array, path: _Path,
+                     out: protocol.Expansion) -> tuple[Tree, chex.Array]:
+  """Stores chance node `index` and its K children; returns (tree, r)."""
+  _check_expansion(tree, out)
+  num_samples = tree.num_samples
+  live = ~path.terminal
+  weights = action_selection.merge_weights(out.merge_keys, out.rewards)
+  weights = jnp.where(live, weights, 0)
+  rewards = out.rewards.astype(jnp.float32)
+  mean_reward = jnp.sum(weights * rewards) / jnp.maximum(jnp.sum(weights), 1)
+  first = 1 + index * num_samples
+  if out.terminal is None:
+    terminal = jnp.zeros((num_samples,), bool)
+  else:
+    terminal = jnp.asarray(out.terminal, bool)
+
+  def put_block(dst, src):  # K contiguous decision slots.
+    return jax.lax.dynamic_update_slice_in_dim(dst, src.astype(dst.dtype), first, 0)
+
+  old_link = tree.decision_children[path.node, path.action]
+  kept = weights > 0  # Slots of merged-away samples stay empty (but payload).
+  tree = tree.replace(
+      decision_parent=put_block(tree.decision_parent,
+                                jnp.where(kept, index, Tree.NO_PARENT)),
+      decision_reward=put_block(tree.decision_reward, jnp.where(kept, rewards, 0.0)),
+      decision_depth=put_block(tree.decision_depth,
+                               jnp.where(kept, path.depth + 1, 0)),
+      decision_terminal=put_block(tree.decision_terminal, kept & terminal),
+      decision_children=tree.decision_children.at[path.node, path.action].set(
+          jnp.where(live, index, old_link)),
+      decision_payload=jax.tree.map(put_block, tree.decision_payload,
+                                    out.child_payloads),
+      chance_parent=tree.chance_parent.at[index].set(
+          jnp.where(live, path.node, Tree.NO_PARENT)),
+      chance_action=tree.chance_action.at[index].set(jnp.where(live, path.action, 0)),
+      chance_weights=tree.chance_weights.at[index].set(weights),
+      chance_reward=tree.chance_reward.at[index].set(mean_reward),
+      chance_payload=jax.tree.map(lambda d, s: d.at[index].set(s.astype(d.dtype)),
+                                  tree.chance_payload, out.chance_payload),
+  )
+  return tree, mean_reward
+
+
+def _backup(tree: Tree, index: chex.Array, path: _Path, mean_reward: chex.Array,
+            config: config_lib.SearchConfig) -> Tree:
+  """Algorithm 1's backup along the path, as one O(D) scatter.
+
+  Level j < L (L = path.depth) is the chance node path.chance[j] and gets
+  G_j = reward(decision node at depth j+1) + gamma * G_{j+1}; level L is the new
+  chance node with G_L = r (mean reward), or, at a terminal leaf, no update and
+  G_L = 0.
+  """
+  path_len = config.path_length
+  levels = jnp.arange(path_len)
+  live = ~path.terminal
+  chance = jnp.where(levels == path.depth, jnp.where(live, index, Tree.NO_PARENT),
+                     path.chance)
+  chance = jnp.where(levels <= path.depth, chance, Tree.NO_PARENT)
+  # u_j: reward of level j's transition; G_j = u_j + gamma * G_{j+1}.
+  u = jnp.where(levels < path.depth, path.reward, 0.0)
+  u = jnp.where((levels == path.depth) & live, mean_reward, u)
+
+  # Levels L, L-1, ..., 0 only (a while_loop over a small carry, not over D).
+  def cond(carry):
+    return carry[0] >= 0
+
+  def body(carry):
+    j, g, buf = carry
+    g = u[j] + config.discount * g
+    return j - 1, g, jnp.where(levels == j, g, buf)
+
+  init = (jnp.minimum(path.depth, path_len - 1), jnp.float32(0.0),
+          jnp.zeros((path_len,), jnp.float32))
+  _, _, returns = jax.lax.while_loop(cond, body, init)
+  valid = chance != Tree.NO_PARENT
+  safe = jnp.where(valid, chance, 0)
+  n = tree.chance_visits[safe]
+  q = tree.chance_value[safe]
+  new_q = (q * n + returns) / (n + 1)
+  target = jnp.where(valid, chance, tree.num_expansions)  # Out of range: dropped.
+  return tree.replace(
+      chance_visits=tree.chance_visits.at[target].set(n + 1, mode="drop"),
+      chance_value=tree.chance_value.at[target].set(new_q, mode="drop"))
+
+
+def _search_one(params: Any, key: chex.PRNGKey, root: protocol.Root,
+                model: protocol.SearchModel, config: config_lib.SearchConfig,
+                num_expansions: int):
+  """One (unbatched) search; `search` vmaps this over the batch."""
+  # All randomness is drawn up front with one split: O(E) once, nothing per
+  # expansion except the model's own use of its key.
+  keys = jax.random.split(key, 2 * num_expansions + 1)
+  expand_keys = keys[:num_expansions]
+  seeds = _key_words(keys[num_expansions:])  # [E + 1, 2] uint32
+  chance_template = model.init_chance_payload(params, root.context)
+  tree = tree_lib.init_tree(root.payload, root.step, chance_template,
+                            model.num_actions, config.num_samples, num_expansions)
+
+  def body(i, tree):
+    path = _select(seeds[i], tree, config)
+    node = _node_view(tree, path, config)
+    out = model.expand(params, expand_keys[i], root.context, node, path.action,
+                       config.num_samples)
+    tree, mean_reward = _write_expansion(tree, i, path, out)
+    return _backup(tree, i, path, mean_reward, config)
+
+  tree = jax.lax.fori_loop(0, num_expansions, body, tree)
+  visits, values = tree.action_stats(Tree.ROOT_INDEX)
+  probs = action_selection.root_action_probs(visits, config.temperature)
+  u = action_selection.bits_to_uniform(seeds[num_expansions, 0])
+  action = action_selection.sample_weighted(probs, u)
+  return SearchOutput(action=action, action_probs=probs, root_visits=visits,
+                      root_values=values, tree=tree)
+
+
+def _key_words(keys: chex.PRNGKey) -> chex.Array:
+  """uint32 `[n, 2]`: two words of each key's data (threefry: all of it)."""
+  if jax.dtypes.issubdtype(keys.dtype, jax.dtypes.prng_key):
+    keys = jax.random.key_data(keys)
+  return jnp.reshape(keys, (keys.shape[0], -1))[:, :2].astype(jnp.uint32)
+
+
+def _batch_keys(key: chex.PRNGKey, batch_size: int) -> chex.PRNGKey:
+  """One key per search: a single key is split, a batch of keys is used as is."""
+  key = jnp.asarray(key)
+  typed = jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key)
+  single_rank = 0 if typed else 1
+  if key.ndim == single_rank:
+    return jax.random.split(key, batch_size)
+  if key.ndim == single_rank + 1 and key.shape[0] == batch_size:
+    return key
+  raise ValueError(
+      f"search: key has shape {key.shape}; expected one PRNG key or a batch of "
+      f"{batch_size} keys (one per root).")
+
+
+def search(params: Any, key: chex.PRNGKey, root: protocol.Root,
+           model: protocol.SearchModel, config: config_lib.SearchConfig,
+           num_expansions: int) -> SearchOutput:
+  """Runs B independent searches in lockstep and samples one action for each.
+
+  Jit it with `model`, `config` and `num_expansions` static, e.g.
+  `jax.jit(search, static_argnames=("model", "config", "num_expansions"))`.
+  Search b with key `keys[b]` gives the same result whatever the batch it is
+  part of.
+
+  Args:
+    params: model parameters, passed unchanged to `model.expand` (not batched).
+    key: one PRNG key (split into B) or a batch of B keys, one per search.
+    root: `Root` with leading batch axis B on every leaf.
+    model: the `SearchModel`.
+    config: `SearchConfig` (static).
+    num_expansions: static int E >= 1, expansions per search.
+
+  Returns:
+    `SearchOutput` with leading batch axis B.
+  """
+  if not isinstance(num_expansions, int) or num_expansions < 1:
+    raise ValueError(f"search: num_expansions={num_expansions!r}; expected an int >= 1.")
+  if not isinstance(config, config_lib.SearchConfig):
+    raise TypeError(f"search: config is a {type(config).__name__}; expected SearchConfig.")
+  step = root.step
+  if jnp.ndim(step) != 1:
+    raise ValueError(f"search: root.step has shape {jnp.shape(step)}; expected [B].")
+  if not isinstance(step, jax.core.Tracer):
+    bad = np.asarray(step)[(np.asarray(step) < 0)
+                           | (np.asarray(step) >= config.episode_length)]
+    if bad.size:
+      raise ValueError(
+          f"search: root.step contains {bad.tolist()}; expected steps in "
+          f"[0, {config.episode_length}) (config.episode_length).")
+  step = jnp.asarray(step)
+  batch_size = step.shape[0]
+  for leaf in jax.tree.leaves((root.payload, root.context)):
+    if jnp.ndim(leaf) < 1 or jnp.shape(leaf)[0] != batch_size:
+      raise ValueError(
+          f"search: a root leaf has shape {jnp.shape(leaf)}; expected a leading "
+          f"batch axis of size {batch_size} (from root.step).")
+  keys = _batch_keys(key, batch_size)
+  one = lambda k, r: _search_one(params, k, r, model, config, num_expansions)
+  return jax.vmap(one)(keys, root._replace(step=step.astype(jnp.int32)))

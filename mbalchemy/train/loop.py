@@ -1,0 +1,270 @@
+"""World-model training: jitted data-parallel steps, checkpoints, metrics, resume.
+
+Batches are a pure function of the step (`data.train_batch`) and dropout keys
+are `fold_in(seed, step)`, so resuming from a checkpoint continues exactly as
+an uninterrupted run would. The batch is generated on the devices, sharded
+over the `data` mesh axis; parameters are replicated.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import os
+import time
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+import orbax.checkpoint as ocp
+import tqdm
+from absl import logging
+
+from mbalchemy import data
+from mbalchemy import model as wm
+from mbalchemy.train import losses
+from mbalchemy.train import state as state_lib
+
+METRICS_FILE = "metrics.jsonl"
+CONFIG_FILE = "config.json"
+
+
+class NonFiniteLossError(RuntimeError):
+  """Training produced a NaN/inf loss or gradient."""
+
+
+def build(config: ml_collections.ConfigDict):
+  """(model, optimizer, dataset spec) of a training config."""
+  net = wm.WorldModel(wm.ModelConfig.from_dict(config.model))
+  tx = state_lib.make_optimizer(config.train)
+  spec = data.DatasetSpec(seed=config.data.seed, level=config.data.level,
+                          num_episodes=config.data.num_episodes)
+  return net, tx, spec
+
+
+def init_state(net, tx, key) -> state_lib.TrainState:
+  params = wm.init_params(net, key)
+  return state_lib.TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=tx.init(params))
+
+
+def loss_parts(net, params, batch: data.Trajectories, dropout_key=None) -> dict:
+  nll = wm.sequence_nll(net, params, batch.obs, batch.rewards, batch.actions, dropout_key=dropout_key)
+  return losses.split_nll(nll.obs, nll.reward)
+
+
+def make_update(net, tx):
+  """update(state, batch, key) -> (state, metrics): one Adam step on a batch."""
+
+  def update(state, batch, key):
+    dropout_key = jax.random.fold_in(key, state.step)
+
+    def loss_fn(params):
+      parts = loss_parts(net, params, batch, dropout_key)
+      return parts["total"], parts
+
+    (loss, parts), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
+    updates, opt_state = tx.update(grads, state.opt_state, state.params)
+    params = jax.tree.map(lambda p, u: p + u, state.params, updates)
+    grad_norm = jnp.sqrt(sum(jnp.vdot(g, g) for g in jax.tree.leaves(grads)))
+    metrics = dict(parts, grad_norm=grad_norm, finite=jnp.isfinite(loss) & jnp.isfinite(grad_norm))
+    return state_lib.TrainState(step=state.step + 1, params=params, opt_state=opt_state), metrics
+
+  return update
+
+
+def make_train_step(net, tx, spec: data.DatasetSpec, batch_size: int, mesh):
+  """Jitted step(state, key) that generates its batch on the devices."""
+  update = make_update(net, tx)
+  sharded = state_lib.batch_sharded(mesh)
+  if batch_size % mesh.size:
+    raise ValueError(f"batch_size={batch_size} must be divisible by the {mesh.size} devices")
+
+  def step(state, key):
+    indices = jax.lax.with_sharding_constraint(data.train_indices(spec, state.step, batch_size), sharded)
+    batch = data.generate(spec.split_key(data.TRAIN), indices, spec.env_params)
+    batch = jax.lax.with_sharding_constraint(batch, sharded)
+    return update(state, batch, key)
+
+  rep = state_lib.replicated(mesh)
+  return jax.jit(step, in_shardings=(rep, rep), out_shardings=(rep, rep), donate_argnums=0)
+
+
+def make_file_train_step(net, tx, mesh):
+  """Jitted step(state, batch, key) for batches read from files."""
+  rep, sharded = state_lib.replicated(mesh), state_lib.batch_sharded(mesh)
+  return jax.jit(make_update(net, tx), in_shardings=(rep, sharded, rep), out_shardings=(rep, rep),
+                 donate_argnums=0)
+
+
+@functools.partial(jax.jit, static_argnums=(0, 2, 3, 4))
+def _validation_sums(net, params, spec, start, batch_size):
+  batch = data.validation_batch(spec, start, batch_size)
+  return loss_parts(net, params, batch)
+
+
+def evaluate(net, params, spec: data.DatasetSpec, num_episodes: int, batch_size: int = 50) -> dict:
+  """Validation entropy (total and split) on held-out episodes [0, num_episodes)."""
+  batch_size = min(batch_size, num_episodes)
+  if num_episodes % batch_size:
+    raise ValueError(f"num_episodes={num_episodes} must be a multiple of batch_size={batch_size}")
+  parts = [jax.device_get(_validation_sums(net, params, spec, s, batch_size))
+           for s in range(0, num_episodes, batch_size)]
+  return {k: float(np.mean([p[k] for p in parts])) for k in parts[0]}
+
+
+# ------------------------------------------------------------------ the training loop
+
+
+@functools.lru_cache(maxsize=8)
+def _compiled_step(config_json: str, mesh):
+  """The jitted step of a config, cached so that a resumed run in the same process reuses it."""
+  config = ml_collections.ConfigDict(json.loads(config_json))
+  net, tx, spec = build(config)
+  if config.data.source == "generate":
+    return make_train_step(net, tx, spec, config.train.batch_size, mesh)
+  if config.data.source == "files":
+    return make_file_train_step(net, tx, mesh)
+  raise ValueError(f"config.data.source={config.data.source!r}: expected 'generate' or 'files'")
+
+
+def _check_or_write_config(workdir: str, config) -> None:
+  path = os.path.join(workdir, CONFIG_FILE)
+  current = json.loads(config.to_json_best_effort())
+  if os.path.exists(path):
+    with open(path) as f:
+      saved = json.load(f)
+    ignore = {"num_steps", "log_every", "eval_every", "checkpoint_every"}
+    strip = lambda c: {k: ({kk: vv for kk, vv in v.items() if kk not in ignore} if isinstance(v, dict) else v)
+                       for k, v in c.items()}
+    if strip(saved) != strip(current):
+      raise ValueError(f"{workdir} holds a run with an incompatible config ({path}); use a new "
+                       f"--workdir or the same config.\nsaved:   {saved}\nrequested: {current}")
+  with open(path, "w") as f:
+    json.dump(current, f, indent=1)
+
+
+def _append_metrics(workdir: str, record: dict) -> None:
+  with open(os.path.join(workdir, METRICS_FILE), "a") as f:
+    f.write(json.dumps(record) + "\n")
+
+
+def _truncate_metrics(workdir: str, last_step: int) -> None:
+  """Drops records past the restored step (they will be recomputed identically)."""
+  path = os.path.join(workdir, METRICS_FILE)
+  if not os.path.exists(path):
+    return
+  with open(path) as f:
+    records = [json.loads(line) for line in f if line.strip()]
+  with open(path, "w") as f:
+    for r in records:
+      if r["step"] <= last_step:
+        f.write(json.dumps(r) + "\n")
+
+
+def read_metrics(workdir: str) -> list[dict]:
+  with open(os.path.join(workdir, METRICS_FILE)) as f:
+    return [json.loads(line) for line in f if line.strip()]
+
+
+def checkpoint_manager(workdir: str, config=None) -> ocp.CheckpointManager:
+  keep = config.train.keep_checkpoints if config is not None else None
+  options = ocp.CheckpointManagerOptions(max_to_keep=keep, create=True)
+  return ocp.CheckpointManager(os.path.join(os.path.abspath(workdir), "checkpoints"), options=options)
+
+
+def restore_params(workdir: str, config=None, step: int | None = None):
+  """(params, step) of a run's checkpoint (latest by default); clear errors if missing."""
+  ckpt_dir = os.path.join(os.path.abspath(workdir), "checkpoints")
+  if not os.path.isdir(ckpt_dir):
+    raise FileNotFoundError(f"no checkpoints under {workdir} (expected {ckpt_dir})")
+  if config is None:
+    with open(os.path.join(workdir, CONFIG_FILE)) as f:
+      config = ml_collections.ConfigDict(json.load(f))
+  net, tx, _ = build(config)
+  mngr = checkpoint_manager(workdir)
+  step = mngr.latest_step() if step is None else step
+  if step is None:
+    raise FileNotFoundError(f"{ckpt_dir} holds no checkpoint")
+  abstract = jax.eval_shape(lambda: init_state(net, tx, jax.random.key(0)))
+  try:
+    restored = mngr.restore(step, args=ocp.args.StandardRestore(abstract))
+  except Exception as e:  # Orbax raises several types for structure mismatches.
+    raise ValueError(f"checkpoint {ckpt_dir}/{step} is incompatible with the model config "
+                     f"{config.model.to_dict() if hasattr(config.model, 'to_dict') else config.model}: {e}") from e
+  return net, restored.params, step
+
+
+def train(config: ml_collections.ConfigDict, workdir: str, *, mesh=None, progress: bool = True,
+          stop_at: int | None = None) -> state_lib.TrainState:
+  """Trains (or resumes) a world model in `workdir`.
+
+  Args:
+    config: a training config (see `configs/world_model.py`).
+    workdir: run directory (config.json, metrics.jsonl, checkpoints/).
+    mesh: device mesh (default: all devices on one `data` axis).
+    progress: show a progress bar.
+    stop_at: stop after this step (simulates an interruption in tests).
+
+  Returns:
+    The final TrainState.
+
+  Raises:
+    NonFiniteLossError: on a NaN/inf loss; the last good checkpoint is kept.
+  """
+  os.makedirs(workdir, exist_ok=True)
+  _check_or_write_config(workdir, config)
+  mesh = mesh or state_lib.data_mesh()
+  net, tx, spec = build(config)
+  tc = config.train
+  key = jax.random.key(tc.seed)
+  k_init, k_train = jax.random.split(key)
+  mngr = checkpoint_manager(workdir, config)
+  state = jax.device_put(init_state(net, tx, k_init), state_lib.replicated(mesh))
+  if mngr.latest_step() is not None:
+    state = mngr.restore(mngr.latest_step(), args=ocp.args.StandardRestore(state))
+    logging.info("resumed from step %d", int(state.step))
+  start = int(state.step)
+  _truncate_metrics(workdir, start)
+
+  step_fn = _compiled_step(config.to_json_best_effort(), mesh)
+  if config.data.source == "generate":
+    next_step = lambda s: step_fn(s, k_train)
+  else:
+    files = data.FileDataset(config.data.files_dir)
+    next_step = lambda s: step_fn(s, files.train_batch(int(s.step), tc.batch_size), k_train)
+
+  end = tc.num_steps if stop_at is None else min(stop_at, tc.num_steps)
+  bar = tqdm.tqdm(total=tc.num_steps, initial=start, desc="train", unit="step", disable=not progress,
+                  dynamic_ncols=True)
+  window, t0 = [], time.perf_counter()
+  for step in range(start, end):
+    state, metrics = next_step(state)
+    metrics = jax.device_get(metrics)
+    if not metrics["finite"]:
+      bar.close()
+      mngr.wait_until_finished()
+      raise NonFiniteLossError(
+          f"non-finite loss/gradient at step {step + 1} (loss {metrics['total']}, grad norm "
+          f"{metrics['grad_norm']}); stopped. Last good checkpoint: step {mngr.latest_step()} in "
+          f"{workdir}/checkpoints. Out-of-vocabulary inputs also give NaN.")
+    window.append(metrics)
+    done = step + 1
+    if done % tc.log_every == 0 or done == end:
+      dt = time.perf_counter() - t0
+      record = {"step": done, "split": "train", "steps_per_s": len(window) / dt,
+                **{k: float(np.mean([m[k] for m in window])) for k in ("total", "trial_start",
+                                                                         "chemistry", "rest", "grad_norm")}}
+      _append_metrics(workdir, record)
+      bar.set_postfix(loss=f"{record['total']:.3f}", chem=f"{record['chemistry']:.3f}")
+      window, t0 = [], time.perf_counter()
+    if tc.eval_every and (done % tc.eval_every == 0 or done == tc.num_steps):
+      ev = evaluate(net, state.params, spec, tc.eval_episodes, tc.eval_batch_size)
+      _append_metrics(workdir, {"step": done, "split": "validation", **ev})
+      logging.info("step %d validation %s", done, ev)
+    if done % tc.checkpoint_every == 0 or done == end:
+      mngr.save(done, args=ocp.args.StandardSave(state))
+    bar.update(1)
+  bar.close()
+  mngr.wait_until_finished()
+  return state

@@ -1,0 +1,53 @@
+"""Validation entropy in the paper's unit, and its split.
+
+Unit: nats per predicted step, summed over the 39 observation dimensions and
+the reward, averaged over the 200 predicted steps of an episode. The split
+(parts add up to the total):
+
+* `trial_start`: steps whose next observation starts a new trial (9 per
+  episode; irreducible: ~27.7 nats each, ~1.248 per step in total);
+* `chemistry`: the stone dimensions that can change inside a trial (the
+  perceived features and reward indicator of the 3 stones, 12 dims) at the
+  other steps: the part that depends on inferring the chemistry (paper 0.066);
+* `rest`: everything else (used flags, potion colours, reward) at the other steps.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+import numpy as np
+
+from mbalchemy.env import constants as C
+
+# Observation dims of stone features + indicator (5s + 0..3 for s = 0, 1, 2).
+CHEMISTRY_DIMS = np.array([5 * s + j for s in range(C.NUM_STONES) for j in range(4)])
+_CHEM_MASK = np.zeros(C.OBS_DIM, bool)
+_CHEM_MASK[CHEMISTRY_DIMS] = True
+
+
+def trial_start_mask(num_steps: int = C.EPISODE_LENGTH) -> np.ndarray:
+  """bool[T]: predicted step t (o_{t+1}) shows a fresh trial's items."""
+  nxt = np.arange(1, num_steps + 1)
+  return (nxt % C.STEPS_PER_TRIAL == 0) & (nxt < C.EPISODE_LENGTH)
+
+
+def split_nll(obs_nll, reward_nll) -> dict:
+  """Sums of NLL per part over a batch of whole episodes, in nats per predicted step.
+
+  Args:
+    obs_nll: float[B, 200, 39]; reward_nll: float[B, 200] (from `model.sequence_nll`).
+
+  Returns:
+    {"total", "trial_start", "chemistry", "rest"}: scalars, mean over the batch
+    of (sum over the episode's steps) / 200.
+  """
+  b, t = reward_nll.shape
+  start = jnp.asarray(trial_start_mask(t))[None, :]
+  per_step = obs_nll.sum(-1) + reward_nll
+  chem = jnp.where(jnp.asarray(_CHEM_MASK), obs_nll, 0.0).sum(-1)
+  norm = 1.0 / (b * C.EPISODE_LENGTH)
+  total = per_step.sum() * norm
+  trial_start = jnp.where(start, per_step, 0.0).sum() * norm
+  chemistry = jnp.where(start, 0.0, chem).sum() * norm
+  return {"total": total, "trial_start": trial_start, "chemistry": chemistry,
+          "rest": total - trial_start - chemistry}

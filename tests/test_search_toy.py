@@ -1,0 +1,63 @@
+"""The search's root Q approaches the exact Q of a tiny stochastic MDP."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mbalchemy import search as S
+
+# LLVM -O0 makes compiles ~4x faster on CPU; the HLO (what is tested) is the same.
+_search = jax.jit(S.search, static_argnames=("model", "config", "num_expansions"),
+                  compiler_options={"xla_backend_optimization_level": 0})
+
+
+def _mdp():
+  """3 states, 3 actions; every probability is a multiple of 1/4."""
+  p = np.zeros((3, 3, 3), np.float32)
+  p[0] = [[.25, .75, 0], [0, .5, .5], [1, 0, 0]]
+  p[1] = [[0, 0, 1], [.5, .5, 0], [.25, 0, .75]]
+  p[2] = [[.75, .25, 0], [0, 0, 1], [0, .5, .5]]
+  r = np.zeros((3, 3, 3), np.float32)
+  r[:, :, 1], r[:, :, 2] = 1.0, -0.5  # Reward of arriving in state 1 / 2.
+  r[0, 2, 0], r[2, 1, 2] = 0.8, 2.0
+  return S.TabularMDP(jnp.asarray(p), jnp.asarray(r))
+
+
+def test_exact_q_values_by_hand():
+  q = S.exact_q_values(_mdp(), steps_left=1, discount=0.9)
+  np.testing.assert_allclose(q[0], [0.75, 0.25, 0.8])
+  q2 = S.exact_q_values(_mdp(), steps_left=2, discount=0.9)
+  v1 = q.max(1)
+  np.testing.assert_allclose(q2[0, 1], 0.25 + 0.9 * (0.5 * v1[1] + 0.5 * v1[2]))
+
+
+def test_root_q_approaches_exact_q():
+  """Systematic K = 4 samples make the merged weights exactly 4 P, so the tree
+  holds the exact expectation and only the search's averaging remains.
+
+  Two steps to the horizon, paper's C1, C2, T, 8 seeds. Measured mean |error|
+  of Q(best action): 0.099 at 30 expansions, 0.048 at 3,000 (0.034 at 10,000).
+  """
+  config = S.SearchConfig(num_samples=4, discount=0.9, episode_length=2)
+  exact = S.exact_q_values(_mdp(), steps_left=2, discount=0.9)[0]
+  best = int(np.argmax(exact))
+  root = S.Root(payload=jnp.zeros(8, jnp.int32), step=jnp.zeros(8, jnp.int32),
+                context=())
+  errors = {}
+  for num_expansions in (30, 3000):
+    out = _search(_mdp(), jax.random.key(0), root, S.toy_model(3, systematic=True),
+                  config, num_expansions)
+    errors[num_expansions] = np.mean(np.abs(np.asarray(out.root_values[:, best])
+                                            - exact[best]))
+  assert errors[3000] < 0.06
+  assert errors[3000] < 0.6 * errors[30]
+  np.testing.assert_array_equal(np.argmax(out.root_visits, -1), best)
+  np.testing.assert_array_equal(out.action, best)  # N^(1/T) is peaked.
+  # The stored chance weights are exactly 4 P at every expanded root action.
+  t = jax.tree.map(lambda x: np.asarray(x[0]), out.tree)
+  p = np.asarray(_mdp().transition_probs)
+  for a in range(3):
+    c = t.decision_children[0, a]
+    w = np.zeros(3)
+    np.add.at(w, t.decision_payload[1 + 4 * c + np.arange(4)], t.chance_weights[c])
+    np.testing.assert_array_equal(w, 4 * p[0, a])

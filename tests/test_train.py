@@ -1,0 +1,110 @@
+"""Training: loss split, resume == uninterrupted, NaN stop, config mismatch, 4 devices == 1."""
+
+import json
+import os
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from configs.world_model import get_config
+from mbalchemy import train
+from tests.conftest import ROOT
+
+
+def smoke(num_steps=4, **train_overrides):
+  c = get_config("smoke")
+  c.train.update(num_steps=num_steps, checkpoint_every=2, log_every=1, eval_every=0, **train_overrides)
+  return c
+
+
+def test_split_parts_add_up_and_select_the_right_entries():
+  obs = jnp.zeros((2, 200, 39)).at[:, 19, 0].set(1.0).at[:, 5, 3].set(2.0).at[:, 5, 4].set(4.0)
+  reward = jnp.zeros((2, 200)).at[:, 7].set(8.0)
+  parts = train.split_nll(obs, reward)
+  # Step 19 predicts o_20 (a trial start); dim 3 is a stone indicator (chemistry), dim 4 a used flag.
+  np.testing.assert_allclose(parts["trial_start"], 1.0 / 200)
+  np.testing.assert_allclose(parts["chemistry"], 2.0 / 200)
+  np.testing.assert_allclose(parts["rest"], 12.0 / 200)
+  np.testing.assert_allclose(parts["total"], 15.0 / 200)
+  assert train.trial_start_mask().sum() == 9 and not train.trial_start_mask()[199]
+
+
+def _params(state):
+  return jax.tree.leaves(jax.device_get(state.params))
+
+
+def test_resume_equals_uninterrupted(tmp_path):
+  full = train.train(smoke(), str(tmp_path / "a"), progress=False)
+  train.train(smoke(), str(tmp_path / "b"), progress=False, stop_at=2)
+  resumed = train.train(smoke(), str(tmp_path / "b"), progress=False)
+  assert int(resumed.step) == int(full.step) == 4
+  for x, y in zip(_params(full), _params(resumed)):
+    np.testing.assert_array_equal(x, y)
+  a, b = train.read_metrics(str(tmp_path / "a")), train.read_metrics(str(tmp_path / "b"))
+  assert [r["step"] for r in a] == [r["step"] for r in b] == [1, 2, 3, 4]
+  np.testing.assert_allclose([r["total"] for r in a], [r["total"] for r in b], rtol=0, atol=0)
+  assert a[-1]["total"] < a[0]["total"]
+  # Checkpoint restore for evaluation; a mismatched model config is refused with a clear error.
+  net, params, step = train.restore_params(str(tmp_path / "a"))
+  assert step == 4
+  bad = smoke()
+  bad.model.d_model = 48
+  with pytest.raises(ValueError, match="incompatible config"):
+    train.train(bad, str(tmp_path / "a"), progress=False)
+  with pytest.raises(ValueError, match="incompatible with the model config"):
+    train.restore_params(str(tmp_path / "a"), bad)
+  with pytest.raises(FileNotFoundError, match="no checkpoints"):
+    train.restore_params(str(tmp_path / "nothing"), bad)
+
+
+def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(tmp_path):
+  c = smoke(num_steps=6, learning_rate=1e30)  # Diverges within a few steps.
+  with pytest.raises(train.NonFiniteLossError, match="non-finite loss"):
+    train.train(c, str(tmp_path / "nan"), progress=False)
+  mngr = train.checkpoint_manager(str(tmp_path / "nan"))
+  steps = mngr.all_steps()
+  if steps:
+    _, params, _ = train.restore_params(str(tmp_path / "nan"), c, max(steps))
+    assert all(np.isfinite(x).all() for x in jax.tree.leaves(params))
+
+
+_SHARDED = r"""
+import sys, json, numpy as np, jax
+sys.path.insert(0, {root!r})
+from configs.world_model import get_config
+from mbalchemy import data, train
+from mbalchemy.train import state as sl
+assert len(jax.devices()) == 4, jax.devices()
+c = get_config("smoke"); c.train.batch_size = 8
+net, tx, spec = train.build(c)
+params0 = train.init_state(net, tx, jax.random.key(0)).params
+batch = data.train_batch(spec, 0, 8)
+grad_fn = jax.jit(jax.grad(lambda p, b: train.loss_parts(net, p, b)["total"]))
+out = {{}}
+for n in (1, 4):
+  mesh = sl.data_mesh(jax.devices()[:n])
+  st = jax.device_put(train.init_state(net, tx, jax.random.key(0)), sl.replicated(mesh))
+  step = train.make_train_step(net, tx, spec, 8, mesh)
+  metrics = []
+  for _ in range(3):
+    st, m = step(st, jax.random.key(1)); metrics.append([float(m["total"]), float(m["grad_norm"])])
+  g = grad_fn(jax.device_put(params0, sl.replicated(mesh)), jax.device_put(batch, sl.batch_sharded(mesh)))
+  out[n] = (metrics, [np.asarray(x).ravel().tolist() for x in jax.tree.leaves(g)])
+print(json.dumps(out))
+"""
+
+
+def test_four_devices_equal_one_device():
+  """Data parallelism over 4 fake CPU devices gives the same losses and gradients as 1 device."""
+  env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
+  proc = subprocess.run([sys.executable, "-c", _SHARDED.format(root=ROOT)], capture_output=True,
+                        text=True, env=env, cwd=ROOT)
+  assert proc.returncode == 0, proc.stderr[-3000:]
+  out = json.loads(proc.stdout.strip().splitlines()[-1])
+  np.testing.assert_allclose(out["1"][0], out["4"][0], rtol=1e-4)
+  for a, b in zip(out["1"][1], out["4"][1]):
+    np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
