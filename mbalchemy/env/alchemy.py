@@ -65,9 +65,11 @@ class EnvState:
 def sample_items(key: chex.PRNGKey, params: EnvParams) -> Items:
   """Draws the items of all trials: i.i.d. uniform stones and potions (spec §4)."""
   del params  # Same for every level.
-  k_stones, k_potions = jax.random.split(key)
-  stones = jax.random.randint(k_stones, (C.NUM_TRIALS, C.NUM_STONES), 0, C.NUM_VERTICES)
-  potions = jax.random.randint(k_potions, (C.NUM_TRIALS, C.NUM_POTIONS), 0, C.NUM_POTION_TYPES)
+  # One call for all 150 draws (cheap inside searches that resample often): the low 3 bits
+  # are exactly uniform over 8 vertices; a 32-bit word mod 6 is uniform to within 1e-9.
+  bits = jax.random.bits(key, (C.NUM_TRIALS, C.NUM_STONES + C.NUM_POTIONS), jnp.uint32)
+  stones = bits[:, :C.NUM_STONES] & (C.NUM_VERTICES - 1)
+  potions = bits[:, C.NUM_STONES:] % C.NUM_POTION_TYPES
   return Items(stones=stones.astype(jnp.int32), potions=potions.astype(jnp.int32))
 
 
