@@ -23,3 +23,76 @@ def summarize(returns, trial_returns=None) -> dict:
   if trial_returns is not None:
     out["per_trial"] = [float(x) for x in np.asarray(trial_returns, np.float64).mean(0)]
   return out
+
+
+# Published figures (quoted, never computed): Pinon et al. 2022 Table 1 and Wang et al. 2021.
+PAPER_PLANNER = {100: (79.3, 1.6), 500: (161.8, 3.9), 1250: (207.1, 3.5), 2500: (220.5, 3.2),
+                 5000: (229.5, 3.9), 10000: (251.5, 4.5)}
+QUOTED_BASELINES = {"random heuristic": (145.7, 1.5), "V-MPO": (155.4, 1.6),
+                    "ideal observer": (284.4, 1.6)}
+
+
+def _fmt(mean_se):
+  return "–" if mean_se is None else f"{mean_se[0]:.1f} ± {mean_se[1]:.1f}"
+
+
+def table1_markdown(rows: list[dict], caption: str = "") -> str:
+  """A Markdown table in the layout of the paper's Table 1, our rows beside the quoted ones.
+
+  Args:
+    rows: result dicts with "label", "mean", "se", "n", "wall_s" and optionally "expansions"
+      (planner rows) and "quoted_key" (a QUOTED_BASELINES key).
+  """
+  lines = [caption, "", "| method | paper / quoted | ours | n | wall (s) |", "|---|---:|---:|---:|---:|"]
+  for r in rows:
+    quoted = (PAPER_PLANNER.get(r["expansions"]) if r.get("expansions") and r.get("paper_row")
+              else QUOTED_BASELINES.get(r.get("quoted_key", "")))
+    lines.append(f"| {r['label']} | {_fmt(quoted)} | {r['mean']:.1f} ± {r['se']:.1f} | {r['n']} "
+                 f"| {r['wall_s']:.0f} |")
+  for name, q in QUOTED_BASELINES.items():
+    if not any(r.get("quoted_key") == name for r in rows):
+      lines.append(f"| {name} (quoted only) | {_fmt(q)} | – | – | – |")
+  lines.append("")
+  lines.append("Paper / quoted column: Pinon et al. 2022 Table 1 and Wang et al. 2021, quoted "
+               "as published (their episode counts are not stated). Ours: measured by this run.")
+  return "\n".join(lines)
+
+
+def plot_sweep(path: str, series: dict[str, list[dict]], baselines: list[dict], title: str) -> None:
+  """PNG: score ± s.e. against expansions (log x), baselines and the ideal observer as lines,
+  the paper's points overlaid and labelled.
+
+  Args:
+    series: {label: [{"expansions", "mean", "se"}, ...]} (our planner curves).
+    baselines: [{"label", "mean", "se"}] drawn as horizontal lines (ours).
+  """
+  import matplotlib
+  matplotlib.use("Agg")
+  import matplotlib.pyplot as plt
+
+  fig, ax = plt.subplots(figsize=(7, 4.5))
+  for label, points in series.items():
+    points = sorted(points, key=lambda p: p["expansions"])
+    ax.errorbar([p["expansions"] for p in points], [p["mean"] for p in points],
+                yerr=[p["se"] for p in points], marker="o", capsize=3, label=label)
+  xs = sorted(PAPER_PLANNER)
+  ax.errorbar(xs, [PAPER_PLANNER[x][0] for x in xs], yerr=[PAPER_PLANNER[x][1] for x in xs],
+              marker="s", ls="--", color="gray", capsize=3, label="paper (quoted)")
+  for x in xs:
+    ax.annotate(f"{PAPER_PLANNER[x][0]:.0f}", (x, PAPER_PLANNER[x][0]), textcoords="offset points",
+                xytext=(4, -12), fontsize=7, color="gray")
+  colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+  for i, b in enumerate(baselines):
+    c = colours[(i + 3) % len(colours)]
+    ax.axhline(b["mean"], color=c, lw=1, label=f"{b['label']} {b['mean']:.1f}")
+    ax.axhspan(b["mean"] - b["se"], b["mean"] + b["se"], color=c, alpha=0.15)
+  io = QUOTED_BASELINES["ideal observer"][0]
+  ax.axhline(io, color="k", ls=":", lw=1, label=f"ideal observer {io} (quoted)")
+  ax.set_xscale("log")
+  ax.set_xlabel("expansions per step")
+  ax.set_ylabel("mean episode return")
+  ax.set_title(title, fontsize=9)
+  ax.legend(fontsize=7, loc="best")
+  fig.tight_layout()
+  fig.savefig(path, dpi=120)
+  plt.close(fig)

@@ -1,0 +1,76 @@
+"""Evaluates the planner (learned model and oracle model) and the baselines on the same episodes.
+
+  python experiments/evaluate_planner.py --checkpoint=runs/cpu --expansions=100,500,1250 \
+      --evaluation_set --first=100 --batch=50 --output_dir=results/cpu
+
+Writes <output_dir>/results.json, results.md (the paper's Table 1 layout, quoted rows labelled)
+and results.png. Rerunning with the same --output_dir resumes; other settings are refused.
+"""
+
+from __future__ import annotations
+
+from absl import app, flags
+
+from mbalchemy import env as aenv
+from mbalchemy import search
+from mbalchemy.agents import evaluation
+
+_CHECKPOINT = flags.DEFINE_string("checkpoint", None, "Training workdir of the world model "
+                                  "(omit to run only the oracle-model planner and baselines).")
+_CHECKPOINT_STEP = flags.DEFINE_integer("checkpoint_step", None, "Checkpoint step (default latest).")
+_EXPANSIONS = flags.DEFINE_list("expansions", ["100", "500", "1250"], "Expansions per real step.")
+_EVAL_SET = flags.DEFINE_bool("evaluation_set", True, "Use DeepMind's evaluation episodes.")
+_FIRST = flags.DEFINE_integer("first", 100, "With --evaluation_set: the first N episodes.",
+                              lower_bound=1, upper_bound=1000)
+_EPISODES = flags.DEFINE_integer("episodes", 100, "Random episodes (--noevaluation_set).", lower_bound=1)
+_LEVEL = flags.DEFINE_enum("level", aenv.DEFAULT_LEVEL, sorted(aenv.LEVELS), "Level (random episodes).")
+_BATCH = flags.DEFINE_integer("batch", 50, "Episodes per lockstep batch (sharded over devices).",
+                              lower_bound=1)
+_SEED = flags.DEFINE_integer("seed", 0, "PRNG seed.")
+_OUTPUT_DIR = flags.DEFINE_string("output_dir", None, "Sweep directory (resumed if it exists).",
+                                  required=True)
+_ORACLE = flags.DEFINE_bool("oracle_planner", True, "Also run the oracle-model planner.")
+_BASELINES = flags.DEFINE_bool("baselines", True, "Also run the random heuristic and exact oracle.")
+_TEMPERATURE = flags.DEFINE_float("temperature", 0.55, "Root temperature T.")
+_C1 = flags.DEFINE_float("c1", 0.57, "Exploration C1.")
+_C2 = flags.DEFINE_float("c2", 16.15, "Exploration C2.")
+_K = flags.DEFINE_integer("num_samples", 3, "Samples per chance node K.", lower_bound=1)
+_GAMMA = flags.DEFINE_float("discount", 0.99, "Discount.")
+
+
+def parse_expansions(values) -> list[int]:
+  try:
+    out = [int(v) for v in values]
+  except ValueError as e:
+    raise app.UsageError(f"--expansions must be integers, got {values}") from e
+  if any(e < 1 for e in out):
+    raise app.UsageError(f"--expansions must be >= 1, got {out}")
+  return out
+
+
+def main(argv):
+  if len(argv) > 1:
+    raise app.UsageError(f"unexpected arguments: {argv[1:]}")
+  expansions = parse_expansions(_EXPANSIONS.value)
+  config = search.SearchConfig(num_samples=_K.value, discount=_GAMMA.value, c1=_C1.value, c2=_C2.value,
+                               temperature=_TEMPERATURE.value)
+  settings = evaluation.settings_for(
+      evaluation_set=_EVAL_SET.value, first=_FIRST.value, episodes=_EPISODES.value, level=_LEVEL.value,
+      seed=_SEED.value, batch=_BATCH.value, expansions=expansions, checkpoint=_CHECKPOINT.value,
+      checkpoint_step=_CHECKPOINT_STEP.value, search_config=config)
+  env_params = aenv.make_params(_LEVEL.value)
+  rows = evaluation.planner_rows(expansions, config, checkpoint=_CHECKPOINT.value,
+                                 checkpoint_step=_CHECKPOINT_STEP.value,
+                                 oracle_planner=_ORACLE.value, env_params=env_params)
+  if _BASELINES.value:
+    rows += evaluation.baseline_rows()
+  if not rows:
+    raise app.UsageError("nothing to evaluate: give --checkpoint, --oracle_planner or --baselines")
+  evaluation.run(_OUTPUT_DIR.value, settings, rows)
+  with open(f"{_OUTPUT_DIR.value}/results.md") as f:
+    print(f.read())
+  print(f"wrote {_OUTPUT_DIR.value}/results.json, results.md, results.png")
+
+
+if __name__ == "__main__":
+  app.run(main)

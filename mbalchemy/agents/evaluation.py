@@ -1,0 +1,89 @@
+"""Planner evaluation sweeps: rows, results.json, the Table 1 Markdown and the plot."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+
+import numpy as np
+
+from mbalchemy import env as aenv
+from mbalchemy.agents.baselines import random_heuristic
+from mbalchemy.agents.oracle import oracle as exact_oracle
+from mbalchemy.agents import report
+from mbalchemy.agents import sweep
+
+
+def planner_rows(expansions, search_config, *, checkpoint: str | None, checkpoint_step=None,
+                 oracle_planner: bool = True, env_params=None):
+  """Rows of the learned-model planner (if a checkpoint is given) and the oracle-model planner."""
+  from mbalchemy.agents import planner  # Imported lazily: pulls in the model and the search.
+  rows = []
+  if checkpoint:
+    from mbalchemy import train
+    net, params, step = train.restore_params(checkpoint, step=checkpoint_step)
+    for e in expansions:
+      rows.append(sweep.Row(f"planner_{e}", planner.learned_planner(net, search_config, e), params,
+                            {"label": f"Ours, learned model (# expansions {e:,})", "expansions": e,
+                             "paper_row": True, "kind": "planner",
+                             "checkpoint": f"{os.path.abspath(checkpoint)}@{step}"}))
+  if oracle_planner:
+    for e in expansions:
+      rows.append(sweep.Row(f"oracle_planner_{e}", planner.oracle_planner(env_params, search_config, e),
+                            None, {"label": f"Oracle-model planner (# expansions {e:,})",
+                                   "expansions": e, "kind": "oracle_planner"}))
+  return rows
+
+
+def baseline_rows():
+  return [
+      sweep.Row("random_heuristic", random_heuristic, None,
+                {"label": "Random heuristic", "quoted_key": "random heuristic", "kind": "baseline"}),
+      sweep.Row("oracle", exact_oracle, None,
+                {"label": "Exact oracle (knows the chemistry)", "kind": "baseline"}),
+  ]
+
+
+def run(output_dir: str, settings: dict, rows, *, progress=True, stop_after_chunks=None) -> dict:
+  """Runs the sweep and writes results.json, results.md and results.png in output_dir."""
+  results = sweep.run_rows(output_dir, settings, rows, progress=progress,
+                           stop_after_chunks=stop_after_chunks)
+  if len(results) < len(rows):
+    return results  # Interrupted on purpose (tests); nothing summarised yet.
+  episodes = (f"evaluation set, first {settings.get('first') or 1000}" if settings["evaluation_set"]
+              else f"{settings['episodes']} random episodes of {settings['level']}")
+  table_rows = [dict(r, trial_returns=None) for r in results.values()]
+  caption = (f"Mean episode return ± s.e. on {episodes}; seed {settings['seed']}; "
+             f"checkpoint {settings.get('checkpoint') or '–'}; search {settings.get('search')}.")
+  md = report.table1_markdown(table_rows, caption)
+  serialisable = {name: {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in r.items()}
+                  for name, r in results.items()}
+  with open(os.path.join(output_dir, "results.json"), "w") as f:
+    json.dump({"settings": settings, "rows": serialisable}, f, indent=1)
+  with open(os.path.join(output_dir, "results.md"), "w") as f:
+    f.write(md + "\n")
+  series = {}
+  for r in results.values():
+    if r.get("expansions"):
+      label = "ours, learned model" if r["kind"] == "planner" else "oracle-model planner"
+      series.setdefault(label, []).append(r)
+  base = [{"label": r["label"], "mean": r["mean"], "se": r["se"]} for r in results.values()
+          if r["kind"] == "baseline"]
+  ckpt = settings.get("checkpoint")
+  title = (f"{episodes}, seed {settings['seed']}"
+           + (f", model {os.path.basename(ckpt)}@{settings.get('checkpoint_step')}" if ckpt else ""))
+  report.plot_sweep(os.path.join(output_dir, "results.png"), series, base, title)
+  return results
+
+
+def settings_for(*, evaluation_set: bool, first, episodes, level, seed, batch, expansions, checkpoint,
+                 checkpoint_step, search_config) -> dict:
+  """The settings that define a sweep's results (pinned in settings.json)."""
+  if evaluation_set and level != aenv.DEFAULT_LEVEL:
+    raise ValueError(f"the evaluation set is of level {aenv.DEFAULT_LEVEL!r}, got --level={level!r}")
+  return {"evaluation_set": bool(evaluation_set), "first": first if evaluation_set else None,
+          "episodes": None if evaluation_set else episodes, "level": level,
+          "episode_seed": seed, "seed": seed, "batch": batch, "expansions": list(expansions),
+          "checkpoint": os.path.abspath(checkpoint) if checkpoint else None,
+          "checkpoint_step": checkpoint_step, "search": dataclasses.asdict(search_config)}

@@ -1,0 +1,136 @@
+"""Evaluation sweeps that survive interruption.
+
+A sweep evaluates several *rows* (an agent at a budget: a planner at E
+expansions, a baseline) on the same episodes. Episodes are processed in
+chunks of `batch` (sharded over all local devices); each finished chunk is
+written atomically to `<output_dir>/chunks/<row>/<start>.json`, so a killed
+sweep loses no finished chunk and a rerun with the same output directory
+resumes. The settings are pinned in `<output_dir>/settings.json`: a rerun
+with other settings is an error, never a silent mix.
+
+Every chunk's randomness is `fold_in(seed, row, chunk start)`: results do not
+depend on where a sweep was interrupted.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+import zlib
+from typing import Any, Callable
+
+import jax
+import numpy as np
+import tqdm
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+
+from mbalchemy import env as aenv
+from mbalchemy.agents.rollout import rollout
+from mbalchemy.agents.base import Policy
+from mbalchemy.agents.report import summarize
+from mbalchemy.env import evaluation_set
+
+SETTINGS_FILE = "settings.json"
+
+
+class Row:
+  """One line of a sweep: a policy (with its params) under a stable name."""
+
+  def __init__(self, name: str, policy: Policy, policy_params=None, meta: dict | None = None):
+    self.name, self.policy, self.policy_params, self.meta = name, policy, policy_params, meta or {}
+
+
+def episodes_from_settings(settings: dict):
+  """(env_params, batched Chemistry, batched Items) of the sweep's episodes."""
+  if settings["evaluation_set"]:
+    es = evaluation_set.load(settings.get("first"))
+    return aenv.make_params(evaluation_set.LEVEL), es.chemistry, es.items
+  params = aenv.make_params(settings["level"])
+  keys = jax.random.split(jax.random.key(settings["episode_seed"]), settings["episodes"])
+  _, states = jax.jit(jax.vmap(aenv.reset, in_axes=(0, None)), static_argnums=1)(keys, params)
+  return params, jax.device_get(states.chemistry), jax.device_get(states.items)
+
+
+def check_settings(output_dir: str, settings: dict) -> None:
+  """Writes settings.json, or raises ValueError if the directory holds other settings."""
+  os.makedirs(output_dir, exist_ok=True)
+  path = os.path.join(output_dir, SETTINGS_FILE)
+  settings = json.loads(json.dumps(settings))
+  if os.path.exists(path):
+    with open(path) as f:
+      saved = json.load(f)
+    if saved != settings:
+      diff = {k: (saved.get(k), settings.get(k)) for k in set(saved) | set(settings)
+              if saved.get(k) != settings.get(k)}
+      raise ValueError(f"{output_dir} holds a sweep with other settings (saved, requested): {diff}; "
+                       "use another --output_dir or the same settings")
+  else:
+    with open(path, "w") as f:
+      json.dump(settings, f, indent=1, sort_keys=True)
+
+
+def _chunk_path(output_dir, row_name, start):
+  return os.path.join(output_dir, "chunks", row_name, f"{start:06d}.json")
+
+
+def run_rows(output_dir: str, settings: dict, rows: list[Row], *, progress: bool = True,
+             mesh: Mesh | None = None, stop_after_chunks: int | None = None) -> dict[str, dict]:
+  """Runs (or resumes) every row on the sweep's episodes.
+
+  Args:
+    output_dir: the sweep directory.
+    settings: everything that defines the results (episodes, seed, batch, checkpoint, ...);
+      must include "seed" and "batch".
+    rows: the rows to evaluate.
+    mesh: devices to shard episodes over (default: all local devices).
+    stop_after_chunks: stop after computing this many new chunks (tests of resumption).
+
+  Returns:
+    {row name: {"trial_returns" [N, 10], "wall_s", **summary}}.
+  """
+  check_settings(output_dir, settings)
+  env_params, chemistry, items = episodes_from_settings(settings)
+  n, batch = int(items.stones.shape[0]), settings["batch"]
+  mesh = mesh or Mesh(np.asarray(jax.devices()), ("data",))
+  if batch % mesh.size:
+    raise ValueError(f"batch={batch} must be divisible by the number of devices ({mesh.size})")
+  sharding = NamedSharding(mesh, P("data"))
+  reset = jax.jit(jax.vmap(aenv.reset_fixed, in_axes=(0, 0, None)), static_argnums=2)
+  computed, results = 0, {}
+  for row in rows:
+    trial_returns, wall = [], 0.0
+    starts = list(range(0, n, batch))
+    for start in tqdm.tqdm(starts, desc=row.name, unit="chunk", disable=not progress):
+      path = _chunk_path(output_dir, row.name, start)
+      if os.path.exists(path):
+        with open(path) as f:
+          chunk = json.load(f)
+      else:
+        if stop_after_chunks is not None and computed >= stop_after_chunks:
+          return results
+        stop = min(start + batch, n)
+        take = lambda tree: jax.tree.map(lambda x: np.asarray(x)[start:stop], tree)
+        chem, its = take(chemistry), take(items)
+        pad = batch - (stop - start)  # Pad the last chunk to the sharded batch size.
+        if pad:
+          chem, its = (jax.tree.map(lambda x: np.concatenate([x, x[:1].repeat(pad, 0)]), t)
+                       for t in (chem, its))
+        states = jax.device_put(reset(chem, its, env_params)[1], sharding)
+        key = jax.random.fold_in(jax.random.fold_in(jax.random.key(settings["seed"]),
+                                                    zlib.crc32(row.name.encode())), start)
+        t0 = time.perf_counter()
+        res = jax.device_get(rollout(row.policy, key, states, env_params, row.policy_params))
+        chunk = {"start": start, "trial_returns": np.asarray(res.trial_returns)[:stop - start].tolist(),
+                 "wall_s": time.perf_counter() - t0}
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+        with open(path + ".tmp", "w") as f:
+          json.dump(chunk, f)
+        os.replace(path + ".tmp", path)
+        computed += 1
+      trial_returns.extend(chunk["trial_returns"])
+      wall += chunk["wall_s"]
+    tr = np.asarray(trial_returns, np.float64)
+    results[row.name] = {"trial_returns": tr, "wall_s": wall, **row.meta,
+                         **summarize(tr.sum(1), tr)}
+  return results

@@ -1,0 +1,50 @@
+"""Sweeps: resume after interruption equals an uninterrupted run; mismatched settings are refused."""
+
+import json
+import os
+
+import numpy as np
+import pytest
+
+from mbalchemy import search
+from mbalchemy.agents import evaluation, sweep
+
+
+def _settings(seed=0):
+  return evaluation.settings_for(
+      evaluation_set=True, first=12, episodes=None, level="perceptual_mapping_randomized_with_random_bottleneck",
+      seed=seed, batch=4, expansions=[], checkpoint=None, checkpoint_step=None,
+      search_config=search.SearchConfig())
+
+
+def test_resume_equals_uninterrupted_and_mismatch_is_an_error(tmp_path):
+  rows = evaluation.baseline_rows()
+  full = evaluation.run(str(tmp_path / "full"), _settings(), rows, progress=False)
+  part = evaluation.run(str(tmp_path / "part"), _settings(), rows, progress=False, stop_after_chunks=2)
+  assert len(part) == 0  # Killed inside the first row: 2 of its 3 chunks are on disk.
+  chunks = sorted(os.listdir(tmp_path / "part" / "chunks" / "random_heuristic"))
+  assert chunks == ["000000.json", "000004.json"]
+  resumed = evaluation.run(str(tmp_path / "part"), _settings(), rows, progress=False)
+  for name in full:
+    np.testing.assert_array_equal(full[name]["trial_returns"], resumed[name]["trial_returns"])
+    assert full[name]["n"] == 12
+  # The exact oracle on these episodes equals DeepMind's search oracle.
+  from mbalchemy.env import evaluation_set
+  np.testing.assert_array_equal(full["oracle"]["trial_returns"], evaluation_set.load(12).search_oracle)
+  results = json.loads((tmp_path / "full" / "results.json").read_text())
+  assert set(results["rows"]) == {"random_heuristic", "oracle"}
+  md = (tmp_path / "full" / "results.md").read_text()
+  assert "145.7 ± 1.5" in md and "quoted" in md and "V-MPO (quoted only)" in md
+  assert (tmp_path / "full" / "results.png").stat().st_size > 10_000
+  with pytest.raises(ValueError, match="other settings"):
+    evaluation.run(str(tmp_path / "full"), _settings(seed=1), rows, progress=False)
+
+
+def test_batch_must_divide_over_devices(tmp_path):
+  import jax
+  from jax.sharding import Mesh
+  mesh = Mesh(np.asarray(jax.devices() * 1), ("data",))
+  settings = dict(_settings(), batch=4)
+  out = sweep.run_rows(str(tmp_path / "s"), settings, evaluation.baseline_rows()[:1], progress=False,
+                       mesh=mesh)
+  assert out["random_heuristic"]["n"] == 12
