@@ -1,0 +1,49 @@
+"""Plots a training run's entropy (total and split) against steps, next to the paper's values.
+
+  python experiments/plot_training.py --workdir=runs/cpu --output=docs/cpu_training.png
+"""
+
+from __future__ import annotations
+
+import matplotlib
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+from absl import app, flags
+
+from mbalchemy import train
+
+_WORKDIR = flags.DEFINE_string("workdir", None, "Training run directory.", required=True)
+_OUTPUT = flags.DEFINE_string("output", None, "PNG path (default <workdir>/training.png).")
+
+PAPER = {"total": 1.31, "chemistry": 0.066}
+FLOOR_TRIAL_START = 9 * (3 * 2.0794415 + 12 * 1.7917595) / 200  # Irreducible: fresh items.
+
+
+def main(argv):
+  del argv
+  records = train.read_metrics(_WORKDIR.value)
+  fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+  for ax, parts in zip(axes, (("total", "trial_start"), ("chemistry", "rest"))):
+    for part in parts:
+      for split, style in (("train", "-"), ("validation", "o-")):
+        pts = [(r["step"], r[part]) for r in records if r["split"] == split]
+        if pts:
+          ax.plot(*zip(*pts), style, ms=4, label=f"{part} ({split})", alpha=0.6 if split == "train" else 1)
+      if part in PAPER:
+        ax.axhline(PAPER[part], color="k", ls="--", lw=1, label=f"paper {part} {PAPER[part]}")
+    if "trial_start" in parts:
+      ax.axhline(FLOOR_TRIAL_START, color="gray", ls=":", lw=1,
+                 label=f"trial-start floor {FLOOR_TRIAL_START:.3f}")
+    ax.set_yscale("log")
+    ax.set_xlabel("optimisation step")
+    ax.set_ylabel("nats per predicted step")
+    ax.legend(fontsize=7)
+  fig.suptitle(f"World-model entropy, {_WORKDIR.value}", fontsize=9)
+  fig.tight_layout()
+  out = _OUTPUT.value or f"{_WORKDIR.value}/training.png"
+  fig.savefig(out, dpi=120)
+  print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+  app.run(main)
