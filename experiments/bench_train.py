@@ -10,13 +10,16 @@ generating the batch on the device.
 
 from __future__ import annotations
 
+import os
+import sys
 import time
 
 import jax
 import jax.numpy as jnp
 from absl import app, flags
 
-from configs.world_model import get_config
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # For configs/.
+from configs.world_model import get_config  # noqa: E402
 from mbalchemy import data, train
 from mbalchemy.train import state as sl
 
