@@ -22,9 +22,12 @@ def planner_rows(expansions, search_config, *, checkpoint: str | None, checkpoin
   rows = []
   if checkpoint:
     from mbalchemy import train
+    from mbalchemy.search import learned
     net, params, step = train.restore_params(checkpoint, step=checkpoint_step)
+    learned_config = (search_config if search_config.max_depth is not None
+                      else dataclasses.replace(search_config, max_depth=learned.DEFAULT_MAX_DEPTH))
     for e in expansions:
-      rows.append(sweep.Row(f"planner_{e}", planner.learned_planner(net, search_config, e), params,
+      rows.append(sweep.Row(f"planner_{e}", planner.learned_planner(net, learned_config, e), params,
                             {"label": f"Ours, learned model (# expansions {e:,})", "expansions": e,
                              "paper_row": True, "kind": "planner",
                              "checkpoint": f"{os.path.abspath(checkpoint)}@{step}"}))

@@ -1,0 +1,149 @@
+"""Planning agents: the stochastic tree search (paper Algorithm 1) as `Policy`s.
+
+* `learned_planner`: searches with the learned Transformer world model. Its
+  `params` are the world-model parameters (pass them as `policy_params` to
+  `rollout` / `evaluate_fixed` / `evaluate_random`; they are never closed over).
+  The agent state holds the KV cache of the real history (a `RootContext`,
+  head-major, 200 tokens) and the last token's inputs. At step t the agent
+  appends token t-1 = (o_{t-1}, r_{t-1}, a_{t-1}) (nothing at t = 0), then
+  searches from the root (o_t, r_t) with the history's cache as root context:
+  the cache grows by one token per real step and the search never recomputes it.
+* `oracle_planner`: privileged; searches with the oracle model
+  (`mbalchemy.search.oracle_model`) from the true simulator state.
+
+Batching. The rollout vmaps `act` over the B episodes; `act` runs `search` on
+a batch of one, so the vmapped act is a batch of B searches exactly as
+`search` itself vmaps one search over B roots: one model call per expansion
+for all B x K samples, inside one `fori_loop` over expansions (verified on the
+jaxpr in `tests/test_agents_planner.py`).
+
+Use: `agents.evaluate_fixed(learned_planner(net, config, 100), key, env_params,
+es.chemistry, es.items, policy_params=params)` returns per-episode and
+per-trial returns.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import chex
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from mbalchemy.agents.base import Policy
+from mbalchemy.env import constants as C
+from mbalchemy.env.levels import EnvParams
+from mbalchemy.model import encoding as enc
+from mbalchemy.model.world_model import WorldModel
+from mbalchemy.search import learned
+from mbalchemy.search import oracle
+from mbalchemy.search.search import search as run_search
+from mbalchemy.search.config import SearchConfig
+
+
+@struct.dataclass
+class PlannerState:
+  """Agent state of `learned_planner` (one episode; the rollout adds [B]).
+
+  Attributes:
+    history: the real history's KV cache, tokens 0..t-1 after `act` at step t.
+    prev_obs: ids of o_{t-1} (zeros before the first step).
+    prev_reward: id of r_{t-1}.
+    prev_action: a_{t-1}.
+  """
+  history: learned.RootContext  # per layer [H, 200, Dh]; length [] int32
+  prev_obs: chex.Array  # [39] int8
+  prev_reward: chex.Array  # [] int8
+  prev_action: chex.Array  # [] int32
+
+
+def _check(search_config, num_expansions, who):
+  if not isinstance(search_config, SearchConfig):
+    raise TypeError(f"{who}: search_config is a {type(search_config).__name__}; "
+                    "expected a SearchConfig.")
+  if not isinstance(num_expansions, int) or num_expansions < 1:
+    raise ValueError(f"{who}: num_expansions={num_expansions!r}; expected an int >= 1.")
+  if search_config.episode_length != C.EPISODE_LENGTH:
+    raise ValueError(f"{who}: search_config.episode_length={search_config.episode_length}; "
+                     f"expected the episode length {C.EPISODE_LENGTH}.")
+
+
+@functools.lru_cache(maxsize=None)
+def learned_planner(net: WorldModel, search_config: SearchConfig = SearchConfig(
+    max_depth=learned.DEFAULT_MAX_DEPTH), num_expansions: int = 100) -> Policy:
+  """The tree-search agent with the learned world model (paper §2.4).
+
+  Cached: equal arguments give the same `Policy`, so rollouts compile once.
+
+  Args:
+    net: the (unbound) Transformer `WorldModel`; its parameters are the
+      policy's `params`.
+    search_config: `SearchConfig` (static; paper defaults, and a bounded
+      `max_depth`: each expansion gathers D ancestor KVs).
+    num_expansions: expansions per real step (static).
+
+  Returns:
+    A `Policy` named "learned_planner_{num_expansions}".
+  """
+  _check(search_config, num_expansions, "learned_planner")
+  model = learned.learned_model(net, search_config.episode_length)
+
+  def init(params, key, env_params):
+    del params, key, env_params
+    return PlannerState(history=learned.init_root_context(net, C.EPISODE_LENGTH),
+                        prev_obs=jnp.zeros((enc.OBS_DIM,), jnp.int8),
+                        prev_reward=jnp.int8(enc.ZERO_REWARD_ID),
+                        prev_action=jnp.int32(0))
+
+  def act(params, key, state: PlannerState, obs, reward, t, env_state, env_params):
+    del env_state, env_params
+    # Token t-1 (dropped at t = 0, where prev_* are placeholders).
+    grown = learned.append_token(net, params, state.history, state.prev_obs,
+                                 state.prev_reward, state.prev_action)
+    history = jax.tree.map(lambda new, old: jnp.where(t > 0, new, old), grown, state.history)
+    obs_ids = enc.encode_obs(obs)[0].astype(jnp.int8)
+    reward_id = enc.encode_reward(reward)[0].astype(jnp.int8)
+    root = learned.learned_root(jax.tree.map(lambda x: x[None], history), obs_ids[None],
+                                reward_id[None])
+    out = run_search(params, key, root, model, search_config, num_expansions)
+    action = out.action[0]
+    return action, PlannerState(history=history, prev_obs=obs_ids, prev_reward=reward_id,
+                                prev_action=action)
+
+  return Policy(name=f"learned_planner_{num_expansions}", init=init, act=act)
+
+
+def _no_state(params, key, env_params):
+  del params, key, env_params
+  return ()
+
+
+@functools.lru_cache(maxsize=None)
+def oracle_planner(env_params: EnvParams, search_config: SearchConfig = SearchConfig(),
+                   num_expansions: int = 100) -> Policy:
+  """The tree-search agent with the oracle model (true chemistry): an upper bound.
+
+  Privileged: reads the true simulator state. The oracle model redraws the
+  items of later trials at every sample, so it never sees the future.
+  Cached: equal arguments give the same `Policy`.
+
+  Args:
+    env_params: the level's static `EnvParams` (must equal the rollout's).
+    search_config: `SearchConfig` (static).
+    num_expansions: expansions per real step (static).
+
+  Returns:
+    A privileged `Policy` named "oracle_planner_{num_expansions}"; `params` unused.
+  """
+  _check(search_config, num_expansions, "oracle_planner")
+  model = oracle.oracle_model(env_params)
+
+  def act(params, key, agent_state, obs, reward, t, env_state, env_params_):
+    del params, obs, reward, t, env_params_
+    root = oracle.oracle_root(jax.tree.map(lambda x: x[None], env_state))
+    out = run_search((), key, root, model, search_config, num_expansions)
+    return out.action[0], agent_state
+
+  return Policy(name=f"oracle_planner_{num_expansions}", init=_no_state, act=act,
+                privileged=True)

@@ -1,0 +1,317 @@
+"""The learned world model as a `SearchModel`, with a tree-structured KV cache.
+
+Payloads (see `protocol`):
+
+* decision payload: `Token(obs, reward)`, the ids of the node's last
+  observation o and reward r (the first two parts of the next token), int8;
+* chance payload: the keys/values of the chance node's own token (o, r, a),
+  `[num_layers, 2, num_heads, head_dim]` (6 KB at paper size, float32);
+* root context: `RootContext`, the keys/values of the real history's tokens
+  0..t-1, padded to a static length (200) with a length field. The agent grows
+  it by one token per real step (`append_token`); the search only reads it.
+
+An expansion at decision node d (depth L, ancestors' token KVs gathered by the
+search) with action a* runs ONE Transformer step on the token (o_d, r_d, a*) at
+position `length + L`, attending over the valid root tokens, the L ancestors
+and itself (`tree_step`), draws K samples (o', r') with
+`mbalchemy.model.sample_next`, and returns the token's KV as the new chance
+payload. Every token of the tree is encoded exactly once; an expansion costs
+O(root length + D), whatever the size of the tree.
+
+Layout. The root context is stored as one head-major array per layer and per
+K/V, `[H, L, Dh]`, with zeros beyond its length, so that each expansion reads
+it in place. XLA CPU would otherwise copy it inside the expansion loop: a
+transpose of the token-major `KVCache` layout `[L, num_layers, 2, H, Dh]` for
+the attention dots, a slice per layer of a stacked array, and a concatenation
+of root and ancestors into one context (`mbalchemy.model.step`); together these
+copies made an expansion ~5x slower. `root_context` converts a `KVCache`.
+
+Timing convention (`mbalchemy.model.inference`): token t = (o_t, r_t, a_t),
+with r_0 = 0, predicts (o_{t+1}, r_{t+1}).
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from typing import NamedTuple
+
+import chex
+import jax
+import jax.numpy as jnp
+
+from mbalchemy.env import constants
+from mbalchemy.model import encoding as enc
+from mbalchemy.model import inference
+from mbalchemy.model.layers import sinusoidal_positions
+from mbalchemy.model.world_model import WorldModel
+from mbalchemy.search import protocol
+
+# Default path length D for searches with the learned model: the search helper
+# observed depths 6-13 at 1,250 expansions; each expansion gathers D token KVs.
+DEFAULT_MAX_DEPTH = 16
+# Bits per id in merge codes: every observation vocabulary and the reward
+# vocabulary have at most 8 entries.
+_BITS = 3
+_IDS_PER_WORD = 10  # 30 bits of an int32 word.
+
+
+class Token(NamedTuple):
+  """Decision payload: ids of a history's last observation and reward.
+
+  Attributes:
+    obs: int8 `[..., 39]` per-dimension observation ids (`encoding`).
+    reward: int8 `[...]` reward id.
+  """
+  obs: chex.Array  # [..., 39] int8
+  reward: chex.Array  # [...] int8
+
+
+class RootContext(NamedTuple):
+  """Keys/values of a real history, head-major (a leading B axis when batched).
+
+  Attributes:
+    keys: per layer, `[..., H, L, Dh]` keys of tokens 0..length-1; zeros
+      beyond `length` (masked anyway; zeros keep the attention finite).
+    values: per layer, `[..., H, L, Dh]` values, likewise.
+    length: int32 `[...]`, number of tokens (= the step t of the root).
+  """
+  keys: tuple[chex.Array, ...]  # num_layers x [..., H, L, Dh]
+  values: tuple[chex.Array, ...]  # num_layers x [..., H, L, Dh]
+  length: chex.Array  # [...] int32
+
+
+def merge_codes(obs_ids: chex.Array, reward_ids: chex.Array) -> chex.Array:
+  """Packs (observation ids, reward id) into 4 int32 words, injectively.
+
+  Args:
+    obs_ids: int `[..., 39]`, each id in [0, 8).
+    reward_ids: int `[...]`, in [0, 8).
+
+  Returns:
+    int32 `[..., 4]`; equal iff all 40 ids are equal (ids outside [0, 8) are
+    masked to 3 bits and may collide: only valid ids are injective).
+  """
+  ids = jnp.concatenate([obs_ids, reward_ids[..., None]], axis=-1).astype(jnp.int32)
+  num_ids = ids.shape[-1]
+  words = -(-num_ids // _IDS_PER_WORD)
+  ids = jnp.pad(ids, [(0, 0)] * (ids.ndim - 1) + [(0, words * _IDS_PER_WORD - num_ids)])
+  ids = jnp.reshape(ids & ((1 << _BITS) - 1), ids.shape[:-1] + (words, _IDS_PER_WORD))
+  shifts = _BITS * jnp.arange(_IDS_PER_WORD, dtype=jnp.int32)
+  return jnp.sum(ids << shifts, axis=-1).astype(jnp.int32)
+
+
+# ---------------------------------------------------------------------------- one token
+
+
+def _layer_step(layer, x_D, root_k, root_v, root_mask, ancestor_kv, ancestor_mask):
+  """`TransformerLayer.step` with the context in two parts.
+
+  Args:
+    layer: a bound `TransformerLayer`.
+    x_D: `[D]` the token.
+    root_k, root_v: `[H, L, Dh]` root keys and values of this layer (zeros where
+      masked).
+    root_mask: bool `[L]`.
+    ancestor_kv: `[N, 2, H, Dh]` token-major ancestor KVs of this layer.
+    ancestor_mask: bool `[N]`.
+
+  Returns:
+    y `[D]`, token_kv `[2, H, Dh]`. One softmax over the root, ancestor and
+    self logits: the attention over the concatenated context, without copying it.
+  """
+  u = layer._attn_input(x_D)  # pylint: disable=protected-access
+  q, k, v = layer.query(u), layer.key(u), layer.value(u)  # [H, Dh]
+  scale = 1.0 / math.sqrt(layer.config.head_dim)
+  low = jnp.finfo(jnp.float32).min
+  num_root = root_k.shape[-2]
+  logits_root = jnp.einsum("hd,hld->hl", q, root_k.astype(q.dtype)).astype(jnp.float32)
+  logits_root = jnp.where(root_mask, logits_root * scale, low)  # [H, L]
+  anc_k = ancestor_kv[:, 0].astype(q.dtype)  # [N, H, Dh]
+  # Zeroed where masked: 0 * (NaN garbage) would not be 0.
+  anc_v = jnp.where(ancestor_mask[:, None, None], ancestor_kv[:, 1].astype(v.dtype), 0)
+  logits_anc = jnp.einsum("hd,nhd->hn", q, anc_k).astype(jnp.float32)
+  logits_anc = jnp.where(ancestor_mask, logits_anc * scale, low)  # [H, N]
+  logit_self = jnp.einsum("hd,hd->h", q, k).astype(jnp.float32) * scale  # [H]
+  logits = jnp.concatenate([logits_root, logits_anc, logit_self[:, None]], axis=-1)
+  probs = jax.nn.softmax(logits, axis=-1).astype(v.dtype)
+  mixed = (jnp.einsum("hl,hld->hd", probs[:, :num_root], root_v.astype(v.dtype))
+           + jnp.einsum("hn,nhd->hd", probs[:, num_root:-1], anc_v)
+           + probs[:, -1:] * v)  # [H, Dh]
+  y = layer._finish(x_D, layer.out(mixed), deterministic=True)  # pylint: disable=protected-access
+  return y, jnp.stack([k, v], axis=0)
+
+
+def _tree_step_method(module: WorldModel, obs_ids, reward_id, action, root_keys, root_values,
+                      root_mask, ancestor_kv, ancestor_mask, position):
+  """`WorldModel.step` with a two-part context (run with `module.apply`)."""
+  c = module.config
+  x = module.embed(obs_ids, reward_id, action)
+  x = x + sinusoidal_positions(position, c.d_model).astype(x.dtype)
+  token_kv = []
+  for i, layer in enumerate(module.layers):
+    x, kv = _layer_step(layer, x, root_keys[i], root_values[i], root_mask, ancestor_kv[:, i],
+                        ancestor_mask)
+    token_kv.append(kv)
+  if c.layer_norm == "pre":
+    x = module.final_norm(x)
+  valid = module.token_valid(obs_ids, reward_id, action)
+  e = jnp.where(valid, x.astype(jnp.float32), jnp.nan)
+  return e, jnp.where(valid, jnp.stack(token_kv, axis=0), jnp.nan)
+
+
+def tree_step(net: WorldModel, params, obs, reward, action, root: RootContext, ancestor_kv,
+              ancestor_mask, depth):
+  """One token against the root history and its tree ancestors (unbatched).
+
+  Equal to `mbalchemy.model.step` on the concatenated context (attention does
+  not depend on the order of context entries) at position `root.length + depth`.
+
+  Args:
+    net, params: the Transformer world model.
+    obs: int `[39]` ids of o (the search holds ids, not values).
+    reward: int `[]` id of r.
+    action: int `[]` a.
+    root: unbatched `RootContext` (per layer `[H, L, Dh]`, length `[]`).
+    ancestor_kv: `[N, num_layers, 2, H, Dh]` KVs of the node's ancestors (N >= 1).
+    ancestor_mask: bool `[N]`, the real ancestors.
+    depth: int `[]`, the number of real ancestors.
+
+  Returns:
+    e float32 `[E]`, token_kv `[num_layers, 2, H, Dh]`; NaN if an id is invalid.
+  """
+  chex.assert_rank([obs, reward, action, ancestor_kv, ancestor_mask, *root.keys, *root.values],
+                   [1, 0, 0, 5, 1] + [3] * (2 * len(root.keys)))
+  obs, reward, action = (jnp.asarray(x, jnp.int32) for x in (obs, reward, action))
+  root_mask = jnp.arange(root.keys[0].shape[-2]) < root.length
+  return net.apply(params, obs, reward, action, tuple(root.keys), tuple(root.values), root_mask,
+                   ancestor_kv, ancestor_mask, root.length + depth, method=_tree_step_method)
+
+
+# ---------------------------------------------------------------------------- root context
+
+
+def init_root_context(net: WorldModel, max_len: int = constants.EPISODE_LENGTH) -> RootContext:
+  """An empty (unbatched) root context for up to `max_len` tokens."""
+  c = net.config
+  zeros = lambda: tuple(jnp.zeros((c.num_heads, max_len, c.head_dim), jnp.dtype(c.dtype))
+                        for _ in range(c.num_layers))
+  return RootContext(keys=zeros(), values=zeros(), length=jnp.int32(0))
+
+
+def append_token(net: WorldModel, params, root: RootContext, obs, reward, action) -> RootContext:
+  """Appends token (o, r, a) at position `root.length` (unbatched; vmap it).
+
+  Args:
+    net, params: the world model.
+    root: unbatched `RootContext`.
+    obs: int `[39]` ids; reward: int `[]` id; action: int `[]`.
+
+  Returns:
+    The context with one more token. A full context (length == L) is left
+    unchanged except for its length, whose overflow then masks nothing new:
+    the caller must size it for the episode.
+  """
+  c = net.config
+  no_ancestor = jnp.zeros((1,) + c.token_kv_shape, root.keys[0].dtype)
+  _, token_kv = tree_step(net, params, obs, reward, action, root, no_ancestor,
+                          jnp.zeros((1,), bool), jnp.int32(0))  # [layers, 2, H, Dh]
+  put = lambda x, new: x.at[:, root.length].set(new.astype(x.dtype), mode="drop")
+  return RootContext(keys=tuple(put(x, token_kv[i, 0]) for i, x in enumerate(root.keys)),
+                     values=tuple(put(x, token_kv[i, 1]) for i, x in enumerate(root.values)),
+                     length=root.length + 1)
+
+
+def root_context(cache: inference.KVCache) -> RootContext:
+  """Converts a batched `KVCache` (kv `[B, L, layers, 2, H, Dh]`) to a `RootContext`."""
+  if not isinstance(cache, inference.KVCache):
+    raise TypeError(f"root_context: cache is a {type(cache).__name__}; expected a KVCache "
+                    "(Transformer backbone).")
+  valid = jnp.arange(cache.kv.shape[1])[None, :] < cache.length[:, None]  # [B, L]
+  kv = jnp.where(valid[:, :, None, None, None, None], cache.kv, 0)
+  kv = jnp.transpose(kv, (2, 3, 0, 4, 1, 5))  # [layers, 2, B, H, L, Dh]
+  return RootContext(keys=tuple(kv[:, 0]), values=tuple(kv[:, 1]),
+                     length=jnp.asarray(cache.length, jnp.int32))
+
+
+def learned_root(context, obs, reward) -> protocol.Root:
+  """`Root` of B real histories for `learned_model`.
+
+  Args:
+    context: batched `RootContext`, or a `KVCache` (converted with
+      `root_context`), holding tokens 0..t-1 of each history.
+    obs: `[B, 39]` o_t, values (float) or ids (int).
+    reward: `[B]` r_t (0 at t = 0), values (float) or ids (int).
+
+  Returns:
+    `Root(payload=Token, step=context.length, context=RootContext)`.
+  """
+  if isinstance(context, inference.KVCache):
+    context = root_context(context)
+  if not isinstance(context, RootContext):
+    raise TypeError(f"learned_root: context is a {type(context).__name__}; expected a "
+                    "RootContext or a KVCache.")
+  obs_ids = inference.as_obs_ids(obs)
+  reward_ids = inference.as_reward_ids(reward)
+  batch = context.length.shape[0] if jnp.ndim(context.length) == 1 else None
+  if batch is None or obs_ids.shape != (batch, enc.OBS_DIM) or reward_ids.shape != (batch,):
+    raise ValueError(f"learned_root: context.length {jnp.shape(context.length)}, obs "
+                     f"{obs_ids.shape}, reward {reward_ids.shape}; expected [B], "
+                     f"[B, {enc.OBS_DIM}] and [B].")
+  payload = Token(obs=obs_ids.astype(jnp.int8), reward=reward_ids.astype(jnp.int8))
+  return protocol.Root(payload=payload, step=context.length, context=context)
+
+
+# ---------------------------------------------------------------------------- the model
+
+
+def _check_net(net: WorldModel) -> None:
+  if not isinstance(net, WorldModel):
+    raise TypeError(f"learned_model: net is a {type(net).__name__}; expected a WorldModel.")
+  if net.config.backbone != "transformer":
+    raise ValueError(f"learned_model: net.config.backbone={net.config.backbone!r}; the tree "
+                     "KV cache needs the 'transformer' backbone.")
+
+
+@functools.lru_cache(maxsize=None)
+def learned_model(net: WorldModel,
+                  episode_length: int = constants.EPISODE_LENGTH) -> protocol.SearchModel:
+  """A `SearchModel` sampling (o', r') from the Transformer world model `net`.
+
+  Cached: equal arguments give the same object, so jitted searches are reused.
+  Pass the world-model parameters (`{'params': ...}`) as `params` to `search`,
+  a root from `learned_root`, and a `SearchConfig` with a bounded `max_depth`
+  (e.g. `DEFAULT_MAX_DEPTH`): each expansion gathers D ancestor KVs.
+
+  Args:
+    net: the (unbound) `WorldModel`, Transformer backbone.
+    episode_length: children at step `episode_length` are marked terminal.
+
+  Returns:
+    A `SearchModel` with |A| = 40, decision payload `Token`, chance payload one
+    token's KV `[num_layers, 2, num_heads, head_dim]` (the model's dtype) and
+    root context `RootContext`.
+  """
+  _check_net(net)
+  kv_shape = net.config.token_kv_shape
+  kv_dtype = jnp.dtype(net.config.dtype)
+
+  def init_chance_payload(params, context):
+    del params, context
+    return jnp.zeros(kv_shape, kv_dtype)
+
+  def expand(params, key, context: RootContext, node: protocol.NodeView, action,
+             num_samples: int) -> protocol.Expansion:
+    e, token_kv = tree_step(net, params, node.payload.obs, node.payload.reward, action, context,
+                            node.ancestor_chance, node.ancestor_mask, node.depth)
+    obs_ids, reward_ids = inference.sample_next(net, params, key, e, num_samples)
+    terminal = jnp.broadcast_to(node.step + 1 >= episode_length, (num_samples,))
+    return protocol.Expansion(
+        child_payloads=Token(obs=obs_ids.astype(jnp.int8), reward=reward_ids.astype(jnp.int8)),
+        rewards=enc.decode_reward(reward_ids),
+        chance_payload=token_kv.astype(kv_dtype),
+        merge_keys=merge_codes(obs_ids, reward_ids),
+        terminal=terminal)
+
+  return protocol.SearchModel(num_actions=constants.NUM_ACTIONS, expand=expand,
+                              init_chance_payload=init_chance_payload)
