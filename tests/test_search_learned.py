@@ -201,36 +201,43 @@ def test_merge_codes_are_injective():
   same = (obs[:, None] == obs[None]).all(-1) & (rew[:, None] == rew[None])
   np.testing.assert_array_equal((codes[:, None] == codes[None]).all(-1), same)
   # Changing any single id (to another valid id) changes the code.
-  for i in range(40):
-    o, r = obs[0].copy(), rew[0].copy()
-    if i < 39:
-      o[i] = (o[i] + 1) % wm.OBS_VOCAB_SIZES[i]
-    else:
-      r = (r + 1) % wm.NUM_REWARDS
-    changed = np.asarray(learned.merge_codes(jnp.asarray(o), jnp.asarray(r)))
-    assert not np.array_equal(changed, codes[0]), i
+  o = np.repeat(obs[:1], 40, axis=0)
+  r = np.repeat(rew[:1], 40)
+  o[np.arange(39), np.arange(39)] = (o[0] + 1) % wm.OBS_VOCAB_SIZES
+  r[39] = (r[39] + 1) % wm.NUM_REWARDS
+  changed = np.asarray(learned.merge_codes(jnp.asarray(o), jnp.asarray(r)))
+  assert not (changed == codes[0]).all(-1).any()
 
 
-def test_appended_root_context_equals_prefill():
-  """`append_token` one token at a time == `root_context(prefill(...))`."""
-  params = testing.random_params(NET, seed=2)
+@pytest.mark.parametrize("layer_norm", ["post", "pre"])
+def test_appended_root_context_equals_prefill(layer_norm):
+  """`append_token` one token at a time (`tree_step` with no ancestor) gives the
+  encodings and the KVs of `prefill`'s full forward."""
+  net = wm.WorldModel(testing.tiny_config(layer_norm=layer_norm))
+  params = testing.random_params(net, seed=2)
   obs, rew, act = testing.random_batch(3, 2, HIST)
   obs_ids, rew_ids = wm.encode_obs_checked(obs), wm.encode_reward_checked(rew)
 
   @testing.fast_jit
   def run(obs_ids, rew_ids, act):
-    def body(ctx, xs):
-      return jax.vmap(functools.partial(learned.append_token, NET, params))(ctx, *xs), None
-    init = jax.vmap(lambda _: learned.init_root_context(NET, MAX_LEN))(jnp.arange(2))
-    xs = (jnp.swapaxes(obs_ids, 0, 1), rew_ids.T, act.T)
-    appended, _ = jax.lax.scan(body, init, xs)
-    _, cache = wm.prefill(NET, params, obs_ids, rew_ids, act, MAX_LEN)
-    return appended, learned.root_context(cache)
+    no_ancestor = jnp.zeros((1,) + net.config.token_kv_shape)
 
-  appended, expected = run(obs_ids[:, :HIST], rew_ids[:, :HIST], act)
+    def body(ctx, xs):
+      e, _ = jax.vmap(lambda c, o, r, a: learned.tree_step(
+          net, params, o, r, a, c, no_ancestor, jnp.zeros(1, bool), 0))(ctx, *xs)
+      return jax.vmap(functools.partial(learned.append_token, net, params))(ctx, *xs), e
+
+    init = jax.vmap(lambda _: learned.init_root_context(net, MAX_LEN))(jnp.arange(2))
+    xs = (jnp.swapaxes(obs_ids, 0, 1), rew_ids.T, act.T)
+    appended, e_steps = jax.lax.scan(body, init, xs)
+    e_full, cache = wm.prefill(net, params, obs_ids, rew_ids, act, MAX_LEN)
+    return appended, jnp.swapaxes(e_steps, 0, 1), learned.root_context(cache), e_full
+
+  appended, e_steps, expected, e_full = run(obs_ids[:, :HIST], rew_ids[:, :HIST], act)
+  np.testing.assert_allclose(e_steps, e_full, rtol=0, atol=TOL)
   np.testing.assert_array_equal(appended.length, [HIST, HIST])
   for got, want in zip(appended.keys + appended.values, expected.keys + expected.values):
-    assert got.shape == (2, NET.config.num_heads, MAX_LEN, NET.config.head_dim)
+    assert got.shape == (2, net.config.num_heads, MAX_LEN, net.config.head_dim)
     np.testing.assert_allclose(got, want, rtol=0, atol=TOL)
     assert (np.asarray(got)[:, :, HIST:] == 0).all()
 

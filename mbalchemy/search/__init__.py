@@ -5,6 +5,9 @@ Public API:
   SearchConfig, Root, NodeView, Expansion, SearchModel  (the model protocol)
   Tree                                                  (fixed-capacity tree)
   oracle_model, oracle_root                             (true-chemistry model)
+  learned_model, learned_root, RootContext, Token       (learned world model,
+    init_root_context, append_token, root_context,       tree KV cache)
+    tree_step, merge_codes, DEFAULT_MAX_DEPTH
   toy_model, TabularMDP, exact_q_values                 (tiny MDP for tests)
 """
 
@@ -13,6 +16,16 @@ from mbalchemy.search.action_selection import root_action_probs
 from mbalchemy.search.action_selection import select_action
 from mbalchemy.search.action_selection import selection_scores
 from mbalchemy.search.config import SearchConfig
+from mbalchemy.search.learned import DEFAULT_MAX_DEPTH
+from mbalchemy.search.learned import RootContext
+from mbalchemy.search.learned import Token
+from mbalchemy.search.learned import append_token
+from mbalchemy.search.learned import init_root_context
+from mbalchemy.search.learned import learned_model
+from mbalchemy.search.learned import learned_root
+from mbalchemy.search.learned import merge_codes
+from mbalchemy.search.learned import root_context
+from mbalchemy.search.learned import tree_step
 from mbalchemy.search.oracle import oracle_model
 from mbalchemy.search.oracle import oracle_root
 from mbalchemy.search.protocol import Expansion
@@ -29,23 +42,33 @@ from mbalchemy.search.tree import Tree
 from mbalchemy.search.tree import bytes_per_expansion
 
 __all__ = (
+    "DEFAULT_MAX_DEPTH",
     "Expansion",
     "NodeView",
     "Root",
+    "RootContext",
     "SearchConfig",
     "SearchModel",
     "SearchOutput",
     "TabularMDP",
+    "Token",
     "Tree",
+    "append_token",
     "bytes_per_expansion",
     "exact_q_values",
+    "init_root_context",
+    "learned_model",
+    "learned_root",
+    "merge_codes",
     "merge_weights",
     "no_chance_payload",
     "oracle_model",
     "oracle_root",
     "root_action_probs",
+    "root_context",
     "search",
     "select_action",
     "selection_scores",
     "toy_model",
+    "tree_step",
 )

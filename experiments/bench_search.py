@@ -1,0 +1,248 @@
+"""Benchmark of the tree search with the learned world model (tree KV cache) vs mctx.
+
+  python experiments/bench_search.py                       # B = 1, 16, 64; E = 100, 1250
+  python experiments/bench_search.py --batch_sizes=1,16,64,250 --expansions=100,1250
+  python experiments/bench_search.py --nomctx --batch_sizes=16 --expansions=100
+
+For each batch size B (searches in lockstep) and budget E (expansions per
+search), with the paper-size Transformer (random weights), K = 3 and a root
+history of --root_length tokens (cache padded to 200):
+
+* ours: `mbalchemy.search.search` with `learned_model` (each chance node stores
+  its token's KV; attention over root cache + gathered ancestors);
+* mctx: `mctx.stochastic_muzero_policy` with the same model and E simulations.
+  mctx's recurrent functions only see a node's own embedding, so the embedding
+  must carry the KVs of the whole path (D tokens) and every node stores it (twice:
+  state and afterstate embeddings). Each mctx simulation runs the model once
+  (its wrapper evaluates both recurrent functions at every simulation).
+
+Reports expansions (mctx: simulations) per second = B * E / wall, the time of one
+expansion step of the batch (wall / E), the ratio of that time at the largest
+vs the smallest E, and bytes per node. Compilation is excluded (ahead-of-time
+`lower().compile()`); one timed run per cell (--repeats for more, best kept).
+mctx runs at the budgets --mctx_expansions only (default 100: its time per
+simulation grows with the size of its tree, so E = 1250 takes minutes), and
+cells whose tree would exceed --mctx_max_gb are skipped.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+import time
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from absl import app, flags
+
+from mbalchemy import model as wm
+from mbalchemy import search as S
+from mbalchemy.env import constants
+from mbalchemy.model import testing
+from mbalchemy.search import action_selection
+from mbalchemy.search import learned
+
+_BATCH_SIZES = flags.DEFINE_list("batch_sizes", ["1", "16", "64"], "Batch sizes B.")
+_EXPANSIONS = flags.DEFINE_list("expansions", ["100", "1250"], "Expansions per search E.")
+_ROOT_LENGTH = flags.DEFINE_integer("root_length", 100, "Tokens in the root history (< 200).",
+                                    lower_bound=0, upper_bound=constants.EPISODE_LENGTH - 1)
+_MAX_DEPTH = flags.DEFINE_integer("max_depth", learned.DEFAULT_MAX_DEPTH, "Path length D.")
+_MCTX = flags.DEFINE_bool("mctx", True, "Also run mctx.stochastic_muzero_policy.")
+_MCTX_EXPANSIONS = flags.DEFINE_list(
+    "mctx_expansions", ["100"], "Budgets at which mctx runs too (its time per simulation "
+    "grows with the tree: E = 1250 takes minutes even at B = 1).")
+_MCTX_MAX_GB = flags.DEFINE_float("mctx_max_gb", 3.0, "Skip mctx cells whose tree is larger.")
+_REPEATS = flags.DEFINE_integer("repeats", 1, "Timed runs per cell (best kept).", lower_bound=1)
+_DTYPE = flags.DEFINE_enum("dtype", "float32", ["float32", "bfloat16"], "Model dtype.")
+
+
+def _root(net, params, batch, root_length):
+  """Root of B random histories: RootContext (cache of 200) and last (obs, reward)."""
+  obs, rew, act = testing.random_batch(0, batch, max(root_length, 1))
+  if root_length == 0:
+    context = jax.tree.map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape),
+                           learned.init_root_context(net))
+  else:
+    prefill = jax.jit(functools.partial(wm.prefill, net, max_len=constants.EPISODE_LENGTH))
+    _, cache = prefill(params, obs[:, :root_length], rew[:, :root_length], act[:, :root_length])
+    context = jax.jit(learned.root_context)(cache)
+  return context, obs[:, root_length], rew[:, root_length]
+
+
+def _timed(compiled, args, repeats):
+  best = float("inf")
+  out = None
+  for _ in range(repeats):
+    start = time.perf_counter()
+    out = jax.block_until_ready(compiled(*args))
+    best = min(best, time.perf_counter() - start)
+  return best, out
+
+
+def _tree_bytes(tree, batch, num_nodes):
+  return sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(tree)) / (batch * num_nodes)
+
+
+# ---------------------------------------------------------------------------- ours
+
+
+def bench_ours(net, params, context, obs, rew, config, num_expansions, repeats):
+  root = learned.learned_root(context, obs, rew)
+  model = learned.learned_model(net)
+  fn = jax.jit(S.search, static_argnames=("model", "config", "num_expansions"))
+  args = (params, jax.random.key(0), root)
+  compiled = fn.lower(*args, model=model, config=config,
+                      num_expansions=num_expansions).compile()
+  wall, out = _timed(lambda *a: compiled(*a), args, repeats)
+  sizes = S.bytes_per_expansion(out.tree)
+  depth = int(np.asarray(out.tree.decision_depth).max())
+  return wall, sizes, depth
+
+
+# ---------------------------------------------------------------------------- mctx
+
+
+class _State(NamedTuple):
+  obs: jax.Array  # [B, 39] int8
+  reward: jax.Array  # [B] int8
+  path_kv: jax.Array  # [B, D, layers, 2, H, Dh]
+  depth: jax.Array  # [B] int32
+
+
+class _Afterstate(NamedTuple):
+  path_kv: jax.Array  # [B, D, layers, 2, H, Dh], the new token included
+  depth: jax.Array  # [B] int32
+  obs: jax.Array  # [B, K, 39] int8, the K samples
+  reward: jax.Array  # [B, K] int8
+
+
+def _mctx_fns(net, config):
+  import mctx  # pylint: disable=import-outside-toplevel  (benchmark-only extra)
+
+  path_len, num_samples = config.path_length, config.num_samples
+
+  def decision_fn(params, key, action, state: _State):
+    wm_params, context = params
+    batch = action.shape[0]
+
+    def one(k, ctx, obs, reward, a, path, depth):
+      mask = jnp.arange(path_len) < depth
+      e, token_kv = learned.tree_step(net, wm_params, obs, reward, a, ctx, path, mask, depth)
+      o, r = wm.sample_next(net, wm_params, k, e, num_samples)
+      w = action_selection.merge_weights(learned.merge_codes(o, r), wm.decode_reward(r))
+      path = jax.lax.dynamic_update_index_in_dim(path, token_kv.astype(path.dtype),
+                                                 jnp.minimum(depth, path_len - 1), 0)
+      return path, depth + 1, o.astype(jnp.int8), r.astype(jnp.int8), w
+
+    path, depth, o, r, w = jax.vmap(one)(jax.random.split(key, batch), context, state.obs,
+                                         state.reward, action, state.path_kv, state.depth)
+    logits = jnp.where(w > 0, jnp.log(jnp.maximum(w, 1).astype(jnp.float32)), -jnp.inf)
+    out = mctx.DecisionRecurrentFnOutput(chance_logits=logits,
+                                         afterstate_value=jnp.zeros((batch,), jnp.float32))
+    return out, _Afterstate(path, depth, o, r)
+
+  def chance_fn(params, key, outcome, after: _Afterstate):
+    del params, key
+    batch = outcome.shape[0]
+    idx = jnp.arange(batch)
+    reward = after.reward[idx, outcome]
+    out = mctx.ChanceRecurrentFnOutput(
+        action_logits=jnp.zeros((batch, constants.NUM_ACTIONS), jnp.float32),
+        value=jnp.zeros((batch,), jnp.float32), reward=wm.decode_reward(reward),
+        discount=jnp.full((batch,), config.discount, jnp.float32))
+    return out, _State(after.obs[idx, outcome], reward, after.path_kv, after.depth)
+
+  def policy(params, key, root_state, num_simulations):
+    batch = root_state.depth.shape[0]
+    root = mctx.RootFnOutput(prior_logits=jnp.zeros((batch, constants.NUM_ACTIONS)),
+                             value=jnp.zeros((batch,)), embedding=root_state)
+    return mctx.stochastic_muzero_policy(
+        params, key, root, decision_fn, chance_fn, num_simulations=num_simulations,
+        max_depth=2 * path_len, dirichlet_fraction=0.0, temperature=config.temperature)
+
+  return policy
+
+
+def mctx_node_bytes(net, config):
+  """Embedding bytes per mctx node (state + afterstate, path KVs dominate)."""
+  kv = config.path_length * net.config.token_kv_bytes()
+  return 2 * kv + 39 * (1 + config.num_samples) + 64
+
+
+def bench_mctx(net, params, context, obs, rew, config, num_expansions, repeats):
+  batch = obs.shape[0]
+  policy = _mctx_fns(net, config)
+  root_state = _State(obs=jnp.asarray(wm.encode_obs_checked(obs), jnp.int8),
+                      reward=jnp.asarray(wm.encode_reward_checked(rew), jnp.int8),
+                      path_kv=jnp.zeros((batch, config.path_length) + net.config.token_kv_shape,
+                                        jnp.dtype(net.config.dtype)),
+                      depth=jnp.zeros((batch,), jnp.int32))
+  fn = jax.jit(policy, static_argnames="num_simulations")
+  args = ((params, context), jax.random.key(0), root_state)
+  compiled = fn.lower(*args, num_simulations=num_expansions).compile()
+  wall, out = _timed(lambda *a: compiled(*a), args, repeats)
+  node_bytes = _tree_bytes(out.search_tree, batch, num_expansions + 1)
+  return wall, node_bytes
+
+
+# ---------------------------------------------------------------------------- main
+
+
+def main(argv):
+  if len(argv) > 1:
+    raise app.UsageError(f"unexpected arguments: {argv[1:]}")
+  batch_sizes = [int(b) for b in _BATCH_SIZES.value]
+  budgets = sorted(int(e) for e in _EXPANSIONS.value)
+  net = wm.WorldModel(wm.ModelConfig(dtype=_DTYPE.value))
+  params = testing.random_params(net)
+  config = S.SearchConfig(max_depth=_MAX_DEPTH.value)
+  print(f"# bench_search: paper-size model ({net.config.num_layers} layers, d={net.config.d_model},"
+        f" token KV {net.config.token_kv_bytes()} B), K={config.num_samples},"
+        f" D={config.path_length},"
+        f" root length {_ROOT_LENGTH.value}, {os.cpu_count()} CPUs, load average "
+        f"{os.getloadavg()[0]:.1f} at start", flush=True)
+  rows = []
+  for batch in batch_sizes:
+    context, obs, rew = _root(net, params, batch, _ROOT_LENGTH.value)
+    for num in budgets:
+      wall, sizes, depth = bench_ours(net, params, context, obs, rew, config, num, _REPEATS.value)
+      row = {"B": batch, "E": num, "ours_s": wall, "ours_rate": batch * num / wall,
+             "ours_step_ms": 1e3 * wall / num, "ours_bytes": sizes["per_expansion"],
+             "depth": depth}
+      print(f"ours  B={batch} E={num}: {row['ours_rate']:.0f} exp/s "
+            f"({row['ours_step_ms']:.2f} ms per expansion step), max depth {depth}", flush=True)
+      mctx_gb = batch * (num + 1) * mctx_node_bytes(net, config) / 2**30
+      mctx_budgets = [int(e) for e in _MCTX_EXPANSIONS.value]
+      if _MCTX.value and num in mctx_budgets and mctx_gb <= _MCTX_MAX_GB.value:
+        mwall, mbytes = bench_mctx(net, params, context, obs, rew, config, num, _REPEATS.value)
+        row.update(mctx_rate=batch * num / mwall, mctx_step_ms=1e3 * mwall / num,
+                   mctx_bytes=mbytes)
+        print(f"mctx  B={batch} E={num}: {row['mctx_rate']:.0f} sims/s", flush=True)
+      elif _MCTX.value and num in mctx_budgets:
+        row["mctx_skip"] = f"skipped ({mctx_gb:.1f} GB tree)"
+      rows.append(row)
+  print(f"# load average {os.getloadavg()[0]:.1f} at end\n")
+  print(markdown_table(rows, budgets))
+
+
+def markdown_table(rows, budgets) -> str:
+  base = {r["B"]: r["ours_step_ms"] for r in rows if r["E"] == budgets[0]}
+  lines = ["| B | E | ours exp/s | ours ms/exp step | × step time vs E=" + str(budgets[0])
+           + " | bytes/expansion (ours) | mctx sims/s | mctx bytes/node | ours / mctx |",
+           "|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+  for r in rows:
+    ratio = r["ours_step_ms"] / base[r["B"]] if r["B"] in base else float("nan")
+    if "mctx_rate" in r:
+      mctx_cols = (f"{r['mctx_rate']:.0f} | {r['mctx_bytes'] / 1024:.0f} KiB | "
+                   f"{r['ours_rate'] / r['mctx_rate']:.1f}×")
+    else:
+      mctx_cols = f"{r.get('mctx_skip', '–')} | – | –"
+    lines.append(f"| {r['B']} | {r['E']} | {r['ours_rate']:.0f} | {r['ours_step_ms']:.2f} | "
+                 f"{ratio:.2f} | {r['ours_bytes']} | {mctx_cols} |")
+  return "\n".join(lines)
+
+
+if __name__ == "__main__":
+  app.run(main)

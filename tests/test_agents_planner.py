@@ -1,0 +1,151 @@
+"""Planning agents: the learned-model planner's history cache, full episodes, the oracle planner."""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+from jax.extend import core as jex_core
+import numpy as np
+
+from mbalchemy import agents
+from mbalchemy import env as aenv
+from mbalchemy import model as wm
+from mbalchemy import search as S
+from mbalchemy.agents import planner
+from mbalchemy.env import evaluation_set
+from mbalchemy.model import testing
+from mbalchemy.search import learned
+
+NET = wm.WorldModel(testing.tiny_config())
+ENV = aenv.make_params(evaluation_set.LEVEL)
+POLICY = planner.learned_planner(NET, S.SearchConfig(max_depth=3), 4)
+EMBED_IN = 39 * wm.MAX_VOCAB + wm.NUM_REWARDS + aenv.NUM_ACTIONS  # Token one-hot width.
+
+
+def _play(policy, params, key, states, ids):
+  """Whole episodes of B games, as `agents.rollout` plays them (act vmapped, t shared),
+  but episode b's act key depends only on (key, t, ids[b]) and the agent states are
+  returned.
+
+  Returns (obs [B, 201, 39], rewards [B, 201] (r_0 = 0), actions [B, 200], final agent
+  states).
+  """
+  act = jax.vmap(policy.act, in_axes=(None, 0, 0, 0, 0, None, 0, None))
+  env_step = jax.vmap(aenv.step, in_axes=(None, 0, 0, None))
+  agent = jax.vmap(policy.init, in_axes=(None, 0, None))(params, jax.random.split(key, len(ids)),
+                                                         ENV)
+  obs = jax.vmap(aenv.observation, in_axes=(0, None))(states, ENV)
+
+  def body(carry, t):
+    states, agent, obs, reward = carry
+    keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.fold_in(key, t), i))(ids)
+    action, agent = act(params, keys, agent, obs, reward, t, states, ENV)
+    new_obs, states, new_reward, _, _ = env_step(None, states, action, ENV)
+    return (states, agent, new_obs, new_reward), (obs, reward, action)
+
+  init = (states, agent, obs, jnp.zeros(len(ids), jnp.float32))
+  (_, agent, last_obs, last_reward), (obs, rew, act) = jax.lax.scan(
+      body, init, jnp.arange(aenv.EPISODE_LENGTH))
+  obs = jnp.concatenate([jnp.swapaxes(obs, 0, 1), last_obs[:, None]], axis=1)
+  rew = jnp.concatenate([rew.T, last_reward[:, None]], axis=1)
+  return obs, rew, act.T, agent
+
+
+_play_jit = testing.fast_jit(_play, static_argnums=0)
+
+
+_reset = jax.jit(jax.vmap(aenv.reset, in_axes=(0, None)), static_argnums=1)
+
+
+def _states(num):
+  return _reset(jax.random.split(jax.random.key(4), num), ENV)[1]
+
+
+def test_learned_planner_plays_episodes_on_the_real_history():
+  """Two whole episodes. After the last `act` (t = 199) the agent's cache holds tokens
+  0..198 = (o_i, r_i, a_i) of the real trajectory (r_0 = 0), equal to one full
+  forward. Each episode plays the same whatever its batch slot, and the world-model
+  params are an argument (new params: same compiled program, different play)."""
+  params = testing.random_params(NET, seed=3)
+  key = jax.random.key(1)
+  states = _states(2)
+  obs, rew, act, agent = _play_jit(POLICY, params, key, states, jnp.arange(2))
+  obs, rew, act = np.asarray(obs), np.asarray(rew), np.asarray(act)
+  np.testing.assert_array_equal(rew[:, 0], 0.0)
+  assert ((act >= 0) & (act < aenv.NUM_ACTIONS)).all()
+  trial_returns = rew[:, 1:].reshape(2, aenv.NUM_TRIALS, aenv.STEPS_PER_TRIAL).sum(-1)
+  assert np.isfinite(trial_returns).all()
+  assert (trial_returns >= -9).all() and (trial_returns <= 45).all()  # 3 stones of -3..15.
+
+  last = aenv.EPISODE_LENGTH - 1
+  history = agent.history
+  np.testing.assert_array_equal(history.length, [last, last])
+  _, cache = testing.fast_jit(functools.partial(wm.prefill, NET, max_len=aenv.EPISODE_LENGTH))(
+      params, obs[:, :last], rew[:, :last], act[:, :last])
+  expected = learned.root_context(cache)
+  for got, want in zip(history.keys + history.values, expected.keys + expected.values):
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-5)
+  np.testing.assert_array_equal(agent.prev_obs, wm.encode_obs_checked(obs[:, last]))
+  np.testing.assert_array_equal(agent.prev_reward, wm.encode_reward_checked(rew[:, last]))
+  np.testing.assert_array_equal(agent.prev_action, act[:, last])
+
+  swapped = jax.tree.map(lambda x: x[::-1], states)
+  _, _, act_swapped, agent_swapped = _play_jit(POLICY, params, key, swapped, jnp.arange(2)[::-1])
+  np.testing.assert_array_equal(np.asarray(act_swapped)[::-1], act)
+  for got, want in zip(agent_swapped.history.keys, history.keys):
+    np.testing.assert_allclose(np.asarray(got)[::-1], want, rtol=0, atol=1e-6)
+
+  compiled = _play_jit._cache_size()  # pylint: disable=protected-access
+  _, _, act_other, _ = _play_jit(POLICY, testing.random_params(NET, seed=4), key, states,
+                                 jnp.arange(2))
+  assert _play_jit._cache_size() == compiled  # pylint: disable=protected-access
+  assert not np.array_equal(np.asarray(act_other), act)
+
+
+def test_one_model_call_per_expansion_for_the_batch():
+  """In the vmapped act of B episodes, the expansion loop embeds ONE batch of B tokens
+  per iteration (the model runs once per expansion for all B x K samples), and the
+  real history grows by one batch of B tokens outside it."""
+  batch = 2
+  params = testing.random_params(NET)
+  states = _states(batch)
+  agent = jax.vmap(POLICY.init, in_axes=(None, 0, None))(
+      params, jax.random.split(jax.random.key(0), batch), ENV)
+  act = jax.vmap(POLICY.act, in_axes=(None, 0, 0, 0, 0, None, 0, None))
+  obs = jax.vmap(aenv.observation, in_axes=(0, None))(states, ENV)
+  jaxpr = jax.make_jaxpr(lambda *a: act(*a, ENV))(
+      params, jax.random.split(jax.random.key(1), batch), agent, obs, jnp.zeros(batch),
+      jnp.int32(3), states)
+
+  found = []
+
+  def walk(jx, loops):
+    for eqn in jx.eqns:
+      if eqn.primitive.name == "dot_general":
+        lhs, rhs = (v.aval.shape for v in eqn.invars)
+        if rhs == (EMBED_IN, NET.config.d_model):
+          found.append((loops, lhs))
+      for value in eqn.params.values():
+        for inner in value if isinstance(value, (list, tuple)) else [value]:
+          if isinstance(inner, jex_core.ClosedJaxpr):
+            walk(inner.jaxpr, loops + (eqn.primitive.name,))
+          elif isinstance(inner, jex_core.Jaxpr):
+            walk(inner, loops + (eqn.primitive.name,))
+
+  walk(jaxpr.jaxpr, ())
+  assert sorted(found) == [((), (batch, EMBED_IN)), (("scan",), (batch, 1, EMBED_IN))], found
+
+
+def test_oracle_planner_beats_uniform_random():
+  """On the first 4 evaluation episodes, 40 expansions per step score far above
+  uniform random play (measured with seed 0: planner 58.25, uniform 10.75; the
+  random heuristic gets 105.75 here, see the sweep in experiments/ for larger budgets)."""
+  es = evaluation_set.load(4)
+  policy = planner.oracle_planner(ENV, S.SearchConfig(), 40)
+  assert policy.privileged
+  res = agents.evaluate_fixed(policy, jax.random.key(0), ENV, es.chemistry, es.items)
+  uniform = agents.evaluate_fixed(agents.uniform_random, jax.random.key(0), ENV, es.chemistry,
+                                  es.items)
+  assert np.isfinite(res.returns).all()
+  assert res.returns.mean() > uniform.returns.mean() + 25.0
+  assert (res.returns <= es.search_oracle.sum(-1)).all()  # The exact oracle is an upper bound.
