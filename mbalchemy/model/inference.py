@@ -54,32 +54,28 @@ def _dtype(x):
   return x.dtype if hasattr(x, "dtype") else np.asarray(x).dtype
 
 
+def _as_ids(x, encode_checked, encode, check_ids, what: str) -> jax.Array:
+  """Values (float) or ids (int) -> int32 ids; eager inputs are checked, traced ones give -1."""
+  dtype = _dtype(x)
+  if jnp.issubdtype(dtype, jnp.floating):
+    if not _traced(x):
+      return jnp.asarray(encode_checked(np.asarray(x)))
+    return encode(x)[0]
+  if jnp.issubdtype(dtype, jnp.integer):
+    if not _traced(x):
+      check_ids(x)
+    return jnp.asarray(x, jnp.int32)
+  raise ValueError(f"{what} must be float values or int ids, got dtype {dtype}")
+
+
 def as_obs_ids(obs) -> jax.Array:
   """obs values (float) or ids (int) [..., 39] -> int32 ids (-1 where invalid under tracing)."""
-  dtype = _dtype(obs)
-  if jnp.issubdtype(dtype, jnp.floating):
-    if not _traced(obs):
-      return jnp.asarray(enc.encode_obs_checked(np.asarray(obs)))
-    return enc.encode_obs(obs)[0]
-  if jnp.issubdtype(dtype, jnp.integer):
-    if not _traced(obs):
-      enc.check_obs_ids(obs)
-    return jnp.asarray(obs, jnp.int32)
-  raise ValueError(f"obs must be float values or int ids, got dtype {dtype}")
+  return _as_ids(obs, enc.encode_obs_checked, enc.encode_obs, enc.check_obs_ids, "obs")
 
 
 def as_reward_ids(reward) -> jax.Array:
   """reward values (float) or ids (int) [...] -> int32 ids (-1 where invalid under tracing)."""
-  dtype = _dtype(reward)
-  if jnp.issubdtype(dtype, jnp.floating):
-    if not _traced(reward):
-      return jnp.asarray(enc.encode_reward_checked(np.asarray(reward)))
-    return enc.encode_reward(reward)[0]
-  if jnp.issubdtype(dtype, jnp.integer):
-    if not _traced(reward):
-      enc.check_reward_ids(reward)
-    return jnp.asarray(reward, jnp.int32)
-  raise ValueError(f"rewards must be float values or int ids, got dtype {dtype}")
+  return _as_ids(reward, enc.encode_reward_checked, enc.encode_reward, enc.check_reward_ids, "rewards")
 
 
 def as_actions(actions) -> jax.Array:

@@ -9,5 +9,5 @@ from mbalchemy.train.state import TrainState, data_mesh, make_optimizer
 __all__ = [
     "CHEMISTRY_DIMS", "NonFiniteLossError", "TrainState", "build", "checkpoint_manager", "data_mesh",
     "evaluate", "init_state", "loss_parts", "make_optimizer", "make_train_step", "make_update",
-    "read_metrics", "restore_params", "split_nll", "train", "train", "trial_start_mask",
+    "read_metrics", "restore_params", "split_nll", "train", "trial_start_mask",
 ]
