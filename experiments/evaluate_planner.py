@@ -36,6 +36,10 @@ _C1 = flags.DEFINE_float("c1", 0.57, "Exploration C1.")
 _C2 = flags.DEFINE_float("c2", 16.15, "Exploration C2.")
 _K = flags.DEFINE_integer("num_samples", 3, "Samples per chance node K.", lower_bound=1)
 _GAMMA = flags.DEFINE_float("discount", 0.99, "Discount.")
+_Q_TRANSFORM = flags.DEFINE_enum("q_transform", "minmax", list(search.SearchConfig.Q_TRANSFORMS),
+                                 "Q in the selection score: minmax (MuZero) or none (raw).")
+_DISTINCT = flags.DEFINE_bool("distinct_actions", True, "Search only distinct actions (no certain "
+                              "no-ops, one potion per colour); --nodistinct_actions: all 40.")
 
 
 def parse_expansions(values) -> list[int]:
@@ -53,15 +57,17 @@ def main(argv):
     raise app.UsageError(f"unexpected arguments: {argv[1:]}")
   expansions = parse_expansions(_EXPANSIONS.value)
   config = search.SearchConfig(num_samples=_K.value, discount=_GAMMA.value, c1=_C1.value, c2=_C2.value,
-                               temperature=_TEMPERATURE.value)
+                               temperature=_TEMPERATURE.value, q_transform=_Q_TRANSFORM.value)
   settings = evaluation.settings_for(
       evaluation_set=_EVAL_SET.value, first=_FIRST.value, episodes=_EPISODES.value, level=_LEVEL.value,
       seed=_SEED.value, batch=_BATCH.value, expansions=expansions, checkpoint=_CHECKPOINT.value,
-      checkpoint_step=_CHECKPOINT_STEP.value, search_config=config)
+      checkpoint_step=_CHECKPOINT_STEP.value, search_config=config,
+      distinct_only=_DISTINCT.value)
   env_params = aenv.make_params(_LEVEL.value)
   rows = evaluation.planner_rows(expansions, config, checkpoint=_CHECKPOINT.value,
                                  checkpoint_step=_CHECKPOINT_STEP.value,
-                                 oracle_planner=_ORACLE.value, env_params=env_params)
+                                 oracle_planner=_ORACLE.value, env_params=env_params,
+                                 distinct_only=_DISTINCT.value)
   if _BASELINES.value:
     rows += evaluation.baseline_rows()
   if not rows:

@@ -14,6 +14,7 @@ heuristic and the exact oracle on the same episodes; --output writes JSON
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import time
@@ -33,13 +34,18 @@ _FIRST = flags.DEFINE_integer("first", 100, "First N evaluation-set episodes.", 
 _SEED = flags.DEFINE_integer("seed", 0, "PRNG seed of the planner.")
 _BATCH = flags.DEFINE_integer("batch", 50, "Episodes per jitted rollout.", lower_bound=1)
 _TEMPERATURE = flags.DEFINE_float("temperature", None, "Override T (default: paper's 0.55).")
+_Q_TRANSFORM = flags.DEFINE_enum("q_transform", "minmax", list(SearchConfig.Q_TRANSFORMS),
+                                 "Q in the selection score: minmax (MuZero) or none (raw).")
+_DISTINCT = flags.DEFINE_bool("distinct_actions", True, "Search only distinct actions; "
+                              "--nodistinct_actions searches all 40 (Algorithm 1 as printed).")
 _OUTPUT = flags.DEFINE_string("output", None, "JSON output path (refuses to overwrite unless "
                               "--overwrite).")
 _OVERWRITE = flags.DEFINE_bool("overwrite", False, "Allow replacing an existing --output file.")
 
 
 def sweep(expansions, first: int = 100, seed: int = 0, batch: int = 50,
-          config: SearchConfig = SearchConfig(), progress: bool = False, on_row=None) -> list[dict]:
+          config: SearchConfig = SearchConfig(), progress: bool = False, on_row=None,
+          distinct_only: bool = True) -> list[dict]:
   """Runs the oracle planner at each budget on the first `first` evaluation episodes.
 
   Args:
@@ -50,6 +56,7 @@ def sweep(expansions, first: int = 100, seed: int = 0, batch: int = 50,
     config: `SearchConfig` (paper hyperparameters by default).
     progress: show a progress bar per batch.
     on_row: optional callback(row) after each row (e.g. to save partial results).
+    distinct_only: search only `mbalchemy.env.actions.distinct_actions`.
 
   Returns:
     One dict per budget: {"agent", "expansions", "episodes", "seed", "n", "mean", "se",
@@ -59,12 +66,13 @@ def sweep(expansions, first: int = 100, seed: int = 0, batch: int = 50,
   env_params = aenv.make_params(evaluation_set.LEVEL)
   rows = []
   for num in expansions:
-    policy = planner.oracle_planner(env_params, config, int(num))
+    policy = planner.oracle_planner(env_params, config, int(num), distinct_only)
     start = time.perf_counter()
     res = agents.evaluate_fixed(policy, jax.random.key(seed), env_params, es.chemistry, es.items,
                                 batch_size=batch, progress=progress)
     row = {"agent": policy.name, "expansions": int(num), "episodes": f"evaluation_set[:{es.size}]",
-           "seed": seed, "search_config": vars(config).copy()}
+           "seed": seed, "search_config": vars(config).copy(),
+           "distinct_actions": bool(distinct_only)}
     row.update(agents.summarize(res.returns, res.trial_returns))
     row["returns"] = [float(x) for x in res.returns]
     row["wall_s"] = time.perf_counter() - start
@@ -100,8 +108,9 @@ def main(argv):
     raise app.UsageError(f"unexpected arguments: {argv[1:]}")
   if _OUTPUT.value and os.path.exists(_OUTPUT.value) and not _OVERWRITE.value:
     raise app.UsageError(f"--output {_OUTPUT.value} exists; pass --overwrite to replace it")
-  config = SearchConfig() if _TEMPERATURE.value is None else SearchConfig(
-      temperature=_TEMPERATURE.value)
+  config = SearchConfig(q_transform=_Q_TRANSFORM.value)
+  if _TEMPERATURE.value is not None:
+    config = dataclasses.replace(config, temperature=_TEMPERATURE.value)
   refs = references(_FIRST.value, _SEED.value)
   out = {"references": refs, "rows": []}
 
@@ -114,7 +123,7 @@ def main(argv):
         json.dump(out, f, indent=1)
 
   rows = sweep([int(x) for x in _EXPANSIONS.value], _FIRST.value, _SEED.value, _BATCH.value,
-               config, progress=True, on_row=save)
+               config, progress=True, on_row=save, distinct_only=_DISTINCT.value)
   print(markdown_table(rows, refs))
 
 

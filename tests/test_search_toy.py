@@ -3,6 +3,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from mbalchemy import search as S
 
@@ -31,14 +32,17 @@ def test_exact_q_values_by_hand():
   np.testing.assert_allclose(q2[0, 1], 0.25 + 0.9 * (0.5 * v1[1] + 0.5 * v1[2]))
 
 
-def test_root_q_approaches_exact_q():
+@pytest.mark.parametrize("q_transform, tolerance", [("none", 0.06), ("minmax", 0.11)])
+def test_root_q_approaches_exact_q(q_transform, tolerance):
   """Systematic K = 4 samples make the merged weights exactly 4 P, so the tree
   holds the exact expectation and only the search's averaging remains.
 
   Two steps to the horizon, paper's C1, C2, T, 8 seeds. Measured mean |error|
-  of Q(best action): 0.099 at 30 expansions, 0.048 at 3,000 (0.034 at 10,000).
+  of Q(best action), raw Q: 0.099 at 30 expansions, 0.048 at 3,000 (0.034 at
+  10,000); min-max normalised Q: 0.169, 0.089 (0.066).
   """
-  config = S.SearchConfig(num_samples=4, discount=0.9, episode_length=2)
+  config = S.SearchConfig(num_samples=4, discount=0.9, episode_length=2,
+                          q_transform=q_transform)
   exact = S.exact_q_values(_mdp(), steps_left=2, discount=0.9)[0]
   best = int(np.argmax(exact))
   root = S.Root(payload=jnp.zeros(8, jnp.int32), step=jnp.zeros(8, jnp.int32),
@@ -49,7 +53,7 @@ def test_root_q_approaches_exact_q():
                   config, num_expansions)
     errors[num_expansions] = np.mean(np.abs(np.asarray(out.root_values[:, best])
                                             - exact[best]))
-  assert errors[3000] < 0.06
+  assert errors[3000] < tolerance
   assert errors[3000] < 0.6 * errors[30]
   np.testing.assert_array_equal(np.argmax(out.root_visits, -1), best)
   np.testing.assert_array_equal(out.action, best)  # N^(1/T) is peaked.

@@ -16,8 +16,11 @@ from mbalchemy.agents import sweep
 
 
 def planner_rows(expansions, search_config, *, checkpoint: str | None, checkpoint_step=None,
-                 oracle_planner: bool = True, env_params=None):
-  """Rows of the learned-model planner (if a checkpoint is given) and the oracle-model planner."""
+                 oracle_planner: bool = True, env_params=None, distinct_only: bool = True):
+  """Rows of the learned-model planner (if a checkpoint is given) and the oracle-model planner.
+
+  `distinct_only`: the planners search only `mbalchemy.env.actions.distinct_actions`.
+  """
   from mbalchemy.agents import planner  # Imported lazily: pulls in the model and the search.
   rows = []
   if checkpoint:
@@ -27,13 +30,15 @@ def planner_rows(expansions, search_config, *, checkpoint: str | None, checkpoin
     learned_config = (search_config if search_config.max_depth is not None
                       else dataclasses.replace(search_config, max_depth=learned.DEFAULT_MAX_DEPTH))
     for e in expansions:
-      rows.append(sweep.Row(f"planner_{e}", planner.learned_planner(net, learned_config, e), params,
+      rows.append(sweep.Row(f"planner_{e}", planner.learned_planner(net, learned_config, e, distinct_only),
+                            params,
                             {"label": f"Ours, learned model (# expansions {e:,})", "expansions": e,
                              "paper_row": True, "kind": "planner",
                              "checkpoint": f"{os.path.abspath(checkpoint)}@{step}"}))
   if oracle_planner:
     for e in expansions:
-      rows.append(sweep.Row(f"oracle_planner_{e}", planner.oracle_planner(env_params, search_config, e),
+      rows.append(sweep.Row(f"oracle_planner_{e}", planner.oracle_planner(env_params, search_config, e,
+                                                                      distinct_only),
                             None, {"label": f"Oracle-model planner (# expansions {e:,})",
                                    "expansions": e, "kind": "oracle_planner"}))
   return rows
@@ -81,7 +86,7 @@ def run(output_dir: str, settings: dict, rows, *, progress=True, stop_after_chun
 
 
 def settings_for(*, evaluation_set: bool, first, episodes, level, seed, batch, expansions, checkpoint,
-                 checkpoint_step, search_config) -> dict:
+                 checkpoint_step, search_config, distinct_only: bool = True) -> dict:
   """The settings that define a sweep's results (pinned in settings.json)."""
   if evaluation_set and level != aenv.DEFAULT_LEVEL:
     raise ValueError(f"the evaluation set is of level {aenv.DEFAULT_LEVEL!r}, got --level={level!r}")
@@ -89,4 +94,5 @@ def settings_for(*, evaluation_set: bool, first, episodes, level, seed, batch, e
           "episodes": None if evaluation_set else episodes, "level": level,
           "episode_seed": seed, "seed": seed, "batch": batch, "expansions": list(expansions),
           "checkpoint": os.path.abspath(checkpoint) if checkpoint else None,
-          "checkpoint_step": checkpoint_step, "search": dataclasses.asdict(search_config)}
+          "checkpoint_step": checkpoint_step, "search": dataclasses.asdict(search_config),
+          "distinct_actions": bool(distinct_only)}

@@ -71,7 +71,8 @@ def _check(search_config, num_expansions, who):
 
 @functools.lru_cache(maxsize=None)
 def learned_planner(net: WorldModel, search_config: SearchConfig = SearchConfig(
-    max_depth=learned.DEFAULT_MAX_DEPTH), num_expansions: int = 100) -> Policy:
+    max_depth=learned.DEFAULT_MAX_DEPTH), num_expansions: int = 100,
+                    distinct_only: bool = True) -> Policy:
   """The tree-search agent with the learned world model (paper §2.4).
 
   Cached: equal arguments give the same `Policy`, so rollouts compile once.
@@ -82,12 +83,14 @@ def learned_planner(net: WorldModel, search_config: SearchConfig = SearchConfig(
     search_config: `SearchConfig` (static; paper defaults, and a bounded
       `max_depth`: each expansion gathers D ancestor KVs).
     num_expansions: expansions per real step (static).
+    distinct_only: search only `mbalchemy.env.actions.distinct_actions` (default;
+      False searches all 40 actions, as the paper's Algorithm 1 is printed).
 
   Returns:
     A `Policy` named "learned_planner_{num_expansions}".
   """
   _check(search_config, num_expansions, "learned_planner")
-  model = learned.learned_model(net, search_config.episode_length)
+  model = learned.learned_model(net, search_config.episode_length, distinct_only)
 
   def init(params, key, env_params):
     del params, key, env_params
@@ -121,7 +124,7 @@ def _no_state(params, key, env_params):
 
 @functools.lru_cache(maxsize=None)
 def oracle_planner(env_params: EnvParams, search_config: SearchConfig = SearchConfig(),
-                   num_expansions: int = 100) -> Policy:
+                   num_expansions: int = 100, distinct_only: bool = True) -> Policy:
   """The tree-search agent with the oracle model (true chemistry): an upper bound.
 
   Privileged: reads the true simulator state. The oracle model redraws the
@@ -132,12 +135,14 @@ def oracle_planner(env_params: EnvParams, search_config: SearchConfig = SearchCo
     env_params: the level's static `EnvParams` (must equal the rollout's).
     search_config: `SearchConfig` (static).
     num_expansions: expansions per real step (static).
+    distinct_only: search only `mbalchemy.env.actions.distinct_actions` (default;
+      False searches all 40 actions, as the paper's Algorithm 1 is printed).
 
   Returns:
     A privileged `Policy` named "oracle_planner_{num_expansions}"; `params` unused.
   """
   _check(search_config, num_expansions, "oracle_planner")
-  model = oracle.oracle_model(env_params)
+  model = oracle.oracle_model(env_params, distinct_only)
 
   def act(params, key, agent_state, obs, reward, t, env_state, env_params_):
     del params, obs, reward, t, env_params_

@@ -131,6 +131,47 @@ class TransformerLayer(nn.Module):
     return y, jnp.stack([k, v], axis=0)
 
 
+  def step_split(self, x_D: jax.Array, root_k: jax.Array, root_v: jax.Array,
+                 root_mask: jax.Array, ancestor_kv: jax.Array,
+                 ancestor_mask: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """`step` with the context in two parts, read in place (no concatenation).
+
+    The tree search's layout: a head-major root history plus token-major tree
+    ancestors. One softmax runs over the root, ancestor and self logits, so the
+    result equals `step` on the concatenated context.
+
+    Args:
+      x_D: [D] the new token.
+      root_k, root_v: [H, L, Dh] root keys/values of this layer.
+      root_mask: bool[L], valid root entries.
+      ancestor_kv: [N, 2, H, Dh] token-major ancestor keys/values of this layer.
+      ancestor_mask: bool[N], valid ancestors.
+
+    Returns:
+      y: [D] output token; token_kv: [2, H, Dh] this token's key and value.
+    """
+    u = self._attn_input(x_D)
+    q, k, v = self.query(u), self.key(u), self.value(u)  # [H, Dh]
+    scale = 1.0 / math.sqrt(self.config.head_dim)
+    low = jnp.finfo(jnp.float32).min
+    num_root = root_k.shape[-2]
+    logits_root = jnp.einsum("hd,hld->hl", q, root_k.astype(q.dtype)).astype(jnp.float32)
+    logits_root = jnp.where(root_mask, logits_root * scale, low)  # [H, L]
+    anc_k = ancestor_kv[:, 0].astype(q.dtype)  # [N, H, Dh]
+    # Zeroed where masked: 0 * (NaN garbage) would not be 0.
+    anc_v = jnp.where(ancestor_mask[:, None, None], ancestor_kv[:, 1].astype(v.dtype), 0)
+    logits_anc = jnp.einsum("hd,nhd->hn", q, anc_k).astype(jnp.float32)
+    logits_anc = jnp.where(ancestor_mask, logits_anc * scale, low)  # [H, N]
+    logit_self = jnp.einsum("hd,hd->h", q, k).astype(jnp.float32) * scale  # [H]
+    logits = jnp.concatenate([logits_root, logits_anc, logit_self[:, None]], axis=-1)
+    probs = _softmax_f32(logits).astype(v.dtype)
+    mixed = (jnp.einsum("hl,hld->hd", probs[:, :num_root], root_v.astype(v.dtype))
+             + jnp.einsum("hn,nhd->hd", probs[:, num_root:-1], anc_v)
+             + probs[:, -1:] * v)  # [H, Dh]
+    y = self._finish(x_D, self.out(mixed), deterministic=True)
+    return y, jnp.stack([k, v], axis=0)
+
+
 def gru_cell(h: jax.Array, x_proj: jax.Array, w_h: jax.Array, b_h: jax.Array) -> jax.Array:
   """GRU update (gates ordered r, z, n; the formulation of PyTorch and Flax).
 

@@ -167,6 +167,39 @@ class WorldModel(nn.Module):
     e = jnp.where(valid, x.astype(jnp.float32), jnp.nan)
     return e, jnp.where(valid, jnp.stack(token_kv, axis=0), jnp.nan)
 
+  def step_split(self, obs_ids, reward_id, action, root_keys, root_values, root_mask,
+                 ancestor_kv, ancestor_mask, position):
+    """`step` with a two-part context: a head-major root plus token-major ancestors.
+
+    The tree search's layout (`mbalchemy.search.learned`): the real history's
+    cache is read in place and the node's ancestors are gathered per expansion.
+
+    Args:
+      obs_ids, reward_id, action, position: as in `step`.
+      root_keys, root_values: per layer, [H, L, Dh] root keys/values.
+      root_mask: bool[L], valid root entries.
+      ancestor_kv: [N, num_layers, 2, H, Dh] ancestors' keys/values.
+      ancestor_mask: bool[N], valid ancestors.
+
+    Returns:
+      e_t float32[E] and token_kv [num_layers, 2, H, Dh], as in `step`.
+    """
+    c = self.config
+    if c.backbone != "transformer":
+      raise NotImplementedError("WorldModel.step_split needs the Transformer backbone.")
+    x = self.embed(obs_ids, reward_id, action)
+    x = x + sinusoidal_positions(position, c.d_model).astype(x.dtype)
+    token_kv = []
+    for i, layer in enumerate(self.layers):
+      x, kv = layer.step_split(x, root_keys[i], root_values[i], root_mask, ancestor_kv[:, i],
+                               ancestor_mask)
+      token_kv.append(kv)
+    if c.layer_norm == "pre":
+      x = self.final_norm(x)
+    valid = self.token_valid(obs_ids, reward_id, action)
+    e = jnp.where(valid, x.astype(jnp.float32), jnp.nan)
+    return e, jnp.where(valid, jnp.stack(token_kv, axis=0), jnp.nan)
+
   def rnn_step(self, obs_ids, reward_id, action, state):
     """One token of the GRU backbone: state [rnn_layers, rnn_dim] -> (e_t [E], state)."""
     if self.config.backbone != "gru":

@@ -13,7 +13,7 @@ import jax.numpy as jnp
 
 
 def selection_scores(visits: chex.Array, values: chex.Array, c1: float,
-                     c2: float) -> chex.Array:
+                     c2: float, legal: chex.Array | None = None) -> chex.Array:
   """Algorithm 1's selection score of every action at one decision node.
 
     score(a) = Q(a) + (1/|A|) * sqrt(sum_b N(b)) / (1 + N(a))
@@ -22,11 +22,15 @@ def selection_scores(visits: chex.Array, values: chex.Array, c1: float,
   The uniform prior is the 1/|A|; actions never tried have Q = 0 (zero value
   prior), so at a fresh node (all N = 0) every score is 0 and all tie.
 
+  With a `legal` mask the uniform prior is over the legal actions (1/|legal|)
+  and illegal actions score -inf, so they are never selected.
+
   Args:
     visits: N(a), int or float `[A]`.
     values: Q(a), float `[A]`.
     c1: C1.
     c2: C2 (> 0).
+    legal: optional bool `[A]`, at least one True (None: all legal).
 
   Returns:
     float32 `[A]` scores.
@@ -35,10 +39,39 @@ def selection_scores(visits: chex.Array, values: chex.Array, c1: float,
   chex.assert_equal_shape([visits, values])
   n = visits.astype(jnp.float32)
   total = jnp.sum(n)
-  num_actions = n.shape[0]
   exploration = (jnp.sqrt(total) / (1.0 + n)
                  * (c1 + jnp.log((c2 + 1.0 + total) / c2)))
-  return values.astype(jnp.float32) + exploration / num_actions
+  if legal is None:
+    return values.astype(jnp.float32) + exploration / n.shape[0]
+  chex.assert_equal_shape([visits, legal])
+  num_legal = jnp.maximum(jnp.sum(legal), 1).astype(jnp.float32)
+  scores = values.astype(jnp.float32) + exploration / num_legal
+  return jnp.where(legal, scores, -jnp.inf)
+
+
+def normalize_values(visits: chex.Array, values: chex.Array, value_min: chex.Array,
+                     value_max: chex.Array) -> chex.Array:
+  """MuZero's min-max Q normalisation at one node (Schrittwieser et al. 2020).
+
+  Visited actions get (Q - min) / (max - min) with the range of all Q values
+  backed up in the tree so far (Q unchanged while max <= min); unvisited
+  actions get 0, the bottom of the normalised range.
+
+  Args:
+    visits: N(a) `[A]`.
+    values: Q(a) `[A]`.
+    value_min: float32 [] smallest Q in the tree (+inf if none).
+    value_max: float32 [] largest Q in the tree (-inf if none).
+
+  Returns:
+    float32 `[A]`.
+  """
+  chex.assert_rank([visits, values], 1)
+  spread = value_max - value_min
+  has_range = spread > 0
+  scaled = jnp.where(has_range, (values - value_min) / jnp.where(has_range, spread, 1.0),
+                     values)
+  return jnp.where(visits > 0, scaled, 0.0).astype(jnp.float32)
 
 
 def hash_bits(seed: chex.Array, counter: chex.Array) -> chex.Array:
@@ -91,7 +124,7 @@ def argmax_random_tie(scores: chex.Array, tie_bits: chex.Array) -> chex.Array:
 
 
 def select_action(visits: chex.Array, values: chex.Array, tie_bits: chex.Array,
-                  c1: float, c2: float) -> chex.Array:
+                  c1: float, c2: float, legal: chex.Array | None = None) -> chex.Array:
   """a* = argmax of `selection_scores`, ties uniformly at random; int32 [].
 
   Args:
@@ -100,8 +133,9 @@ def select_action(visits: chex.Array, values: chex.Array, tie_bits: chex.Array,
     tie_bits: uint32 `[A]` random words (see `argmax_random_tie`).
     c1: C1.
     c2: C2.
+    legal: optional bool `[A]` mask of selectable actions.
   """
-  return argmax_random_tie(selection_scores(visits, values, c1, c2), tie_bits)
+  return argmax_random_tie(selection_scores(visits, values, c1, c2, legal), tie_bits)
 
 
 def sample_weighted(weights: chex.Array, u: chex.Array) -> chex.Array:
@@ -151,15 +185,18 @@ def merge_weights(merge_keys: Any, rewards: chex.Array) -> chex.Array:
   return jnp.where(is_first, jnp.sum(same, axis=1), 0).astype(jnp.int32)
 
 
-def root_action_probs(visits: chex.Array, temperature: float) -> chex.Array:
+def root_action_probs(visits: chex.Array, temperature: float,
+                      legal: chex.Array | None = None) -> chex.Array:
   """Action probabilities N(a)^(1/T) / sum_b N(b)^(1/T) at the root.
 
   T = 0 gives the uniform distribution over the most visited actions (argmax
-  with random ties). If no action was visited, the result is uniform.
+  with random ties). If no action was visited, the result is uniform (over the
+  `legal` actions if a mask is given).
 
   Args:
     visits: root visit counts `[A]`.
     temperature: static float T >= 0.
+    legal: optional bool `[A]`, at least one True.
 
   Returns:
     float32 `[A]`, summing to 1.
@@ -174,5 +211,8 @@ def root_action_probs(visits: chex.Array, temperature: float) -> chex.Array:
     logits = log_n / temperature
     weights = jnp.where(n > 0, jnp.exp(logits - jnp.max(logits)), 0.0)
   total = jnp.sum(weights)
-  uniform = jnp.full_like(n, 1.0 / n.shape[0])
+  if legal is None:
+    uniform = jnp.full_like(n, 1.0 / n.shape[0])
+  else:
+    uniform = legal.astype(jnp.float32) / jnp.maximum(jnp.sum(legal), 1)
   return jnp.where(total > 0, weights / jnp.where(total > 0, total, 1.0), uniform)

@@ -21,6 +21,10 @@ class SearchConfig:
       0 means argmax with ties broken uniformly at random.
     episode_length: number of agent steps of an episode; a decision node at
       step `episode_length` is terminal (value 0, never expanded).
+    q_transform: how Q enters the selection score: "none" (Algorithm 1 as
+      printed: raw Q, unvisited actions 0) or "minmax" (MuZero's
+      normalisation of Q to [0, 1] by the range of Q values backed up in the
+      tree, unvisited actions 0; see `action_selection.normalize_values`).
     max_depth: static length D of the path buffer: the most chance nodes on a
       root-to-leaf path. A decision node at depth D is treated like a terminal
       one (value 0). None means `episode_length`, so only the horizon binds.
@@ -32,6 +36,9 @@ class SearchConfig:
   temperature: float = 0.55
   episode_length: int = constants.EPISODE_LENGTH
   max_depth: int | None = None
+  q_transform: str = "minmax"
+
+  Q_TRANSFORMS = ("none", "minmax")
 
   def __post_init__(self):
     def _check(ok, name, expected):
@@ -48,6 +55,8 @@ class SearchConfig:
     _check(self.max_depth is None
            or (isinstance(self.max_depth, int) and self.max_depth >= 1),
            "max_depth", "None or an int >= 1")
+    _check(self.q_transform in self.Q_TRANSFORMS, "q_transform",
+           f"one of {self.Q_TRANSFORMS}")
 
   @property
   def path_length(self) -> int:

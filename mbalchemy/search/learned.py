@@ -33,17 +33,16 @@ with r_0 = 0, predicts (o_{t+1}, r_{t+1}).
 from __future__ import annotations
 
 import functools
-import math
 from typing import NamedTuple
 
 import chex
 import jax
 import jax.numpy as jnp
 
+from mbalchemy.env import actions as env_actions
 from mbalchemy.env import constants
 from mbalchemy.model import encoding as enc
 from mbalchemy.model import inference
-from mbalchemy.model.layers import sinusoidal_positions
 from mbalchemy.model.world_model import WorldModel
 from mbalchemy.search import protocol
 
@@ -104,62 +103,6 @@ def merge_codes(obs_ids: chex.Array, reward_ids: chex.Array) -> chex.Array:
 # ---------------------------------------------------------------------------- one token
 
 
-def _layer_step(layer, x_D, root_k, root_v, root_mask, ancestor_kv, ancestor_mask):
-  """`TransformerLayer.step` with the context in two parts.
-
-  Args:
-    layer: a bound `TransformerLayer`.
-    x_D: `[D]` the token.
-    root_k, root_v: `[H, L, Dh]` root keys and values of this layer (zeros where
-      masked).
-    root_mask: bool `[L]`.
-    ancestor_kv: `[N, 2, H, Dh]` token-major ancestor KVs of this layer.
-    ancestor_mask: bool `[N]`.
-
-  Returns:
-    y `[D]`, token_kv `[2, H, Dh]`. One softmax over the root, ancestor and
-    self logits: the attention over the concatenated context, without copying it.
-  """
-  u = layer._attn_input(x_D)  # pylint: disable=protected-access
-  q, k, v = layer.query(u), layer.key(u), layer.value(u)  # [H, Dh]
-  scale = 1.0 / math.sqrt(layer.config.head_dim)
-  low = jnp.finfo(jnp.float32).min
-  num_root = root_k.shape[-2]
-  logits_root = jnp.einsum("hd,hld->hl", q, root_k.astype(q.dtype)).astype(jnp.float32)
-  logits_root = jnp.where(root_mask, logits_root * scale, low)  # [H, L]
-  anc_k = ancestor_kv[:, 0].astype(q.dtype)  # [N, H, Dh]
-  # Zeroed where masked: 0 * (NaN garbage) would not be 0.
-  anc_v = jnp.where(ancestor_mask[:, None, None], ancestor_kv[:, 1].astype(v.dtype), 0)
-  logits_anc = jnp.einsum("hd,nhd->hn", q, anc_k).astype(jnp.float32)
-  logits_anc = jnp.where(ancestor_mask, logits_anc * scale, low)  # [H, N]
-  logit_self = jnp.einsum("hd,hd->h", q, k).astype(jnp.float32) * scale  # [H]
-  logits = jnp.concatenate([logits_root, logits_anc, logit_self[:, None]], axis=-1)
-  probs = jax.nn.softmax(logits, axis=-1).astype(v.dtype)
-  mixed = (jnp.einsum("hl,hld->hd", probs[:, :num_root], root_v.astype(v.dtype))
-           + jnp.einsum("hn,nhd->hd", probs[:, num_root:-1], anc_v)
-           + probs[:, -1:] * v)  # [H, Dh]
-  y = layer._finish(x_D, layer.out(mixed), deterministic=True)  # pylint: disable=protected-access
-  return y, jnp.stack([k, v], axis=0)
-
-
-def _tree_step_method(module: WorldModel, obs_ids, reward_id, action, root_keys, root_values,
-                      root_mask, ancestor_kv, ancestor_mask, position):
-  """`WorldModel.step` with a two-part context (run with `module.apply`)."""
-  c = module.config
-  x = module.embed(obs_ids, reward_id, action)
-  x = x + sinusoidal_positions(position, c.d_model).astype(x.dtype)
-  token_kv = []
-  for i, layer in enumerate(module.layers):
-    x, kv = _layer_step(layer, x, root_keys[i], root_values[i], root_mask, ancestor_kv[:, i],
-                        ancestor_mask)
-    token_kv.append(kv)
-  if c.layer_norm == "pre":
-    x = module.final_norm(x)
-  valid = module.token_valid(obs_ids, reward_id, action)
-  e = jnp.where(valid, x.astype(jnp.float32), jnp.nan)
-  return e, jnp.where(valid, jnp.stack(token_kv, axis=0), jnp.nan)
-
-
 def tree_step(net: WorldModel, params, obs, reward, action, root: RootContext, ancestor_kv,
               ancestor_mask, depth):
   """One token against the root history and its tree ancestors (unbatched).
@@ -185,7 +128,7 @@ def tree_step(net: WorldModel, params, obs, reward, action, root: RootContext, a
   obs, reward, action = (jnp.asarray(x, jnp.int32) for x in (obs, reward, action))
   root_mask = jnp.arange(root.keys[0].shape[-2]) < root.length
   return net.apply(params, obs, reward, action, tuple(root.keys), tuple(root.values), root_mask,
-                   ancestor_kv, ancestor_mask, root.length + depth, method=_tree_step_method)
+                   ancestor_kv, ancestor_mask, root.length + depth, method=WorldModel.step_split)
 
 
 # ---------------------------------------------------------------------------- root context
@@ -274,8 +217,8 @@ def _check_net(net: WorldModel) -> None:
 
 
 @functools.lru_cache(maxsize=None)
-def learned_model(net: WorldModel,
-                  episode_length: int = constants.EPISODE_LENGTH) -> protocol.SearchModel:
+def learned_model(net: WorldModel, episode_length: int = constants.EPISODE_LENGTH,
+                  distinct_only: bool = False) -> protocol.SearchModel:
   """A `SearchModel` sampling (o', r') from the Transformer world model `net`.
 
   Cached: equal arguments give the same object, so jitted searches are reused.
@@ -286,6 +229,9 @@ def learned_model(net: WorldModel,
   Args:
     net: the (unbound) `WorldModel`, Transformer backbone.
     episode_length: children at step `episode_length` are marked terminal.
+    distinct_only: restrict the search to `mbalchemy.env.actions.distinct_actions`
+      of each node's (predicted) observation: no certain no-ops, one potion per
+      colour. False: all 40 actions (Algorithm 1 as printed).
 
   Returns:
     A `SearchModel` with |A| = 40, decision payload `Token`, chance payload one
@@ -313,5 +259,9 @@ def learned_model(net: WorldModel,
         merge_keys=merge_codes(obs_ids, reward_ids),
         terminal=terminal)
 
+  def legal_actions(payload: Token):
+    return env_actions.distinct_actions(enc.decode_obs(payload.obs))
+
   return protocol.SearchModel(num_actions=constants.NUM_ACTIONS, expand=expand,
-                              init_chance_payload=init_chance_payload)
+                              init_chance_payload=init_chance_payload,
+                              legal_actions=legal_actions if distinct_only else None)

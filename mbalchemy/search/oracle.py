@@ -18,11 +18,13 @@ import jax
 import jax.numpy as jnp
 
 from mbalchemy import env as aenv
+from mbalchemy.env import actions as env_actions
 from mbalchemy.search import protocol
 
 
 @functools.lru_cache(maxsize=None)
-def oracle_model(env_params: aenv.EnvParams) -> protocol.SearchModel:
+def oracle_model(env_params: aenv.EnvParams, distinct_only: bool = False
+                 ) -> protocol.SearchModel:
   """A `SearchModel` that simulates with `mbalchemy.env.step`.
 
   Cached: equal `env_params` give the same object, so jitted searches are reused.
@@ -30,6 +32,8 @@ def oracle_model(env_params: aenv.EnvParams) -> protocol.SearchModel:
   Args:
     env_params: the level's static `EnvParams` (closed over; pass `params=()`
       to `search`).
+    distinct_only: restrict the search to `mbalchemy.env.actions.distinct_actions`
+      (no certain no-ops, one potion per colour); False: every action.
 
   Returns:
     A `SearchModel` with |A| = `env_params.num_actions`, decision payload
@@ -52,8 +56,13 @@ def oracle_model(env_params: aenv.EnvParams) -> protocol.SearchModel:
                               rewards=rewards.astype(jnp.float32),
                               chance_payload=(), merge_keys=obs, terminal=done)
 
+  def legal_actions(state: aenv.EnvState):
+    return env_actions.distinct_actions(aenv.observation(state, env_params),
+                                        env_params.num_actions)
+
   return protocol.SearchModel(num_actions=env_params.num_actions, expand=expand,
-                              init_chance_payload=protocol.no_chance_payload)
+                              init_chance_payload=protocol.no_chance_payload,
+                              legal_actions=legal_actions if distinct_only else None)
 
 
 def oracle_root(states: aenv.EnvState) -> protocol.Root:

@@ -138,6 +138,12 @@ ExpandFn = Callable[[Any, chex.PRNGKey, Any, NodeView, chex.Array, int], Expansi
 InitChanceFn = Callable[[Any, Any], Payload]
 
 
+# legal_actions(decision_payload) -> bool [A]: the actions the search may try
+#   at a decision node (e.g. `mbalchemy.env.actions.distinct_actions` of its
+#   observation). Pure, unbatched; if no action is legal, all are.
+LegalActionsFn = Callable[[Payload], chex.Array]
+
+
 class SearchModel(NamedTuple):
   """A world model as the search sees it: static sizes and pure functions.
 
@@ -145,10 +151,13 @@ class SearchModel(NamedTuple):
     num_actions: static number of discrete actions |A|.
     expand: `ExpandFn`, K samples of (next payload, reward) at (node, action).
     init_chance_payload: `InitChanceFn`, a template chance payload.
+    legal_actions: optional `LegalActionsFn`; None means every action is
+      legal (Algorithm 1 as printed).
   """
   num_actions: int
   expand: ExpandFn
   init_chance_payload: InitChanceFn
+  legal_actions: LegalActionsFn | None = None
 
 
 def no_chance_payload(params: Any, root_context: Any) -> Payload:

@@ -27,6 +27,7 @@ selection score of an unvisited action is its exploration bonus alone.
 
 from __future__ import annotations
 
+import functools
 from typing import Any, NamedTuple
 
 import chex
@@ -90,8 +91,12 @@ def _select(seed: chex.Array, tree: Tree, config: config_lib.SearchConfig) -> _P
                 | (p.depth >= path_len) | tree.decision_terminal[p.node])
     bits = action_selection.hash_bits(seed, (num_actions + 1) * p.depth + action_ids)
     visits, values = tree.action_stats(p.node)
+    if config.q_transform == "minmax":
+      values = action_selection.normalize_values(visits, values, tree.value_min,
+                                                 tree.value_max)
     action = action_selection.select_action(visits, values, bits[:num_actions],
-                                            config.c1, config.c2)
+                                            config.c1, config.c2,
+                                            tree.decision_legal[p.node])
     chance = tree.decision_children[p.node, action]
     expanded = chance != Tree.UNVISITED
     safe_chance = jnp.where(expanded, chance, 0)
@@ -163,8 +168,20 @@ def _check_expansion(tree: Tree, out: protocol.Expansion) -> None:
         fail(f"a {name} leaf", jnp.shape(g), expected)
 
 
+def _legal(model: protocol.SearchModel, payload: Any) -> chex.Array | None:
+  """The model's legal-action mask of one decision payload (None: all legal)."""
+  if model.legal_actions is None:
+    return None
+  legal = jnp.asarray(model.legal_actions(payload), bool)
+  if legal.shape != (model.num_actions,):
+    raise ValueError(f"SearchModel.legal_actions returned shape {legal.shape}; "
+                     f"expected ({model.num_actions},).")
+  return legal | ~jnp.any(legal)  # Nothing legal: everything is.
+
+
 def _write_expansion(tree: Tree, index: chex.Array, path: _Path,
-                     out: protocol.Expansion) -> tuple[Tree, chex.Array]:
+                     out: protocol.Expansion, model: protocol.SearchModel
+                     ) -> tuple[Tree, chex.Array]:
   """Stores chance node `index` and its K children; returns (tree, r)."""
   _check_expansion(tree, out)
   num_samples = tree.num_samples
@@ -183,6 +200,10 @@ def _write_expansion(tree: Tree, index: chex.Array, path: _Path,
     return jax.lax.dynamic_update_slice_in_dim(dst, src.astype(dst.dtype), first, 0)
 
   old_link = tree.decision_children[path.node, path.action]
+  if model.legal_actions is None:
+    legal = jnp.ones((num_samples, tree.num_actions), bool)
+  else:
+    legal = jax.vmap(functools.partial(_legal, model))(out.child_payloads)
   kept = weights > 0  # Slots of merged-away samples stay empty (but payload).
   tree = tree.replace(
       decision_parent=put_block(tree.decision_parent,
@@ -193,6 +214,7 @@ def _write_expansion(tree: Tree, index: chex.Array, path: _Path,
       decision_terminal=put_block(tree.decision_terminal, kept & terminal),
       decision_children=tree.decision_children.at[path.node, path.action].set(
           jnp.where(live, index, old_link)),
+      decision_legal=put_block(tree.decision_legal, legal),
       decision_payload=jax.tree.map(put_block, tree.decision_payload,
                                     out.child_payloads),
       chance_parent=tree.chance_parent.at[index].set(
@@ -245,7 +267,9 @@ def _backup(tree: Tree, index: chex.Array, path: _Path, mean_reward: chex.Array,
   target = jnp.where(valid, chance, tree.num_expansions)  # Out of range: dropped.
   return tree.replace(
       chance_visits=tree.chance_visits.at[target].set(n + 1, mode="drop"),
-      chance_value=tree.chance_value.at[target].set(new_q, mode="drop"))
+      chance_value=tree.chance_value.at[target].set(new_q, mode="drop"),
+      value_min=jnp.minimum(tree.value_min, jnp.min(jnp.where(valid, new_q, jnp.inf))),
+      value_max=jnp.maximum(tree.value_max, jnp.max(jnp.where(valid, new_q, -jnp.inf))))
 
 
 def _search_one(params: Any, key: chex.PRNGKey, root: protocol.Root,
@@ -259,19 +283,21 @@ def _search_one(params: Any, key: chex.PRNGKey, root: protocol.Root,
   seeds = _key_words(keys[num_expansions:])  # [E + 1, 2] uint32
   chance_template = model.init_chance_payload(params, root.context)
   tree = tree_lib.init_tree(root.payload, root.step, chance_template,
-                            model.num_actions, config.num_samples, num_expansions)
+                            model.num_actions, config.num_samples, num_expansions,
+                            _legal(model, root.payload))
 
   def body(i, tree):
     path = _select(seeds[i], tree, config)
     node = _node_view(tree, path, config)
     out = model.expand(params, expand_keys[i], root.context, node, path.action,
                        config.num_samples)
-    tree, mean_reward = _write_expansion(tree, i, path, out)
+    tree, mean_reward = _write_expansion(tree, i, path, out, model)
     return _backup(tree, i, path, mean_reward, config)
 
   tree = jax.lax.fori_loop(0, num_expansions, body, tree)
   visits, values = tree.action_stats(Tree.ROOT_INDEX)
-  probs = action_selection.root_action_probs(visits, config.temperature)
+  probs = action_selection.root_action_probs(visits, config.temperature,
+                                             tree.decision_legal[Tree.ROOT_INDEX])
   u = action_selection.bits_to_uniform(seeds[num_expansions, 0])
   action = action_selection.sample_weighted(probs, u)
   return SearchOutput(action=action, action_probs=probs, root_visits=visits,

@@ -42,6 +42,8 @@ class Tree:
     decision_depth: number of chance nodes from the root (root: 0).
     decision_terminal: the model marked the node as ending the episode.
     decision_children: chance node of each (decision node, action).
+    decision_legal: which actions the search may select at each decision node
+      (`SearchModel.legal_actions`; all True without one).
     decision_payload: the model's decision payload of each decision node.
     chance_parent: decision node each chance node hangs from.
     chance_action: action of each chance node.
@@ -51,6 +53,8 @@ class Tree:
     chance_reward: weighted mean reward of the branches (Algorithm 1's r).
     chance_payload: the model's chance payload of each chance node.
     root_step: episode step index of the root history.
+    value_min, value_max: range of all Q values written by backups so far
+      (MuZero's min-max statistics, used by `SearchConfig.q_transform`).
 
   The model's root context is not stored here: the search passes it to the
   model directly, so a large context (a KV cache) is never copied into the
@@ -61,6 +65,7 @@ class Tree:
   decision_depth: chex.Array  # [Nd] int32
   decision_terminal: chex.Array  # [Nd] bool
   decision_children: chex.Array  # [Nd, A] int32, UNVISITED if not expanded
+  decision_legal: chex.Array  # [Nd, A] bool
   decision_payload: Any  # [Nd, ...] pytree
   chance_parent: chex.Array  # [E] int32, NO_PARENT if the slot is unused
   chance_action: chex.Array  # [E] int32
@@ -70,6 +75,8 @@ class Tree:
   chance_reward: chex.Array  # [E] float32
   chance_payload: Any  # [E, ...] pytree
   root_step: chex.Array  # [] int32
+  value_min: chex.Array  # [] float32, smallest Q backed up so far (+inf: none)
+  value_max: chex.Array  # [] float32, largest Q backed up so far (-inf: none)
 
   ROOT_INDEX: ClassVar[int] = 0
   NO_PARENT: ClassVar[int] = -1
@@ -119,7 +126,8 @@ class Tree:
 
 
 def init_tree(root_payload: Any, root_step: chex.Array, chance_template: Any,
-              num_actions: int, num_samples: int, num_expansions: int) -> Tree:
+              num_actions: int, num_samples: int, num_expansions: int,
+              root_legal: chex.Array | None = None) -> Tree:
   """Allocates an empty tree holding only the root (unbatched).
 
   Args:
@@ -129,6 +137,7 @@ def init_tree(root_payload: Any, root_step: chex.Array, chance_template: Any,
     num_actions: A.
     num_samples: K.
     num_expansions: E.
+    root_legal: optional bool `[A]`, the root's legal actions (None: all).
 
   Returns:
     A `Tree` with Nd = 1 + E*K decision slots and E chance slots.
@@ -149,6 +158,8 @@ def init_tree(root_payload: Any, root_step: chex.Array, chance_template: Any,
       decision_terminal=jnp.zeros((num_decision,), bool),
       decision_children=jnp.full((num_decision, num_actions), Tree.UNVISITED,
                                  jnp.int32),
+      decision_legal=jnp.ones((num_decision, num_actions), bool).at[Tree.ROOT_INDEX].set(
+          True if root_legal is None else root_legal),
       decision_payload=decision_payload,
       chance_parent=jnp.full((num_expansions,), Tree.NO_PARENT, jnp.int32),
       chance_action=jnp.zeros((num_expansions,), jnp.int32),
@@ -158,6 +169,8 @@ def init_tree(root_payload: Any, root_step: chex.Array, chance_template: Any,
       chance_reward=jnp.zeros((num_expansions,), jnp.float32),
       chance_payload=stack(chance_template, num_expansions),
       root_step=jnp.asarray(root_step, jnp.int32),
+      value_min=jnp.float32(jnp.inf),
+      value_max=jnp.float32(-jnp.inf),
   )
 
 
@@ -182,7 +195,7 @@ def bytes_per_expansion(tree: Tree) -> dict[str, int]:
   d_payload = per_slot(jax.tree.leaves(tree.decision_payload), num_decision * batch)
   d_book = per_slot([tree.decision_parent, tree.decision_reward,
                      tree.decision_depth, tree.decision_terminal,
-                     tree.decision_children],
+                     tree.decision_children, tree.decision_legal],
                     num_decision * batch)
   c_payload = per_slot(jax.tree.leaves(tree.chance_payload), num_chance * batch)
   c_book = per_slot([tree.chance_parent, tree.chance_action, tree.chance_visits,
