@@ -63,7 +63,8 @@ def run(output_dir: str, settings: dict, rows, *, progress=True, stop_after_chun
               else f"{settings['episodes']} random episodes of {settings['level']}")
   table_rows = [dict(r, trial_returns=None) for r in results.values()]
   caption = (f"Mean episode return ± s.e. on {episodes}; seed {settings['seed']}; "
-             f"checkpoint {settings.get('checkpoint') or '–'}; search {settings.get('search')}.")
+             f"checkpoint {settings.get('checkpoint') or '–'}; search {settings.get('search')}; "
+             f"distinct actions only: {settings.get('distinct_actions', False)}.")
   md = report.table1_markdown(table_rows, caption)
   serialisable = {name: {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in r.items()}
                   for name, r in results.items()}

@@ -13,7 +13,7 @@ Payloads (see `protocol`):
 An expansion at decision node d (depth L, ancestors' token KVs gathered by the
 search) with action a* runs ONE Transformer step on the token (o_d, r_d, a*) at
 position `length + L`, attending over the valid root tokens, the L ancestors
-and itself (`tree_step`), draws K samples (o', r') with
+and itself (`tree_step`, i.e. `WorldModel.step_split`), draws K samples (o', r') with
 `mbalchemy.model.sample_next`, and returns the token's KV as the new chance
 payload. Every token of the tree is encoded exactly once; an expansion costs
 O(root length + D), whatever the size of the tree.
