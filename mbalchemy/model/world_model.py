@@ -155,11 +155,17 @@ class WorldModel(nn.Module):
       raise NotImplementedError(
           "WorldModel.step needs the Transformer backbone (explicit K/V context); "
           "the GRU backbone steps a recurrent state with rnn_step / append instead.")
+    return self._step_token(obs_ids, reward_id, action, position,
+                            lambda i, layer, x: layer.step(x, context_kv[:, i], context_mask))
+
+  def _step_token(self, obs_ids, reward_id, action, position, layer_step):
+    """Shared body of `step` / `step_split`; layer_step(i, layer, x) -> (x, kv)."""
+    c = self.config
     x = self.embed(obs_ids, reward_id, action)
     x = x + sinusoidal_positions(position, c.d_model).astype(x.dtype)
     token_kv = []
     for i, layer in enumerate(self.layers):
-      x, kv = layer.step(x, context_kv[:, i], context_mask)
+      x, kv = layer_step(i, layer, x)
       token_kv.append(kv)
     if c.layer_norm == "pre":
       x = self.final_norm(x)
@@ -187,18 +193,10 @@ class WorldModel(nn.Module):
     c = self.config
     if c.backbone != "transformer":
       raise NotImplementedError("WorldModel.step_split needs the Transformer backbone.")
-    x = self.embed(obs_ids, reward_id, action)
-    x = x + sinusoidal_positions(position, c.d_model).astype(x.dtype)
-    token_kv = []
-    for i, layer in enumerate(self.layers):
-      x, kv = layer.step_split(x, root_keys[i], root_values[i], root_mask, ancestor_kv[:, i],
-                               ancestor_mask)
-      token_kv.append(kv)
-    if c.layer_norm == "pre":
-      x = self.final_norm(x)
-    valid = self.token_valid(obs_ids, reward_id, action)
-    e = jnp.where(valid, x.astype(jnp.float32), jnp.nan)
-    return e, jnp.where(valid, jnp.stack(token_kv, axis=0), jnp.nan)
+    return self._step_token(
+        obs_ids, reward_id, action, position,
+        lambda i, layer, x: layer.step_split(x, root_keys[i], root_values[i], root_mask,
+                                             ancestor_kv[:, i], ancestor_mask))
 
   def rnn_step(self, obs_ids, reward_id, action, state):
     """One token of the GRU backbone: state [rnn_layers, rnn_dim] -> (e_t [E], state)."""
