@@ -48,3 +48,45 @@ def test_batch_must_divide_over_devices(tmp_path):
   out = sweep.run_rows(str(tmp_path / "s"), settings, evaluation.baseline_rows()[:1], progress=False,
                        mesh=mesh)
   assert out["random_heuristic"]["n"] == 12
+
+
+_SHARDED_SWEEP = r"""
+import json, sys
+sys.path.insert(0, {root!r})
+import numpy as np, jax
+from jax.sharding import Mesh
+from mbalchemy import search
+from mbalchemy.agents import planner, sweep
+from mbalchemy.env import levels
+from mbalchemy.model import testing
+from mbalchemy import model as wm
+assert jax.device_count() == 4, jax.devices()
+net = wm.WorldModel(testing.tiny_config())
+params = testing.random_params(net)
+env_params = levels.make_params()
+rows = [sweep.Row("learned", planner.learned_planner(net, search.SearchConfig(max_depth=4), 6), params, {{}}),
+        sweep.Row("oracle", planner.oracle_planner(env_params, search.SearchConfig(), 6), None, {{}})]
+settings = dict(evaluation_set=True, first=8, episodes=None,
+                level="perceptual_mapping_randomized_with_random_bottleneck", seed=3, batch=8)
+out = {{}}
+for n in (1, 4):
+  mesh = Mesh(np.asarray(jax.devices()[:n]), ("data",))
+  res = sweep.run_rows({tmp!r} + f"/mesh{{n}}", settings, rows, progress=False, mesh=mesh)
+  out[n] = {{k: v["trial_returns"].tolist() for k, v in res.items()}}
+print(json.dumps(out))
+"""
+
+
+def test_sweep_on_four_devices_equals_one_device(tmp_path):
+  """Episodes sharded over 4 fake CPU devices (shard_map) give the same returns as 1 device."""
+  import subprocess
+  import sys
+  root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+  env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
+  proc = subprocess.run([sys.executable, "-c", _SHARDED_SWEEP.format(root=root, tmp=str(tmp_path))],
+                        capture_output=True, text=True, env=env, cwd=root)
+  assert proc.returncode == 0, proc.stderr[-3000:]
+  out = json.loads(proc.stdout.strip().splitlines()[-1])
+  for name in ("learned", "oracle"):
+    np.testing.assert_array_equal(out["1"][name], out["4"][name])
+  assert np.asarray(out["1"]["oracle"]).sum() != 0  # the planner collected something

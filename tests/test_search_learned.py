@@ -252,3 +252,48 @@ def test_bad_inputs_are_rejected():
     learned.learned_root(context, np.zeros((2, 39), np.int32), np.zeros(2, np.int32))
   with pytest.raises(TypeError, match="expected a RootContext or a KVCache"):
     learned.learned_root((), np.zeros((1, 39), np.int32), np.zeros(1, np.int32))
+
+
+_SHARDED_SEARCH = r"""
+import json, sys
+sys.path.insert(0, {root!r})
+import numpy as np, jax
+from jax.sharding import Mesh
+from mbalchemy import model as wm, search as S
+from mbalchemy.model import testing
+from mbalchemy.search import learned
+assert jax.device_count() == 4
+net = wm.WorldModel(testing.tiny_config())
+params = testing.random_params(net)
+obs, rew, act = testing.random_batch(0, 8, 6)
+prefill = jax.jit(lambda p, o, r, a: wm.prefill(net, p, o, r, a, max_len=12))
+_, cache = prefill(params, obs[:, :5], rew[:, :5], act[:, :5])
+root = learned.learned_root(cache, obs[:, 5], rew[:, 5])
+cfg = S.SearchConfig(max_depth=4, episode_length=12)
+model = learned.learned_model(net, 12)
+mesh = Mesh(np.asarray(jax.devices()), ("data",))
+static = ("model", "config", "num_expansions")
+plain = jax.jit(S.search, static_argnames=static)(params, jax.random.key(5), root, model=model,
+                                                  config=cfg, num_expansions=20)
+sharded = jax.jit(S.sharded_search, static_argnames=static + ("mesh",))(
+    params, jax.random.key(5), root, model=model, config=cfg, num_expansions=20, mesh=mesh)
+print(json.dumps({{k: [np.asarray(getattr(o, k)).tolist() for o in (plain, sharded)]
+                  for k in ("action", "root_visits", "root_values")}}))
+"""
+
+
+def test_sharded_search_on_four_devices_equals_search():
+  """`sharded_search` over 4 fake CPU devices == `search` on one (same key)."""
+  import json
+  import os
+  import subprocess
+  import sys
+  root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+  env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
+  proc = subprocess.run([sys.executable, "-c", _SHARDED_SEARCH.format(root=root)],
+                        capture_output=True, text=True, env=env, cwd=root)
+  assert proc.returncode == 0, proc.stderr[-3000:]
+  out = json.loads(proc.stdout.strip().splitlines()[-1])
+  for name, (plain, sharded) in out.items():
+    np.testing.assert_allclose(plain, sharded, rtol=1e-6, err_msg=name)
+  assert np.asarray(out["root_visits"][0]).sum() == 8 * 20

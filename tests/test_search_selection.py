@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
+from mbalchemy import prng
 from mbalchemy import search as S
 from mbalchemy.search import action_selection as sel
 
@@ -55,7 +56,7 @@ def test_search_tie_bits_are_uniform_at_fresh_node():
   def pick(seed):
     counters = (num_actions + 1) * depth + jnp.arange(num_actions)
     return S.select_action(jnp.zeros(num_actions, jnp.int32), jnp.zeros(num_actions),
-                           sel.hash_bits(seed, counters), 0.57, 16.15)
+                           prng.hash_bits(seed, counters), 0.57, 16.15)
 
   picks = np.asarray(jax.jit(jax.vmap(pick))(seeds))
   counts = np.bincount(picks, minlength=num_actions)

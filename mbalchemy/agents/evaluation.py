@@ -9,6 +9,7 @@ import os
 import numpy as np
 
 from mbalchemy import env as aenv
+from mbalchemy import prng
 from mbalchemy.agents.baselines import random_heuristic
 from mbalchemy.agents.oracle import oracle as exact_oracle
 from mbalchemy.agents import report
@@ -96,4 +97,6 @@ def settings_for(*, evaluation_set: bool, first, episodes, level, seed, batch, e
           "episode_seed": seed, "seed": seed, "batch": batch, "expansions": list(expansions),
           "checkpoint": os.path.abspath(checkpoint) if checkpoint else None,
           "checkpoint_step": checkpoint_step, "search": dataclasses.asdict(search_config),
-          "distinct_actions": bool(distinct_only)}
+          "distinct_actions": bool(distinct_only),
+          # How the learned model draws its samples: results of another sampler differ.
+          "model_sampler": prng.SAMPLER if checkpoint else None}

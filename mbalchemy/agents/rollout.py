@@ -16,6 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 import tqdm
 from flax import struct
+from jax.sharding import Mesh, PartitionSpec as P
 
 from mbalchemy.agents.base import Policy
 from mbalchemy.env import alchemy
@@ -34,10 +35,13 @@ class EpisodeResults:
     return self.trial_returns.sum(-1)
 
 
-@functools.partial(jax.jit, static_argnames=("policy", "env_params"))
+@functools.partial(jax.jit, static_argnames=("policy", "env_params", "mesh"))
 def rollout(policy: Policy, key: chex.PRNGKey, states: alchemy.EnvState,
-            env_params: EnvParams, policy_params=None) -> EpisodeResults:
+            env_params: EnvParams, policy_params=None, mesh: Mesh | None = None) -> EpisodeResults:
   """Plays a batch of episodes from their initial states to the end.
+
+  Episode b's randomness depends only on (key, b, B): all per-episode keys are
+  drawn up front, so the episodes can be split over devices.
 
   Args:
     policy: the `Policy` (static: each policy compiles once).
@@ -45,21 +49,44 @@ def rollout(policy: Policy, key: chex.PRNGKey, states: alchemy.EnvState,
     states: batched initial `EnvState` (leaves lead with [B]).
     env_params: static `EnvParams`.
     policy_params: the policy's parameters (shared by all episodes), or None.
+    mesh: optional device `Mesh` (static). With more than one device the
+      episodes are split over all its axes with `jax.shard_map` (B divisible by
+      its size): each device plays its own episodes with no communication, and
+      the results equal those of one device.
 
   Returns:
     `EpisodeResults` of the B episodes.
   """
   batch = states.t.shape[0]
   k_init, k_run = jax.random.split(key)
-  agent_states = jax.vmap(policy.init, in_axes=(None, 0, None))(
-      policy_params, jax.random.split(k_init, batch), env_params)
+  init_keys = jax.random.split(k_init, batch)
+  step_keys = jax.vmap(lambda t: jax.random.split(jax.random.fold_in(k_run, t), batch),
+                       out_axes=1)(jnp.arange(C.EPISODE_LENGTH))  # [B, 200]
+  play = functools.partial(_play, policy, env_params)
+  if mesh is not None and mesh.size > 1:
+    if batch % mesh.size:
+      raise ValueError(f"rollout: batch {batch} is not divisible by the {mesh.size} devices "
+                       "of the mesh.")
+    episodes = P(mesh.axis_names)
+    # check_vma=False: the policies' loops start from device-invariant carries (e.g. a
+    # fresh tree) that become per-device; no collective is ever needed.
+    play = jax.shard_map(play, mesh=mesh, in_specs=(P(), episodes, episodes, episodes),
+                         out_specs=episodes, check_vma=False)
+  return play(policy_params, init_keys, step_keys, states)
+
+
+def _play(policy, env_params, policy_params, init_keys, step_keys, states) -> EpisodeResults:
+  """`rollout`'s body on (a shard of) the batch; keys `[B]` and `[B, 200]`."""
+  batch = states.t.shape[0]
+  agent_states = jax.vmap(policy.init, in_axes=(None, 0, None))(policy_params, init_keys,
+                                                                 env_params)
   obs = jax.vmap(alchemy.observation, in_axes=(0, None))(states, env_params)
   act = jax.vmap(policy.act, in_axes=(None, 0, 0, 0, 0, None, 0, None))
   env_step = jax.vmap(alchemy.step, in_axes=(None, 0, 0, None))
 
-  def body(carry, t):
+  def body(carry, xs):
+    t, keys = xs
     states, agent_states, obs, reward, trial_returns = carry
-    keys = jax.random.split(jax.random.fold_in(k_run, t), batch)
     action, agent_states = act(policy_params, keys, agent_states, obs, reward, t, states, env_params)
     trial = states.trial
     obs, new_states, reward, _, _ = env_step(None, states, action, env_params)
@@ -68,7 +95,8 @@ def rollout(policy: Policy, key: chex.PRNGKey, states: alchemy.EnvState,
 
   init = (states, agent_states, obs, jnp.zeros(batch, jnp.float32),
           jnp.zeros((batch, C.NUM_TRIALS), jnp.float32))
-  (_, _, _, _, trial_returns), actions = jax.lax.scan(body, init, jnp.arange(C.EPISODE_LENGTH))
+  xs = (jnp.arange(C.EPISODE_LENGTH), jnp.swapaxes(step_keys, 0, 1))
+  (_, _, _, _, trial_returns), actions = jax.lax.scan(body, init, xs)
   return EpisodeResults(trial_returns=trial_returns, actions=actions.T)
 
 

@@ -120,7 +120,8 @@ def run_rows(output_dir: str, settings: dict, rows: list[Row], *, progress: bool
         key = jax.random.fold_in(jax.random.fold_in(jax.random.key(settings["seed"]),
                                                     zlib.crc32(row.name.encode())), start)
         t0 = time.perf_counter()
-        res = jax.device_get(rollout(row.policy, key, states, env_params, row.policy_params))
+        res = jax.device_get(rollout(row.policy, key, states, env_params, row.policy_params,
+                                          mesh=mesh))
         chunk = {"start": start, "trial_returns": np.asarray(res.trial_returns)[:stop - start].tolist(),
                  "wall_s": time.perf_counter() - t0}
         os.makedirs(os.path.dirname(path), exist_ok=True)

@@ -26,6 +26,7 @@ import jax
 import jax.numpy as jnp
 import flax.linen as nn
 
+from mbalchemy import prng
 from mbalchemy.model import encoding as enc
 from mbalchemy.model.config import ModelConfig
 from mbalchemy.model.layers import gru_cell
@@ -105,12 +106,10 @@ class ObsHead(nn.Module):
     prev = jnp.concatenate([start, jnp.where(valid, next_obs_ids[..., :-1], 0)], axis=-1)
     poison = jnp.concatenate([jnp.zeros(start.shape, jnp.float32),
                               jnp.where(valid, 0.0, jnp.nan)], axis=-1)
-    # Rows of gru_input per (dimension, previous local id): a small static gather of the
-    # parameter, then a one-hot contraction. Equal to gru_input[global id of prev], but its
-    # gradient is dense (a gather over [..., 39] indices back-propagates as a slow scatter).
-    rows = jnp.minimum(jnp.asarray(enc.OBS_OFFSETS)[:-1, None] + jnp.arange(enc.MAX_VOCAB), START_ID - 1)
-    start_rows = jnp.where(jnp.arange(enc.MAX_VOCAB)[:, None] == 0, self.gru_input[START_ID], 0.0)
-    table = jnp.concatenate([start_rows[None], self.gru_input[rows]], axis=0)  # [39, V, 3G]
+    # A one-hot contraction with the per-dimension table: equal to gru_input[global id of
+    # prev], but its gradient is dense (a gather over [..., 39] indices back-propagates as
+    # a slow scatter).
+    table = self._input_table()
     onehot = jax.nn.one_hot(prev, enc.MAX_VOCAB, dtype=table.dtype)
     x_proj = jnp.einsum("...dv,dvg->...dg", onehot, table) + poison[..., None]  # [..., 39, 3G]
     w_h, b_h = self.gru_w_h, self.gru_b_h
@@ -123,37 +122,48 @@ class ObsHead(nn.Module):
     gru_logits = jnp.einsum("d...g,dgv->...dv", states, self.readout_w) + self.readout_b
     return mask_logits(base + gru_logits)
 
-  def sample(self, e: jax.Array, key: jax.Array, num_samples: int) -> jax.Array:
-    """Samples o_{t+1} ids autoregressively over the dimensions.
+  def _input_table(self) -> jax.Array:
+    """GRU input rows per (dimension, local id of the previous dimension): [39, V, 3G].
+
+    Row [i, v] = gru_input[global id of value v of dimension i - 1]; dimension 0
+    reads the start row at v = 0 (the only slot it uses). Padded slots repeat a
+    valid row (never selected: padded ids are never drawn or valid).
+    """
+    rows = jnp.minimum(jnp.asarray(enc.OBS_OFFSETS)[:-1, None] + jnp.arange(enc.MAX_VOCAB),
+                       START_ID - 1)  # [38, V]
+    start_rows = jnp.where(jnp.arange(enc.MAX_VOCAB)[:, None] == 0, self.gru_input[START_ID], 0.0)
+    return jnp.concatenate([start_rows[None], self.gru_input[rows]], axis=0)
+
+  def sample(self, e: jax.Array, u: jax.Array) -> jax.Array:
+    """Samples o_{t+1} ids autoregressively over the dimensions, from given uniforms.
 
     Args:
       e: [E] one encoding e_t.
-      key: PRNG key.
-      num_samples: K.
+      u: float32 [K, 39] uniforms in [0, 1); dimension i of sample k is the
+        inverse-CDF draw (`mbalchemy.prng.categorical`) of u[k, i].
 
     Returns:
       int32[K, 39] ids, dimension i drawn from softmax(logits_i | sampled dims < i).
     """
     base, s0 = self._base(e)  # [39, V], [G]
-    keys = jax.random.split(key, enc.OBS_DIM)
     base = mask_logits(base)
+    u = jnp.moveaxis(u, -1, 0)  # [39, K]
     if not self.use_gru:
-      draw = jax.vmap(lambda k, l: jax.random.categorical(k, l, shape=(num_samples,)))
-      return draw(keys, base).T.astype(jnp.int32)  # [K, 39]
-    table, w_h, b_h = self.gru_input, self.gru_w_h, self.gru_b_h
-    mask = _LOGIT_MASK
-    offsets = jnp.asarray(enc.OBS_OFFSETS)
+      return prng.categorical(jnp.broadcast_to(base[:, None], u.shape + base.shape[-1:]), u).T
+    table, w_h, b_h = self._input_table(), self.gru_w_h, self.gru_b_h
 
     def body(carry, xs):
-      s, prev = carry  # [K, G], int32[K] global id of the previous dimension
-      key_d, base_d, rw_d, rb_d, mask_d, offset_d = xs
-      s = gru_cell(s, table[prev], w_h, b_h)
-      logits = jnp.where(mask_d, base_d + s @ rw_d + rb_d, -jnp.inf)  # [K, V]
-      ids = jax.random.categorical(key_d, logits).astype(jnp.int32)  # [K]
-      return (s, offset_d + ids), ids
+      s, prev = carry  # [K, G], int32[K] local id of the previous dimension
+      u_d, base_d, rw_d, rb_d, table_d = xs
+      # A one-hot product, not table_d[prev]: XLA CPU gathers are slow inside loops.
+      x_proj = jax.nn.one_hot(prev, enc.MAX_VOCAB, dtype=table_d.dtype) @ table_d
+      s = gru_cell(s, x_proj, w_h, b_h)
+      ids = prng.categorical(base_d + s @ rw_d + rb_d, u_d)  # [K]
+      return (s, ids), ids
 
+    num_samples = u.shape[1]
     carry0 = (jnp.broadcast_to(s0, (num_samples,) + s0.shape),
-              jnp.full((num_samples,), START_ID, jnp.int32))
-    xs = (keys, base, self.readout_w, self.readout_b, mask, offsets)
+              jnp.zeros((num_samples,), jnp.int32))
+    xs = (u, base, self.readout_w, self.readout_b, table)
     _, ids = jax.lax.scan(body, carry0, xs)  # [39, K]
     return ids.T

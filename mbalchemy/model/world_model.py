@@ -25,6 +25,7 @@ import jax
 import jax.numpy as jnp
 import flax.linen as nn
 
+from mbalchemy import prng
 from mbalchemy.model import encoding as enc
 from mbalchemy.model.config import ModelConfig
 from mbalchemy.model.heads import ObsHead, RewardHead
@@ -221,11 +222,18 @@ class WorldModel(nn.Module):
     return self.reward_head(e)
 
   def sample(self, e: jax.Array, key: jax.Array, num_samples: int):
-    """e [E] -> K draws of (o_{t+1} ids int32[K, 39], r_{t+1} ids int32[K])."""
-    k_obs, k_rew = jax.random.split(key)
-    obs = self.obs_head.sample(e, k_obs, num_samples)
-    rew = jax.random.categorical(k_rew, self.reward_head(e), shape=(num_samples,))
-    return obs, rew.astype(jnp.int32)
+    """e [E] -> K draws of (o_{t+1} ids int32[K, 39], r_{t+1} ids int32[K]).
+
+    Randomness: `key` seeds the counter-based hash of `mbalchemy.prng` (no
+    threefry call), one uniform per drawn category.
+    """
+    # One hashed uniform per draw (`mbalchemy.prng`): columns 0..38 the observation
+    # dimensions, column 39 the reward.
+    u = prng.uniforms(key, (num_samples, enc.OBS_DIM + 1))
+    obs = self.obs_head.sample(e, u[:, :enc.OBS_DIM])
+    rew = prng.categorical(jnp.broadcast_to(self.reward_head(e), (num_samples, enc.NUM_REWARDS)),
+                           u[:, enc.OBS_DIM])
+    return obs, rew
 
   def __call__(self, obs_ids, reward_ids, actions, next_obs_ids, deterministic: bool = True):
     """Training forward: token t predicts (o_{t+1}, r_{t+1}).

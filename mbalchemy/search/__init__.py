@@ -35,6 +35,7 @@ from mbalchemy.search.protocol import SearchModel
 from mbalchemy.search.protocol import no_chance_payload
 from mbalchemy.search.search import SearchOutput
 from mbalchemy.search.search import search
+from mbalchemy.search.search import sharded_search
 from mbalchemy.search.toy import TabularMDP
 from mbalchemy.search.toy import exact_q_values
 from mbalchemy.search.toy import toy_model
@@ -69,6 +70,7 @@ __all__ = (
     "search",
     "select_action",
     "selection_scores",
+    "sharded_search",
     "toy_model",
     "tree_step",
 )

@@ -74,37 +74,6 @@ def normalize_values(visits: chex.Array, values: chex.Array, value_min: chex.Arr
   return jnp.where(visits > 0, scaled, 0.0).astype(jnp.float32)
 
 
-def hash_bits(seed: chex.Array, counter: chex.Array) -> chex.Array:
-  """uint32 pseudo-random words from a uint32 `[2]` seed and int counters.
-
-  A cheap counter-based hash (two rounds of Wellons' lowbias32 mixer), used in
-  the selection descent where one threefry call per level would dominate the
-  cost on CPU. The seeds themselves come from one `jax.random.split` per
-  search; distinct counters give independent-looking words.
-
-  Args:
-    seed: uint32 `[2]`.
-    counter: int `[...]`.
-
-  Returns:
-    uint32 `[...]`, same shape as `counter`.
-  """
-  def mix(x):
-    x = x ^ (x >> 16)
-    x = x * jnp.uint32(0x7FEB352D)
-    x = x ^ (x >> 15)
-    x = x * jnp.uint32(0x846CA68B)
-    return x ^ (x >> 16)
-
-  c = jnp.asarray(counter).astype(jnp.uint32) * jnp.uint32(0x9E3779B9)
-  return mix(seed[0] ^ mix(seed[1] ^ c))
-
-
-def bits_to_uniform(bits: chex.Array) -> chex.Array:
-  """float32 uniforms in [0, 1) from uint32 words (24 high bits)."""
-  return (bits >> 8).astype(jnp.float32) * jnp.float32(2.0 ** -24)
-
-
 def argmax_random_tie(scores: chex.Array, tie_bits: chex.Array) -> chex.Array:
   """Index of a maximum of `scores` `[A]`, uniform among exact ties; int32 [].
 

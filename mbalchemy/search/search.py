@@ -35,6 +35,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mbalchemy import prng
 from mbalchemy.search import action_selection
 from mbalchemy.search import config as config_lib
 from mbalchemy.search import protocol
@@ -89,7 +90,7 @@ def _select(seed: chex.Array, tree: Tree, config: config_lib.SearchConfig) -> _P
   def body(p: _Path) -> _Path:
     terminal = ((tree.root_step + p.depth >= config.episode_length)
                 | (p.depth >= path_len) | tree.decision_terminal[p.node])
-    bits = action_selection.hash_bits(seed, (num_actions + 1) * p.depth + action_ids)
+    bits = prng.hash_bits(seed, (num_actions + 1) * p.depth + action_ids)
     visits, values = tree.action_stats(p.node)
     if config.q_transform == "minmax":
       values = action_selection.normalize_values(visits, values, tree.value_min,
@@ -102,7 +103,7 @@ def _select(seed: chex.Array, tree: Tree, config: config_lib.SearchConfig) -> _P
     safe_chance = jnp.where(expanded, chance, 0)
     slot = action_selection.sample_weighted(
         tree.chance_weights[safe_chance],
-        action_selection.bits_to_uniform(bits[num_actions]))
+        prng.bits_to_uniform(bits[num_actions]))
     child = 1 + safe_chance * num_samples + slot
     descend = expanded & ~terminal
     write = descend & (levels == p.depth)  # One-hot: no scatter in the loop.
@@ -280,7 +281,7 @@ def _search_one(params: Any, key: chex.PRNGKey, root: protocol.Root,
   # expansion except the model's own use of its key.
   keys = jax.random.split(key, 2 * num_expansions + 1)
   expand_keys = keys[:num_expansions]
-  seeds = _key_words(keys[num_expansions:])  # [E + 1, 2] uint32
+  seeds = prng.key_words(keys[num_expansions:])  # [E + 1, 2] uint32
   chance_template = model.init_chance_payload(params, root.context)
   tree = tree_lib.init_tree(root.payload, root.step, chance_template,
                             model.num_actions, config.num_samples, num_expansions,
@@ -298,17 +299,10 @@ def _search_one(params: Any, key: chex.PRNGKey, root: protocol.Root,
   visits, values = tree.action_stats(Tree.ROOT_INDEX)
   probs = action_selection.root_action_probs(visits, config.temperature,
                                              tree.decision_legal[Tree.ROOT_INDEX])
-  u = action_selection.bits_to_uniform(seeds[num_expansions, 0])
+  u = prng.bits_to_uniform(seeds[num_expansions, 0])
   action = action_selection.sample_weighted(probs, u)
   return SearchOutput(action=action, action_probs=probs, root_visits=visits,
                       root_values=values, tree=tree)
-
-
-def _key_words(keys: chex.PRNGKey) -> chex.Array:
-  """uint32 `[n, 2]`: two words of each key's data (threefry: all of it)."""
-  if jax.dtypes.issubdtype(keys.dtype, jax.dtypes.prng_key):
-    keys = jax.random.key_data(keys)
-  return jnp.reshape(keys, (keys.shape[0], -1))[:, :2].astype(jnp.uint32)
 
 
 def _batch_keys(key: chex.PRNGKey, batch_size: int) -> chex.PRNGKey:
@@ -370,3 +364,28 @@ def search(params: Any, key: chex.PRNGKey, root: protocol.Root,
   keys = _batch_keys(key, batch_size)
   one = lambda k, r: _search_one(params, k, r, model, config, num_expansions)
   return jax.vmap(one)(keys, root._replace(step=step.astype(jnp.int32)))
+
+
+def sharded_search(params: Any, key: chex.PRNGKey, root: protocol.Root,
+                   model: protocol.SearchModel, config: config_lib.SearchConfig,
+                   num_expansions: int, mesh: jax.sharding.Mesh) -> SearchOutput:
+  """`search` with the B roots split over the devices of `mesh` (`jax.shard_map`).
+
+  Each device runs its share of the searches on its own, with no
+  communication (a plain jit of `search` on sharded roots would synchronise
+  the devices at every iteration of the selection loop). Equal to `search`
+  with the same key. Jit it like `search`, with `mesh` static too.
+
+  Args:
+    params, key, root, model, config, num_expansions: as in `search`.
+    mesh: the devices; B must be divisible by its size.
+  """
+  batch_size = jnp.shape(root.step)[0]
+  if batch_size % mesh.size:
+    raise ValueError(f"sharded_search: {batch_size} roots are not divisible by the "
+                     f"{mesh.size} devices of the mesh.")
+  keys = _batch_keys(key, batch_size)
+  roots = jax.sharding.PartitionSpec(mesh.axis_names)
+  one_device = lambda p, k, r: search(p, k, r, model, config, num_expansions)
+  return jax.shard_map(one_device, mesh=mesh, in_specs=(jax.sharding.PartitionSpec(), roots, roots),
+                       out_specs=roots, check_vma=False)(params, keys, root)
