@@ -27,6 +27,8 @@ cells whose tree would exceed --mctx_max_gb are skipped.
 
 from __future__ import annotations
 
+import cpu_devices  # noqa: F401  (first: one XLA CPU device per core)
+
 import functools
 import os
 import time
@@ -36,6 +38,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from absl import app, flags
+from jax.sharding import Mesh
 
 from mbalchemy import model as wm
 from mbalchemy import search as S
@@ -56,6 +59,9 @@ _MCTX_EXPANSIONS = flags.DEFINE_list(
 _MCTX_MAX_GB = flags.DEFINE_float("mctx_max_gb", 3.0, "Skip mctx cells whose tree is larger.")
 _REPEATS = flags.DEFINE_integer("repeats", 1, "Timed runs per cell (best kept).", lower_bound=1)
 _DTYPE = flags.DEFINE_enum("dtype", "float32", ["float32", "bfloat16"], "Model dtype.")
+_DEVICES = flags.DEFINE_integer("devices", None, "Split the B searches over at most this many "
+                                "local devices (default: all; the largest count dividing B).",
+                                lower_bound=1)
 
 
 def _root(net, params, batch, root_length):
@@ -88,13 +94,19 @@ def _tree_bytes(tree, batch, num_nodes):
 # ---------------------------------------------------------------------------- ours
 
 
-def bench_ours(net, params, context, obs, rew, config, num_expansions, repeats):
+def mesh_for(batch: int, max_devices: int) -> Mesh:
+  """The first d local devices, d the largest divisor of `batch` that is <= max_devices."""
+  count = max(d for d in range(1, min(max_devices, jax.local_device_count()) + 1) if batch % d == 0)
+  return Mesh(np.asarray(jax.local_devices()[:count]), ("data",))
+
+
+def bench_ours(net, params, context, obs, rew, config, num_expansions, repeats, mesh):
   root = learned.learned_root(context, obs, rew)
   model = learned.learned_model(net)
-  fn = jax.jit(S.search, static_argnames=("model", "config", "num_expansions"))
+  fn = jax.jit(S.sharded_search, static_argnames=("model", "config", "num_expansions", "mesh"))
   args = (params, jax.random.key(0), root)
-  compiled = fn.lower(*args, model=model, config=config,
-                      num_expansions=num_expansions).compile()
+  compiled = fn.lower(*args, model=model, config=config, num_expansions=num_expansions,
+                      mesh=mesh).compile()
   wall, out = _timed(lambda *a: compiled(*a), args, repeats)
   sizes = S.bytes_per_expansion(out.tree)
   depth = int(np.asarray(out.tree.decision_depth).max())
@@ -165,15 +177,26 @@ def _mctx_fns(net, config):
   return policy
 
 
+def _sharded_policy(policy, mesh, spec, params, key, root_state, num_simulations):
+  wm_params, context = params
+  keys = jax.random.split(key, mesh.size)
+  one = lambda p, c, k, r: policy((p, c), k[0], r, num_simulations)
+  return jax.shard_map(one, mesh=mesh, in_specs=(jax.sharding.PartitionSpec(), spec, spec, spec),
+                       out_specs=spec, check_vma=False)(wm_params, context, keys, root_state)
+
+
 def mctx_node_bytes(net, config):
   """Embedding bytes per mctx node (state + afterstate, path KVs dominate)."""
   kv = config.path_length * net.config.token_kv_bytes()
   return 2 * kv + 39 * (1 + config.num_samples) + 64
 
 
-def bench_mctx(net, params, context, obs, rew, config, num_expansions, repeats):
+def bench_mctx(net, params, context, obs, rew, config, num_expansions, repeats, mesh):
   batch = obs.shape[0]
   policy = _mctx_fns(net, config)
+  if mesh.size > 1:  # Split like ours: each device runs its share of the searches.
+    spec = jax.sharding.PartitionSpec("data")
+    policy = functools.partial(_sharded_policy, policy, mesh, spec)
   root_state = _State(obs=jnp.asarray(wm.encode_obs_checked(obs), jnp.int8),
                       reward=jnp.asarray(wm.encode_reward_checked(rew), jnp.int8),
                       path_kv=jnp.zeros((batch, config.path_length) + net.config.token_kv_shape,
@@ -201,14 +224,18 @@ def main(argv):
   print(f"# bench_search: paper-size model ({net.config.num_layers} layers, d={net.config.d_model},"
         f" token KV {net.config.token_kv_bytes()} B), K={config.num_samples},"
         f" D={config.path_length},"
-        f" root length {_ROOT_LENGTH.value}, {os.cpu_count()} CPUs, load average "
+        f" root length {_ROOT_LENGTH.value}, {os.cpu_count()} CPUs, "
+        f"{jax.local_device_count()} {jax.default_backend()} devices, load average "
         f"{os.getloadavg()[0]:.1f} at start", flush=True)
   rows = []
   for batch in batch_sizes:
     context, obs, rew = _root(net, params, batch, _ROOT_LENGTH.value)
+    mesh = mesh_for(batch, _DEVICES.value or jax.local_device_count())
     for num in budgets:
-      wall, sizes, depth = bench_ours(net, params, context, obs, rew, config, num, _REPEATS.value)
-      row = {"B": batch, "E": num, "ours_s": wall, "ours_rate": batch * num / wall,
+      wall, sizes, depth = bench_ours(net, params, context, obs, rew, config, num, _REPEATS.value,
+                                      mesh)
+      row = {"B": batch, "E": num, "devices": mesh.size, "ours_s": wall,
+             "ours_rate": batch * num / wall,
              "ours_step_ms": 1e3 * wall / num, "ours_bytes": sizes["per_expansion"],
              "depth": depth}
       print(f"ours  B={batch} E={num}: {row['ours_rate']:.0f} exp/s "
@@ -216,7 +243,8 @@ def main(argv):
       mctx_gb = batch * (num + 1) * mctx_node_bytes(net, config) / 2**30
       mctx_budgets = [int(e) for e in _MCTX_EXPANSIONS.value]
       if _MCTX.value and num in mctx_budgets and mctx_gb <= _MCTX_MAX_GB.value:
-        mwall, mbytes = bench_mctx(net, params, context, obs, rew, config, num, _REPEATS.value)
+        mwall, mbytes = bench_mctx(net, params, context, obs, rew, config, num, _REPEATS.value,
+                                   mesh)
         row.update(mctx_rate=batch * num / mwall, mctx_step_ms=1e3 * mwall / num,
                    mctx_bytes=mbytes)
         print(f"mctx  B={batch} E={num}: {row['mctx_rate']:.0f} sims/s", flush=True)
@@ -229,9 +257,9 @@ def main(argv):
 
 def markdown_table(rows, budgets) -> str:
   base = {r["B"]: r["ours_step_ms"] for r in rows if r["E"] == budgets[0]}
-  lines = ["| B | E | ours exp/s | ours ms/exp step | × step time vs E=" + str(budgets[0])
+  lines = ["| B | E | devices | ours exp/s | ours ms/exp step | × step time vs E=" + str(budgets[0])
            + " | bytes/expansion (ours) | mctx sims/s | mctx bytes/node | ours / mctx |",
-           "|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+           "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
   for r in rows:
     ratio = r["ours_step_ms"] / base[r["B"]] if r["B"] in base else float("nan")
     if "mctx_rate" in r:
@@ -239,7 +267,7 @@ def markdown_table(rows, budgets) -> str:
                    f"{r['ours_rate'] / r['mctx_rate']:.1f}×")
     else:
       mctx_cols = f"{r.get('mctx_skip', '–')} | – | –"
-    lines.append(f"| {r['B']} | {r['E']} | {r['ours_rate']:.0f} | {r['ours_step_ms']:.2f} | "
+    lines.append(f"| {r['B']} | {r['E']} | {r['devices']} | {r['ours_rate']:.0f} | {r['ours_step_ms']:.2f} | "
                  f"{ratio:.2f} | {r['ours_bytes']} | {mctx_cols} |")
   return "\n".join(lines)
 

@@ -9,6 +9,8 @@ and results.png. Rerunning with the same --output_dir resumes; other settings ar
 
 from __future__ import annotations
 
+import cpu_devices  # noqa: F401  (first: one XLA CPU device per core)
+
 from absl import app, flags
 
 from mbalchemy import env as aenv

@@ -40,16 +40,6 @@ def test_resume_equals_uninterrupted_and_mismatch_is_an_error(tmp_path):
     evaluation.run(str(tmp_path / "full"), _settings(seed=1), rows, progress=False)
 
 
-def test_batch_must_divide_over_devices(tmp_path):
-  import jax
-  from jax.sharding import Mesh
-  mesh = Mesh(np.asarray(jax.devices() * 1), ("data",))
-  settings = dict(_settings(), batch=4)
-  out = sweep.run_rows(str(tmp_path / "s"), settings, evaluation.baseline_rows()[:1], progress=False,
-                       mesh=mesh)
-  assert out["random_heuristic"]["n"] == 12
-
-
 _SHARDED_SWEEP = r"""
 import json, sys
 sys.path.insert(0, {root!r})
@@ -62,12 +52,13 @@ from mbalchemy.model import testing
 from mbalchemy import model as wm
 assert jax.device_count() == 4, jax.devices()
 net = wm.WorldModel(testing.tiny_config())
-params = testing.random_params(net)
+# Committed to one device, as restored checkpoints are.
+params = jax.device_put(testing.random_params(net), jax.devices()[0])
 env_params = levels.make_params()
 rows = [sweep.Row("learned", planner.learned_planner(net, search.SearchConfig(max_depth=4), 6), params, {{}}),
         sweep.Row("oracle", planner.oracle_planner(env_params, search.SearchConfig(), 6), None, {{}})]
 settings = dict(evaluation_set=True, first=8, episodes=None,
-                level="perceptual_mapping_randomized_with_random_bottleneck", seed=3, batch=8)
+                level="perceptual_mapping_randomized_with_random_bottleneck", seed=3, batch=6)  # chunks of 6 and 2: padded to 8 on 4 devices
 out = {{}}
 for n in (1, 4):
   mesh = Mesh(np.asarray(jax.devices()[:n]), ("data",))
@@ -78,7 +69,8 @@ print(json.dumps(out))
 
 
 def test_sweep_on_four_devices_equals_one_device(tmp_path):
-  """Episodes sharded over 4 fake CPU devices (shard_map) give the same returns as 1 device."""
+  """Episodes split over 4 fake CPU devices (shard_map; chunks padded to a multiple of 4)
+  give the same returns as 1 device."""
   import subprocess
   import sys
   root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))

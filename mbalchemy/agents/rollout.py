@@ -40,8 +40,10 @@ def rollout(policy: Policy, key: chex.PRNGKey, states: alchemy.EnvState,
             env_params: EnvParams, policy_params=None, mesh: Mesh | None = None) -> EpisodeResults:
   """Plays a batch of episodes from their initial states to the end.
 
-  Episode b's randomness depends only on (key, b, B): all per-episode keys are
-  drawn up front, so the episodes can be split over devices.
+  All per-episode keys are drawn up front (`jax.random.split`, whose i-th key
+  does not depend on the count under JAX's default partitionable threefry), so
+  episode b's randomness depends only on (key, b): the episodes can be split
+  over devices or padded without changing any result.
 
   Args:
     policy: the `Policy` (static: each policy compiles once).

@@ -2,7 +2,7 @@
 
 A sweep evaluates several *rows* (an agent at a budget: a planner at E
 expansions, a baseline) on the same episodes. Episodes are processed in
-chunks of `batch` (sharded over all local devices); each finished chunk is
+chunks of `batch` (split over all local devices); each finished chunk is
 written atomically to `<output_dir>/chunks/<row>/<start>.json`, so a killed
 sweep loses no finished chunk and a rerun with the same output directory
 resumes. The settings are pinned in `<output_dir>/settings.json`: a rerun
@@ -93,9 +93,11 @@ def run_rows(output_dir: str, settings: dict, rows: list[Row], *, progress: bool
   env_params, chemistry, items = episodes_from_settings(settings)
   n, batch = int(items.stones.shape[0]), settings["batch"]
   mesh = mesh or Mesh(np.asarray(jax.devices()), ("data",))
-  if batch % mesh.size:
-    raise ValueError(f"batch={batch} must be divisible by the number of devices ({mesh.size})")
-  sharding = NamedSharding(mesh, P("data"))
+  # Chunks are padded to a multiple of the device count; the padding is dropped. Episode
+  # b's keys do not depend on the padded size (`rollout`), so neither do the results.
+  padded_batch = -(-batch // mesh.size) * mesh.size
+  sharding = NamedSharding(mesh, P(mesh.axis_names))
+  replicated = NamedSharding(mesh, P())
   reset = jax.jit(jax.vmap(aenv.reset_fixed, in_axes=(0, 0, None)), static_argnums=2)
   computed, results = 0, {}
   for row in rows:
@@ -112,7 +114,7 @@ def run_rows(output_dir: str, settings: dict, rows: list[Row], *, progress: bool
         stop = min(start + batch, n)
         take = lambda tree: jax.tree.map(lambda x: np.asarray(x)[start:stop], tree)
         chem, its = take(chemistry), take(items)
-        pad = batch - (stop - start)  # Pad the last chunk to the sharded batch size.
+        pad = padded_batch - (stop - start)
         if pad:
           chem, its = (jax.tree.map(lambda x: np.concatenate([x, x[:1].repeat(pad, 0)]), t)
                        for t in (chem, its))
@@ -120,8 +122,11 @@ def run_rows(output_dir: str, settings: dict, rows: list[Row], *, progress: bool
         key = jax.random.fold_in(jax.random.fold_in(jax.random.key(settings["seed"]),
                                                     zlib.crc32(row.name.encode())), start)
         t0 = time.perf_counter()
-        res = jax.device_get(rollout(row.policy, key, states, env_params, row.policy_params,
-                                          mesh=mesh))
+        # Key and parameters replicated on the mesh (restored parameters are committed to
+        # one device, which jit refuses to mix with the sharded states).
+        key, policy_params = jax.device_put((key, row.policy_params), replicated)
+        res = jax.device_get(rollout(row.policy, key, states, env_params, policy_params,
+                                     mesh=mesh))
         chunk = {"start": start, "trial_returns": np.asarray(res.trial_returns)[:stop - start].tolist(),
                  "wall_s": time.perf_counter() - t0}
         os.makedirs(os.path.dirname(path), exist_ok=True)
