@@ -6,6 +6,7 @@ import jax
 import jax.numpy as jnp
 from jax.extend import core as jex_core
 import numpy as np
+import pytest
 
 from mbalchemy import agents
 from mbalchemy import env as aenv
@@ -133,7 +134,26 @@ def test_one_model_call_per_expansion_for_the_batch():
             walk(inner, loops + (eqn.primitive.name,))
 
   walk(jaxpr.jaxpr, ())
-  assert sorted(found) == [((), (batch, EMBED_IN)), (("scan",), (batch, 1, EMBED_IN))], found
+  # The root-capacity switch stays a real branch (t is shared): each of its 4 branches
+  # holds one search loop; had it become a select, there would be no "cond".
+  expected = [((), (batch, EMBED_IN))] + [(("cond", "scan"), (batch, 1, EMBED_IN))] * 4
+  assert sorted(found) == expected, found
+
+
+def test_root_buckets_do_not_change_play():
+  """Searching on the history cut to its bucket's capacity plays exactly as searching on
+  the full 200-slot context (1 bucket), episode after episode."""
+  params = testing.random_params(NET, seed=5)
+  one_bucket = planner.learned_planner(NET, S.SearchConfig(max_depth=3), 4, root_buckets=1)
+  states = _states(2)
+  _, rew4, act4, _ = _play_jit(POLICY, params, jax.random.key(2), states, jnp.arange(2))
+  _, rew1, act1, _ = _play_jit(one_bucket, params, jax.random.key(2), states, jnp.arange(2))
+  np.testing.assert_array_equal(act4, act1)
+  np.testing.assert_array_equal(rew4, rew1)
+  assert planner.root_capacities(4) == (50, 100, 150, 200)
+  assert planner.root_capacities(3) == (67, 134, 200)
+  with pytest.raises(ValueError, match="root_buckets=0"):
+    planner.learned_planner(NET, S.SearchConfig(max_depth=3), 4, root_buckets=0)
 
 
 def test_oracle_planner_beats_uniform_random():

@@ -69,10 +69,17 @@ def _check(search_config, num_expansions, who):
                      f"expected the episode length {C.EPISODE_LENGTH}.")
 
 
+def root_capacities(num_buckets: int, episode_length: int = C.EPISODE_LENGTH) -> tuple[int, ...]:
+  """Root-context capacities of `learned_planner`'s buckets: ceil(i L / n), i = 1..n."""
+  if not isinstance(num_buckets, int) or not 1 <= num_buckets <= episode_length:
+    raise ValueError(f"root_buckets={num_buckets!r}; expected an int in 1..{episode_length}.")
+  return tuple(-(-i * episode_length // num_buckets) for i in range(1, num_buckets + 1))
+
+
 @functools.lru_cache(maxsize=None)
 def learned_planner(net: WorldModel, search_config: SearchConfig = SearchConfig(
     max_depth=learned.DEFAULT_MAX_DEPTH), num_expansions: int = 100,
-                    distinct_only: bool = True) -> Policy:
+                    distinct_only: bool = True, root_buckets: int = 4) -> Policy:
   """The tree-search agent with the learned world model (paper §2.4).
 
   Cached: equal arguments give the same `Policy`, so rollouts compile once.
@@ -85,12 +92,21 @@ def learned_planner(net: WorldModel, search_config: SearchConfig = SearchConfig(
     num_expansions: expansions per real step (static).
     distinct_only: search only `mbalchemy.env.actions.distinct_actions` (default;
       False searches all 40 actions, as the paper's Algorithm 1 is printed).
+    root_buckets: n (static). Every expansion's attention reads the whole root
+      context, so at step t the search runs on the history cut to the smallest
+      of n capacities ceil(i * 200 / n) that holds its t tokens (one
+      `lax.switch` branch per capacity, chosen by the step counter, which the
+      rollout shares across episodes: a real branch, not a select). n = 4
+      reads 125 of 200 slots on average; 1 reads all 200 at every step. The
+      results do not depend on n (up to float rounding); compilation grows
+      with n.
 
   Returns:
     A `Policy` named "learned_planner_{num_expansions}".
   """
   _check(search_config, num_expansions, "learned_planner")
   model = learned.learned_model(net, search_config.episode_length, distinct_only)
+  capacities = root_capacities(root_buckets)
 
   def init(params, key, env_params):
     del params, key, env_params
@@ -107,10 +123,17 @@ def learned_planner(net: WorldModel, search_config: SearchConfig = SearchConfig(
     history = jax.tree.map(lambda new, old: jnp.where(t > 0, new, old), grown, state.history)
     obs_ids = enc.encode_obs(obs)[0].astype(jnp.int8)
     reward_id = enc.encode_reward(reward)[0].astype(jnp.int8)
-    root = learned.learned_root(jax.tree.map(lambda x: x[None], history), obs_ids[None],
-                                reward_id[None])
-    out = run_search(params, key, root, model, search_config, num_expansions)
-    action = out.action[0]
+
+    def plan(capacity, history):
+      context = learned.truncate_root(jax.tree.map(lambda x: x[None], history), capacity)
+      root = learned.learned_root(context, obs_ids[None], reward_id[None])
+      return run_search(params, key, root, model, search_config, num_expansions).action[0]
+
+    if len(capacities) == 1:
+      action = plan(capacities[0], history)
+    else:  # The history holds t tokens: the first capacity >= t.
+      bucket = jnp.sum(jnp.asarray(capacities) < t)
+      action = jax.lax.switch(bucket, [functools.partial(plan, c) for c in capacities], history)
     return action, PlannerState(history=history, prev_obs=obs_ids, prev_reward=reward_id,
                                 prev_action=action)
 

@@ -26,6 +26,7 @@ from mbalchemy.search.learned import learned_root
 from mbalchemy.search.learned import merge_codes
 from mbalchemy.search.learned import root_context
 from mbalchemy.search.learned import tree_step
+from mbalchemy.search.learned import truncate_root
 from mbalchemy.search.oracle import oracle_model
 from mbalchemy.search.oracle import oracle_root
 from mbalchemy.search.protocol import Expansion
@@ -73,4 +74,5 @@ __all__ = (
     "sharded_search",
     "toy_model",
     "tree_step",
+    "truncate_root",
 )

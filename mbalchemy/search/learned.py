@@ -177,6 +177,21 @@ def root_context(cache: inference.KVCache) -> RootContext:
                      length=jnp.asarray(cache.length, jnp.int32))
 
 
+def truncate_root(context: RootContext, capacity: int) -> RootContext:
+  """The first `capacity` (static) token slots of a root context (any batch shape).
+
+  The attention of every expansion reads the root context's whole capacity, so
+  a search from a history of t tokens reads less with a capacity just >= t
+  (`mbalchemy.agents.learned_planner` picks one of a few capacities per step).
+  The caller guarantees length <= capacity: later tokens are dropped.
+  """
+  if not 1 <= capacity <= context.keys[0].shape[-2]:
+    raise ValueError(f"truncate_root: capacity={capacity}; expected 1..{context.keys[0].shape[-2]}.")
+  cut = lambda x: x[..., :capacity, :]
+  return RootContext(keys=tuple(map(cut, context.keys)), values=tuple(map(cut, context.values)),
+                     length=jnp.minimum(context.length, capacity))
+
+
 def learned_root(context, obs, reward) -> protocol.Root:
   """`Root` of B real histories for `learned_model`.
 
