@@ -3,13 +3,16 @@
   python experiments/bench_search.py                       # B = 1, 16, 64; E = 100, 1250
   python experiments/bench_search.py --batch_sizes=1,16,64,250 --expansions=100,1250
   python experiments/bench_search.py --nomctx --batch_sizes=16 --expansions=100
+  python experiments/bench_search.py --root_capacity=125    # the planner's 4 root buckets
 
 For each batch size B (searches in lockstep) and budget E (expansions per
 search), with the paper-size Transformer (random weights), K = 3 and a root
-history of --root_length tokens (cache padded to 200):
+history of --root_length tokens (cache padded to --root_capacity slots). The B
+searches are split over the local devices (`--devices`; on CPU,
+`cpu_devices` makes one device per core), ours and mctx alike:
 
-* ours: `mbalchemy.search.search` with `learned_model` (each chance node stores
-  its token's KV; attention over root cache + gathered ancestors);
+* ours: `mbalchemy.search.sharded_search` with `learned_model` (each chance node
+  stores its token's KV; attention over root cache + gathered ancestors);
 * mctx: `mctx.stochastic_muzero_policy` with the same model and E simulations.
   mctx's recurrent functions only see a node's own embedding, so the embedding
   must carry the KVs of the whole path (D tokens) and every node stores it (twice:
@@ -51,6 +54,10 @@ _BATCH_SIZES = flags.DEFINE_list("batch_sizes", ["1", "16", "64"], "Batch sizes 
 _EXPANSIONS = flags.DEFINE_list("expansions", ["100", "1250"], "Expansions per search E.")
 _ROOT_LENGTH = flags.DEFINE_integer("root_length", 100, "Tokens in the root history (< 200).",
                                     lower_bound=0, upper_bound=constants.EPISODE_LENGTH - 1)
+_ROOT_CAPACITY = flags.DEFINE_integer(
+    "root_capacity", constants.EPISODE_LENGTH, "Slots of the root context the attention reads "
+    "(`search.truncate_root`); the planner's 4 root buckets read 125 on average over an "
+    "episode, 1 bucket reads 200.", lower_bound=1, upper_bound=constants.EPISODE_LENGTH)
 _MAX_DEPTH = flags.DEFINE_integer("max_depth", learned.DEFAULT_MAX_DEPTH, "Path length D.")
 _MCTX = flags.DEFINE_bool("mctx", True, "Also run mctx.stochastic_muzero_policy.")
 _MCTX_EXPANSIONS = flags.DEFINE_list(
@@ -216,6 +223,9 @@ def bench_mctx(net, params, context, obs, rew, config, num_expansions, repeats, 
 def main(argv):
   if len(argv) > 1:
     raise app.UsageError(f"unexpected arguments: {argv[1:]}")
+  if _ROOT_LENGTH.value > _ROOT_CAPACITY.value:
+    raise app.UsageError(f"--root_length={_ROOT_LENGTH.value} exceeds --root_capacity="
+                         f"{_ROOT_CAPACITY.value}")
   batch_sizes = [int(b) for b in _BATCH_SIZES.value]
   budgets = sorted(int(e) for e in _EXPANSIONS.value)
   net = wm.WorldModel(wm.ModelConfig(dtype=_DTYPE.value))
@@ -224,12 +234,13 @@ def main(argv):
   print(f"# bench_search: paper-size model ({net.config.num_layers} layers, d={net.config.d_model},"
         f" token KV {net.config.token_kv_bytes()} B), K={config.num_samples},"
         f" D={config.path_length},"
-        f" root length {_ROOT_LENGTH.value}, {os.cpu_count()} CPUs, "
+        f" root length {_ROOT_LENGTH.value} (capacity {_ROOT_CAPACITY.value}), {os.cpu_count()} CPUs, "
         f"{jax.local_device_count()} {jax.default_backend()} devices, load average "
         f"{os.getloadavg()[0]:.1f} at start", flush=True)
   rows = []
   for batch in batch_sizes:
     context, obs, rew = _root(net, params, batch, _ROOT_LENGTH.value)
+    context = learned.truncate_root(context, _ROOT_CAPACITY.value)  # ours and mctx alike
     mesh = mesh_for(batch, _DEVICES.value or jax.local_device_count())
     for num in budgets:
       wall, sizes, depth = bench_ours(net, params, context, obs, rew, config, num, _REPEATS.value,
