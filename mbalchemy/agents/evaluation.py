@@ -45,6 +45,11 @@ def planner_rows(expansions, search_config, *, checkpoint: str | None, checkpoin
   return rows
 
 
+def _learned_depth(settings) -> int:
+  from mbalchemy.search import learned  # Lazy, as in planner_rows.
+  return (settings.get("search") or {}).get("max_depth") or learned.DEFAULT_MAX_DEPTH
+
+
 def baseline_rows():
   return [
       sweep.Row("random_heuristic", random_heuristic, None,
@@ -63,8 +68,12 @@ def run(output_dir: str, settings: dict, rows, *, progress=True, stop_after_chun
   episodes = (f"evaluation set, first {settings.get('first') or 1000}" if settings["evaluation_set"]
               else f"{settings['episodes']} random episodes of {settings['level']}")
   table_rows = [dict(r, trial_returns=None) for r in results.values()]
+  # The restored "path@step" of the learned rows (settings may say "latest": None).
+  ckpts = sorted({r["checkpoint"] for r in results.values() if r.get("checkpoint")})
   caption = (f"Mean episode return ± s.e. on {episodes}; seed {settings['seed']}; "
-             f"checkpoint {settings.get('checkpoint') or '–'}; search {settings.get('search')}; "
+             f"checkpoint {', '.join(ckpts) or '–'}; search {settings.get('search')}"
+             + (" (learned model: max_depth "
+                f"{_learned_depth(settings)})" if ckpts else "") + "; "
              f"distinct actions only: {settings.get('distinct_actions', False)}.")
   md = report.table1_markdown(table_rows, caption)
   serialisable = {name: {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in r.items()}
@@ -80,9 +89,8 @@ def run(output_dir: str, settings: dict, rows, *, progress=True, stop_after_chun
       series.setdefault(label, []).append(r)
   base = [{"label": r["label"], "mean": r["mean"], "se": r["se"]} for r in results.values()
           if r["kind"] == "baseline"]
-  ckpt = settings.get("checkpoint")
   title = (f"{episodes}, seed {settings['seed']}"
-           + (f", model {os.path.basename(ckpt)}@{settings.get('checkpoint_step')}" if ckpt else ""))
+           + "".join(f", model {os.path.basename(c)}" for c in ckpts))
   report.plot_sweep(os.path.join(output_dir, "results.png"), series, base, title)
   return results
 

@@ -126,8 +126,9 @@ class ObsHead(nn.Module):
     """GRU input rows per (dimension, local id of the previous dimension): [39, V, 3G].
 
     Row [i, v] = gru_input[global id of value v of dimension i - 1]; dimension 0
-    reads the start row at v = 0 (the only slot it uses). Padded slots repeat a
-    valid row (never selected: padded ids are never drawn or valid).
+    reads the start row at v = 0 (the only slot it uses). Slots beyond a
+    dimension's vocabulary hold unrelated rows, never read: such ids are never
+    drawn, and invalid teacher-forcing ids poison the logits instead.
     """
     rows = jnp.minimum(jnp.asarray(enc.OBS_OFFSETS)[:-1, None] + jnp.arange(enc.MAX_VOCAB),
                        START_ID - 1)  # [38, V]

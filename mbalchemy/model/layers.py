@@ -155,10 +155,7 @@ class TransformerLayer(nn.Module):
     scale = 1.0 / math.sqrt(self.config.head_dim)
     low = jnp.finfo(jnp.float32).min
     num_root = root_k.shape[-2]
-    # Multiply-and-reduce rather than a dot: with the searches vmapped, a batched dot would
-    # be one tiny matrix-vector product per (search, head); this is one fused pass over
-    # the memory-bound root cache.
-    logits_root = jnp.sum(q[:, None, :] * root_k.astype(q.dtype), axis=-1).astype(jnp.float32)
+    logits_root = jnp.einsum("hd,hld->hl", q, root_k.astype(q.dtype)).astype(jnp.float32)
     logits_root = jnp.where(root_mask, logits_root * scale, low)  # [H, L]
     anc_k = ancestor_kv[:, 0].astype(q.dtype)  # [N, H, Dh]
     # Zeroed where masked: 0 * (NaN garbage) would not be 0.
@@ -168,7 +165,7 @@ class TransformerLayer(nn.Module):
     logit_self = jnp.einsum("hd,hd->h", q, k).astype(jnp.float32) * scale  # [H]
     logits = jnp.concatenate([logits_root, logits_anc, logit_self[:, None]], axis=-1)
     probs = _softmax_f32(logits).astype(v.dtype)
-    mixed = (jnp.sum(probs[:, :num_root, None] * root_v.astype(v.dtype), axis=1)
+    mixed = (jnp.einsum("hl,hld->hd", probs[:, :num_root], root_v.astype(v.dtype))
              + jnp.einsum("hn,nhd->hd", probs[:, num_root:-1], anc_v)
              + probs[:, -1:] * v)  # [H, Dh]
     y = self._finish(x_D, self.out(mixed), deterministic=True)
