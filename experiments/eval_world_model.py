@@ -29,6 +29,7 @@ PAPER = {"total": 1.31, "chemistry": 0.066}
 def main(argv):
   if len(argv) > 1:
     raise app.UsageError(f"unexpected arguments: {argv[1:]}")
+  train.quiet_checkpoint_logs()
   with open(os.path.join(_WORKDIR.value, train.loop.CONFIG_FILE)) as f:
     config = ml_collections.ConfigDict(json.load(f))
   net, params, step = train.restore_params(_WORKDIR.value, config, _STEP.value)

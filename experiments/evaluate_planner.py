@@ -14,7 +14,7 @@ import cpu_devices  # noqa: F401  (first: one XLA CPU device per core)
 from absl import app, flags
 
 from mbalchemy import env as aenv
-from mbalchemy import search
+from mbalchemy import search, train
 from mbalchemy.agents import evaluation
 
 _CHECKPOINT = flags.DEFINE_string("checkpoint", None, "Training workdir of the world model "
@@ -57,6 +57,7 @@ def parse_expansions(values) -> list[int]:
 def main(argv):
   if len(argv) > 1:
     raise app.UsageError(f"unexpected arguments: {argv[1:]}")
+  train.quiet_checkpoint_logs()
   expansions = parse_expansions(_EXPANSIONS.value)
   config = search.SearchConfig(num_samples=_K.value, discount=_GAMMA.value, c1=_C1.value, c2=_C2.value,
                                temperature=_TEMPERATURE.value, q_transform=_Q_TRANSFORM.value)

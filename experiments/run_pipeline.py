@@ -35,6 +35,7 @@ _SEED = flags.DEFINE_integer("seed", 0, "Evaluation seed.")
 def main(argv):
   if len(argv) > 1:
     raise app.UsageError(f"unexpected arguments: {argv[1:]}")
+  train.quiet_checkpoint_logs()
   config, workdir = _CONFIG.value, _WORKDIR.value
   t0 = time.perf_counter()
   print(f"[1/3] data: {config.data.num_episodes or 'infinite'} uniform-random episodes of "

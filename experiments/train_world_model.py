@@ -27,6 +27,7 @@ _WORKDIR = flags.DEFINE_string("workdir", None, "Run directory (created; resumed
 def main(argv):
   if len(argv) > 1:
     raise app.UsageError(f"unexpected arguments: {argv[1:]}")
+  train.quiet_checkpoint_logs()
   logging.info("devices: %s", jax.devices())
   try:
     state = train.train(_CONFIG.value, _WORKDIR.value)
