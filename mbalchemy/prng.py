@@ -16,6 +16,8 @@ this repository (`tests/test_model_sampling.py`, `tests/test_prng.py`).
 
 from __future__ import annotations
 
+import math
+
 import chex
 import jax
 import jax.numpy as jnp
@@ -70,10 +72,7 @@ def bits_to_uniform(bits: chex.Array) -> chex.Array:
 
 def uniforms(key: chex.PRNGKey, shape: tuple[int, ...]) -> chex.Array:
   """float32 `shape` uniforms in [0, 1) from one (unbatched) key, by `hash_bits`."""
-  size = 1
-  for n in shape:
-    size *= n
-  counters = jnp.reshape(jnp.arange(size, dtype=jnp.uint32), shape)
+  counters = jnp.reshape(jnp.arange(math.prod(shape), dtype=jnp.uint32), shape)
   return bits_to_uniform(hash_bits(key_words(key), counters))
 
 

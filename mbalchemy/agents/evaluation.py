@@ -35,7 +35,8 @@ def planner_rows(expansions, search_config, *, checkpoint: str | None, checkpoin
                             params,
                             {"label": f"Ours, learned model (# expansions {e:,})", "expansions": e,
                              "paper_row": True, "kind": "planner",
-                             "checkpoint": f"{os.path.abspath(checkpoint)}@{step}"}))
+                             "checkpoint": f"{os.path.abspath(checkpoint)}@{step}",
+                             "max_depth": learned_config.max_depth}))
   if oracle_planner:
     for e in expansions:
       rows.append(sweep.Row(f"oracle_planner_{e}", planner.oracle_planner(env_params, search_config, e,
@@ -43,11 +44,6 @@ def planner_rows(expansions, search_config, *, checkpoint: str | None, checkpoin
                             None, {"label": f"Oracle-model planner (# expansions {e:,})",
                                    "expansions": e, "kind": "oracle_planner"}))
   return rows
-
-
-def _learned_depth(settings) -> int:
-  from mbalchemy.search import learned  # Lazy, as in planner_rows.
-  return (settings.get("search") or {}).get("max_depth") or learned.DEFAULT_MAX_DEPTH
 
 
 def baseline_rows():
@@ -69,11 +65,13 @@ def run(output_dir: str, settings: dict, rows, *, progress=True, stop_after_chun
               else f"{settings['episodes']} random episodes of {settings['level']}")
   table_rows = [dict(r, trial_returns=None) for r in results.values()]
   # The restored "path@step" of the learned rows (settings may say "latest": None).
-  ckpts = sorted({r["checkpoint"] for r in results.values() if r.get("checkpoint")})
+  learned = [r for r in results.values() if r.get("checkpoint")]
+  ckpts = sorted({r["checkpoint"] for r in learned})
+  depths = sorted({r["max_depth"] for r in learned})
   caption = (f"Mean episode return ± s.e. on {episodes}; seed {settings['seed']}; "
              f"checkpoint {', '.join(ckpts) or '–'}; search {settings.get('search')}"
-             + (" (learned model: max_depth "
-                f"{_learned_depth(settings)})" if ckpts else "") + "; "
+             + (f" (learned model: max_depth {', '.join(map(str, depths))})" if learned else "")
+             + "; "
              f"distinct actions only: {settings.get('distinct_actions', False)}.")
   md = report.table1_markdown(table_rows, caption)
   serialisable = {name: {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in r.items()}

@@ -62,8 +62,8 @@ def rollout(policy: Policy, key: chex.PRNGKey, states: alchemy.EnvState,
   batch = states.t.shape[0]
   k_init, k_run = jax.random.split(key)
   init_keys = jax.random.split(k_init, batch)
-  step_keys = jax.vmap(lambda t: jax.random.split(jax.random.fold_in(k_run, t), batch),
-                       out_axes=1)(jnp.arange(C.EPISODE_LENGTH))  # [B, 200]
+  step_keys = jax.vmap(lambda t: jax.random.split(jax.random.fold_in(k_run, t), batch))(
+      jnp.arange(C.EPISODE_LENGTH))  # [200, B]
   play = functools.partial(_play, policy, env_params)
   if mesh is not None and mesh.size > 1:
     if batch % mesh.size:
@@ -72,13 +72,14 @@ def rollout(policy: Policy, key: chex.PRNGKey, states: alchemy.EnvState,
     episodes = P(mesh.axis_names)
     # check_vma=False: the policies' loops start from device-invariant carries (e.g. a
     # fresh tree) that become per-device; no collective is ever needed.
-    play = jax.shard_map(play, mesh=mesh, in_specs=(P(), episodes, episodes, episodes),
+    play = jax.shard_map(play, mesh=mesh,
+                         in_specs=(P(), episodes, P(None, mesh.axis_names), episodes),
                          out_specs=episodes, check_vma=False)
   return play(policy_params, init_keys, step_keys, states)
 
 
 def _play(policy, env_params, policy_params, init_keys, step_keys, states) -> EpisodeResults:
-  """`rollout`'s body on (a shard of) the batch; keys `[B]` and `[B, 200]`."""
+  """`rollout`'s body on (a shard of) the batch; keys `[B]` and `[200, B]`."""
   batch = states.t.shape[0]
   agent_states = jax.vmap(policy.init, in_axes=(None, 0, None))(policy_params, init_keys,
                                                                  env_params)
@@ -97,7 +98,7 @@ def _play(policy, env_params, policy_params, init_keys, step_keys, states) -> Ep
 
   init = (states, agent_states, obs, jnp.zeros(batch, jnp.float32),
           jnp.zeros((batch, C.NUM_TRIALS), jnp.float32))
-  xs = (jnp.arange(C.EPISODE_LENGTH), jnp.swapaxes(step_keys, 0, 1))
+  xs = (jnp.arange(C.EPISODE_LENGTH), step_keys)
   (_, _, _, _, trial_returns), actions = jax.lax.scan(body, init, xs)
   return EpisodeResults(trial_returns=trial_returns, actions=actions.T)
 

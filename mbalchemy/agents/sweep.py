@@ -101,6 +101,9 @@ def run_rows(output_dir: str, settings: dict, rows: list[Row], *, progress: bool
   reset = jax.jit(jax.vmap(aenv.reset_fixed, in_axes=(0, 0, None)), static_argnums=2)
   computed, results = 0, {}
   for row in rows:
+    # Replicated on the mesh once per row (restored parameters are committed to one device,
+    # which jit refuses to mix with the sharded states).
+    policy_params = jax.device_put(row.policy_params, replicated)
     trial_returns, wall = [], 0.0
     starts = list(range(0, n, batch))
     for start in tqdm.tqdm(starts, desc=row.name, unit="chunk", disable=not progress):
@@ -122,10 +125,8 @@ def run_rows(output_dir: str, settings: dict, rows: list[Row], *, progress: bool
         key = jax.random.fold_in(jax.random.fold_in(jax.random.key(settings["seed"]),
                                                     zlib.crc32(row.name.encode())), start)
         t0 = time.perf_counter()
-        # Key and parameters replicated on the mesh (restored parameters are committed to
-        # one device, which jit refuses to mix with the sharded states).
-        key, policy_params = jax.device_put((key, row.policy_params), replicated)
-        res = jax.device_get(rollout(row.policy, key, states, env_params, policy_params,
+        res = jax.device_get(rollout(row.policy, jax.device_put(key, replicated), states,
+                                     env_params, policy_params,
                                      mesh=mesh))
         chunk = {"start": start, "trial_returns": np.asarray(res.trial_returns)[:stop - start].tolist(),
                  "wall_s": time.perf_counter() - t0}

@@ -115,21 +115,9 @@ class TransformerLayer(nn.Module):
       y: [D] output token.
       token_kv: [2, H, Dh] this token's key and value in this layer.
     """
-    u = self._attn_input(x_D)
-    q, k, v = self.query(u), self.key(u), self.value(u)  # [H, Dh]
-    scale = 1.0 / math.sqrt(self.config.head_dim)
-    ctx_k = context_kv[:, 0].astype(q.dtype)  # [L, H, Dh]
-    # Zeroed where masked: probs there are 0, but 0 * (NaN or inf garbage) would not be.
-    ctx_v = jnp.where(context_mask[:, None, None], context_kv[:, 1].astype(v.dtype), 0)
-    logits_ctx = jnp.einsum("hd,lhd->hl", q, ctx_k).astype(jnp.float32) * scale  # [H, L]
-    logits_ctx = jnp.where(context_mask, logits_ctx, jnp.finfo(jnp.float32).min)
-    logit_self = jnp.einsum("hd,hd->h", q, k).astype(jnp.float32) * scale  # [H]
-    probs = _softmax_f32(jnp.concatenate([logits_ctx, logit_self[:, None]], axis=-1))
-    probs = probs.astype(v.dtype)
-    mixed = jnp.einsum("hl,lhd->hd", probs[:, :-1], ctx_v) + probs[:, -1:] * v  # [H, Dh]
-    y = self._finish(x_D, self.out(mixed), deterministic=True)
-    return y, jnp.stack([k, v], axis=0)
-
+    c = self.config
+    empty = jnp.zeros((c.num_heads, 0, c.head_dim), x_D.dtype)
+    return self.step_split(x_D, empty, empty, jnp.zeros((0,), bool), context_kv, context_mask)
 
   def step_split(self, x_D: jax.Array, root_k: jax.Array, root_v: jax.Array,
                  root_mask: jax.Array, ancestor_kv: jax.Array,
