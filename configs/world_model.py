@@ -27,10 +27,14 @@ def get_config(preset: str = "smoke") -> ml_collections.ConfigDict:
       log_every=100, eval_every=10_000, eval_episodes=1000, eval_batch_size=50,
       checkpoint_every=5_000, keep_checkpoints=3))
   if preset == "cpu":
-    # About one hour on 2 CPU cores (~0.4 s/step): the paper's heads (GRU hidden 32) on a
-    # narrower, 2-layer Transformer, small batches, a higher learning rate with warmup.
-    c.model.update(num_layers=2, d_model=64, num_heads=4, mlp_dim=128, head_mlp_dim=128)
-    c.train.update(batch_size=16, num_steps=8_000, learning_rate=1e-3, warmup_steps=200,
+    # About 1.7 hours on 2 CPU cores (run with two XLA CPU devices, BUILD.md): the paper's
+    # depth and heads (GRU hidden 32) on a narrower Transformer, small batches, a higher
+    # learning rate with warmup, and no dropout (a run sees < 1/3 of the 10^6 episodes once,
+    # so there is nothing to regularise; dropout 0.1 cost the 64-wide model 0.4 nats of
+    # training loss). History of this preset: BUILD.md.
+    c.model.update(num_layers=3, d_model=128, num_heads=4, mlp_dim=256, head_mlp_dim=256,
+                   dropout_rate=0.0)
+    c.train.update(batch_size=16, num_steps=10_000, learning_rate=1e-3, warmup_steps=500,
                    grad_clip=1.0, log_every=50, eval_every=1_000, eval_episodes=200,
                    checkpoint_every=500)
   elif preset == "smoke":

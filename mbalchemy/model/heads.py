@@ -29,7 +29,7 @@ import flax.linen as nn
 from mbalchemy import prng
 from mbalchemy.model import encoding as enc
 from mbalchemy.model.config import ModelConfig
-from mbalchemy.model.layers import gru_cell
+from mbalchemy.model.gru import gru_cell, gru_scan, split_gates
 
 START_ID = enc.OBS_VOCAB_TOTAL  # Global id of the GRU's start input (row 165).
 _LOGIT_MASK = jnp.asarray(enc.OBS_VOCAB_MASK)  # [39, V]
@@ -106,19 +106,16 @@ class ObsHead(nn.Module):
     prev = jnp.concatenate([start, jnp.where(valid, next_obs_ids[..., :-1], 0)], axis=-1)
     poison = jnp.concatenate([jnp.zeros(start.shape, jnp.float32),
                               jnp.where(valid, 0.0, jnp.nan)], axis=-1)
-    # A one-hot contraction with the per-dimension table: equal to gru_input[global id of
-    # prev], but its gradient is dense (a gather over [..., 39] indices back-propagates as
-    # a slow scatter).
-    table = self._input_table()
-    onehot = jax.nn.one_hot(prev, enc.MAX_VOCAB, dtype=table.dtype)
-    x_proj = jnp.einsum("...dv,dvg->...dg", onehot, table) + poison[..., None]  # [..., 39, 3G]
-    w_h, b_h = self.gru_w_h, self.gru_b_h
-
-    def body(s, xp):
-      s = gru_cell(s, xp, w_h, b_h)
-      return s, s
-
-    _, states = jax.lax.scan(body, s0, jnp.moveaxis(x_proj, -2, 0))  # [39, ..., G]
+    # One one-hot contraction per gate with the per-dimension table: equal to
+    # gru_input[global id of prev], but its gradient is dense (a gather over [..., 39]
+    # indices back-propagates as a slow scatter). Dimension-major [39, ..., G] for the scan.
+    onehot = jax.nn.one_hot(prev, enc.MAX_VOCAB, dtype=self.gru_input.dtype)
+    poison = jnp.moveaxis(poison, -1, 0)[..., None]  # [39, ..., 1]
+    x_gates = tuple(jnp.einsum("...dv,dvg->d...g", onehot, t) + poison
+                    for t in split_gates(self._input_table()))  # 3 x [39, ..., G]
+    x_gates = tuple(x.astype(s0.dtype) for x in x_gates)
+    states = gru_scan(s0, x_gates, self.gru_w_h.astype(s0.dtype),
+                      self.gru_b_h.astype(s0.dtype))  # [39, ..., G]
     gru_logits = jnp.einsum("d...g,dgv->...dv", states, self.readout_w) + self.readout_b
     return mask_logits(base + gru_logits)
 
@@ -155,16 +152,16 @@ class ObsHead(nn.Module):
 
     def body(carry, xs):
       s, prev = carry  # [K, G], int32[K] local id of the previous dimension
-      u_d, base_d, rw_d, rb_d, table_d = xs
+      u_d, base_d, rw_d, rb_d, tables_d = xs
       # A one-hot product, not table_d[prev]: XLA CPU gathers are slow inside loops.
-      x_proj = jax.nn.one_hot(prev, enc.MAX_VOCAB, dtype=table_d.dtype) @ table_d
-      s = gru_cell(s, x_proj, w_h, b_h)
+      onehot = jax.nn.one_hot(prev, enc.MAX_VOCAB, dtype=tables_d[0].dtype)
+      s = gru_cell(s, tuple(onehot @ t for t in tables_d), w_h, b_h)
       ids = prng.categorical(base_d + s @ rw_d + rb_d, u_d)  # [K]
       return (s, ids), ids
 
     num_samples = u.shape[1]
     carry0 = (jnp.broadcast_to(s0, (num_samples,) + s0.shape),
               jnp.zeros((num_samples,), jnp.int32))
-    xs = (u, base, self.readout_w, self.readout_b, table)
+    xs = (u, base, self.readout_w, self.readout_b, split_gates(table))
     _, ids = jax.lax.scan(body, carry0, xs)  # [39, K]
     return ids.T

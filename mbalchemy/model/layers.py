@@ -1,5 +1,5 @@
-"""Building blocks: sinusoidal positions, a causal Transformer layer with an
-explicit key/value interface, and a GRU written as a pure cell function.
+"""Building blocks: sinusoidal positions and a causal Transformer layer with an
+explicit key/value interface (the GRU pieces live in `gru`).
 
 Key/value layout (used by `WorldModel.step` and the planner's tree cache): a
 token's keys and values in one layer are `[2, num_heads, head_dim]` (index 0 =
@@ -18,6 +18,7 @@ import jax
 import jax.numpy as jnp
 import flax.linen as nn
 
+from mbalchemy import prng
 from mbalchemy.model.config import ModelConfig
 
 LN_EPSILON = 1e-5  # PyTorch's LayerNorm default.
@@ -36,6 +37,33 @@ def sinusoidal_positions(positions: jax.Array, dim: int) -> jax.Array:
   inv_freq = jnp.exp(-math.log(10000.0) * jnp.arange(0, dim, 2, dtype=jnp.float32) / dim)
   angles = jnp.asarray(positions, jnp.float32)[..., None] * inv_freq  # [..., dim / 2]
   return jnp.stack([jnp.sin(angles), jnp.cos(angles)], axis=-1).reshape(angles.shape[:-1] + (dim,))
+
+
+class Dropout(nn.Module):
+  """Inverted dropout (as `nn.Dropout`) with masks from `mbalchemy.prng.hash_bits`.
+
+  `nn.Dropout` draws its mask with threefry, which on CPU cost ~20x more than the
+  hash (measured on the attention probabilities [25, 4, 200, 200]: 98 ms vs
+  4.5 ms), about a sixth of the paper-size training step. Element i of the
+  (row-major) input is dropped iff hash(key, i) < rate * 2^32, so the mask is a
+  pure function of the 'dropout' rng and the global index: identical however
+  the batch is sharded.
+  """
+
+  rate: float
+
+  @nn.compact
+  def __call__(self, x: jax.Array, deterministic: bool) -> jax.Array:
+    if deterministic or self.rate == 0.0:
+      return x
+    if not 0.0 <= self.rate < 1.0:
+      raise ValueError(f"dropout rate {self.rate} must be in [0, 1)")
+    if x.size >= 2**32:
+      raise ValueError(f"Dropout: {x.size} elements exceed the 2^32 counters of the hash")
+    counters = jax.lax.iota(jnp.uint32, x.size).reshape(x.shape)
+    bits = prng.hash_bits(prng.key_words(self.make_rng("dropout")), counters)
+    keep = bits >= jnp.uint32(min(round(self.rate * 2.0**32), 2**32 - 1))
+    return jnp.where(keep, x / jnp.asarray(1.0 - self.rate, x.dtype), jnp.zeros((), x.dtype))
 
 
 def _softmax_f32(logits: jax.Array) -> jax.Array:
@@ -64,7 +92,7 @@ class TransformerLayer(nn.Module):
     self.ffn_out = nn.Dense(c.d_model, dtype=dtype, name="ffn_out")
     self.ln1 = nn.LayerNorm(epsilon=LN_EPSILON, dtype=dtype, name="ln1")
     self.ln2 = nn.LayerNorm(epsilon=LN_EPSILON, dtype=dtype, name="ln2")
-    self.drop = nn.Dropout(c.dropout_rate)
+    self.drop = Dropout(c.dropout_rate)
 
   def _ffn(self, x, deterministic):
     h = nn.relu(self.ffn_in(x))
@@ -158,56 +186,3 @@ class TransformerLayer(nn.Module):
              + probs[:, -1:] * v)  # [H, Dh]
     y = self._finish(x_D, self.out(mixed), deterministic=True)
     return y, jnp.stack([k, v], axis=0)
-
-
-def gru_cell(h: jax.Array, x_proj: jax.Array, w_h: jax.Array, b_h: jax.Array) -> jax.Array:
-  """GRU update (gates ordered r, z, n; the formulation of PyTorch and Flax).
-
-  r = s(xr + W_hr h + b_hr), z = s(xz + W_hz h + b_hz),
-  n = tanh(xn + r * (W_hn h + b_hn)), h' = (1 - z) * n + z * h.
-
-  Args:
-    h: [..., H] previous state.
-    x_proj: [..., 3H] input projection x W_i + b_i (precomputed, so callers
-      can project a whole sequence at once or gather it from a table).
-    w_h: [H, 3H] recurrent kernel.
-    b_h: [3H] recurrent bias.
-
-  Returns:
-    [..., H] new state.
-  """
-  hh = jnp.dot(h, w_h.astype(h.dtype)) + b_h.astype(h.dtype)
-  xr, xz, xn = jnp.split(x_proj.astype(h.dtype), 3, axis=-1)
-  hr, hz, hn = jnp.split(hh, 3, axis=-1)
-  r = jax.nn.sigmoid(xr + hr)
-  z = jax.nn.sigmoid(xz + hz)
-  n = jnp.tanh(xn + r * hn)
-  return (1.0 - z) * n + z * h
-
-
-class GRULayer(nn.Module):
-  """A GRU over the time axis, with its cell exposed for single steps."""
-
-  hidden: int
-
-  def setup(self):
-    h = self.hidden
-    self.w_i = nn.Dense(3 * h, name="input")  # x -> [3H] (kernel and bias b_i).
-    self.w_h = self.param("w_h", nn.initializers.orthogonal(), (h, 3 * h))
-    self.b_h = self.param("b_h", nn.initializers.zeros, (3 * h,))
-
-  def __call__(self, x_BxTxI: jax.Array, h0_BxH: jax.Array) -> jax.Array:
-    """Runs over T. Returns [B, T, H], the state after each input."""
-    x_proj = self.w_i(x_BxTxI)  # [B, T, 3H]
-    w_h, b_h = self.w_h, self.b_h
-
-    def body(h, xp):
-      h = gru_cell(h, xp, w_h, b_h)
-      return h, h
-
-    _, hs = jax.lax.scan(body, h0_BxH, jnp.swapaxes(x_proj, 0, 1))
-    return jnp.swapaxes(hs, 0, 1)
-
-  def step(self, x_I: jax.Array, h: jax.Array) -> jax.Array:
-    """One step: x [..., I], h [..., H] -> new h [..., H]."""
-    return gru_cell(h, self.w_i(x_I), self.w_h, self.b_h)

@@ -29,7 +29,8 @@ from mbalchemy import prng
 from mbalchemy.model import encoding as enc
 from mbalchemy.model.config import ModelConfig
 from mbalchemy.model.heads import ObsHead, RewardHead
-from mbalchemy.model.layers import LN_EPSILON, GRULayer, TransformerLayer, sinusoidal_positions
+from mbalchemy.model.gru import GRULayer
+from mbalchemy.model.layers import LN_EPSILON, Dropout, TransformerLayer, sinusoidal_positions
 
 
 class WorldModel(nn.Module):
@@ -45,7 +46,7 @@ class WorldModel(nn.Module):
     c = self.config
     dtype = jnp.dtype(c.dtype)
     self.token_embed = nn.Dense(c.embed_dim, dtype=dtype)
-    self.input_drop = nn.Dropout(c.dropout_rate)
+    self.input_drop = Dropout(c.dropout_rate)
     if c.backbone == "transformer":
       self.layers = [TransformerLayer(c) for _ in range(c.num_layers)]
       if c.layer_norm == "pre":
