@@ -1,9 +1,12 @@
 """Plots a training run's entropy (total and split) against steps, next to the paper's values.
 
   python experiments/plot_training.py --workdir=runs/cpu --output=docs/cpu_training.png
+  ... --compare=artifacts/cpu_world_model   # another run's validation points, dashed
 """
 
 from __future__ import annotations
+
+import os
 
 import matplotlib
 matplotlib.use("Agg")
@@ -14,6 +17,8 @@ from mbalchemy import train
 
 _WORKDIR = flags.DEFINE_string("workdir", None, "Training run directory.", required=True)
 _OUTPUT = flags.DEFINE_string("output", None, "PNG path (default <workdir>/training.png).")
+_COMPARE = flags.DEFINE_string("compare", None, "Another run directory whose validation points are "
+                               "drawn dashed for comparison (e.g. an earlier preset).")
 
 PAPER = {"total": 1.31, "chemistry": 0.066}
 FLOOR_TRIAL_START = 9 * (3 * 2.0794415 + 12 * 1.7917595) / 200  # Irreducible: fresh items.
@@ -22,6 +27,8 @@ FLOOR_TRIAL_START = 9 * (3 * 2.0794415 + 12 * 1.7917595) / 200  # Irreducible: f
 def main(argv):
   del argv
   records = train.read_metrics(_WORKDIR.value)
+  compare = train.read_metrics(_COMPARE.value) if _COMPARE.value else []
+  name = os.path.basename(os.path.normpath(_COMPARE.value or ""))
   fig, axes = plt.subplots(1, 2, figsize=(11, 4))
   for ax, parts in zip(axes, (("total", "trial_start"), ("chemistry", "rest"))):
     for part in parts:
@@ -29,6 +36,10 @@ def main(argv):
         pts = [(r["step"], r[part]) for r in records if r["split"] == split]
         if pts:
           ax.plot(*zip(*pts), style, ms=4, label=f"{part} ({split})", alpha=0.6 if split == "train" else 1)
+      if _COMPARE.value:
+        pts = [(r["step"], r[part]) for r in compare if r["split"] == "validation"]
+        if pts:
+          ax.plot(*zip(*pts), "x--", ms=4, color="gray", lw=1, label=f"{part} (validation, {name})")
       if part in PAPER:
         ax.axhline(PAPER[part], color="k", ls="--", lw=1, label=f"paper {part} {PAPER[part]}")
     if "trial_start" in parts:
@@ -38,7 +49,8 @@ def main(argv):
     ax.set_xlabel("optimisation step")
     ax.set_ylabel("nats per predicted step")
     ax.legend(fontsize=7)
-  fig.suptitle(f"World-model entropy, {_WORKDIR.value}", fontsize=9)
+  title = f"World-model entropy, {_WORKDIR.value}"
+  fig.suptitle(title + (f" (dashed: {_COMPARE.value})" if _COMPARE.value else ""), fontsize=9)
   fig.tight_layout()
   out = _OUTPUT.value or f"{_WORKDIR.value}/training.png"
   fig.savefig(out, dpi=120)

@@ -9,15 +9,19 @@ where (xr, xz, xn) = x W_i + b_i are precomputed input projections, so callers
 can project a whole sequence at once or read them from a table (the
 observation head's teacher-forced inputs are one-hot rows).
 
-Two layout choices make this fast on XLA CPU, where the observation head's GRU
-(39 steps over every token of the batch) was once most of the training step:
+Two choices make this fast on XLA CPU, where the observation head's GRU (39
+steps over every token of the batch) was the largest part of the training step:
 
 * the three gates stay separate [..., H] arrays: fused elementwise loops that
   read column blocks of one [..., 3H] array ran ~4x slower;
-* `gru_scan` has a custom VJP: the backward scan carries only dh and does the
-  three [.., H] x [H, H] products per step, and the weight gradients are one
-  contraction over all steps afterwards, instead of autodiff's per-step
-  accumulation (3x faster backward; see BUILD.md).
+* `gru_scan` has a custom VJP: the forward loop saves only the states, the
+  backward recomputes every step's gates at once outside its loop, its loop
+  carries dL/dh and emits only that, and the weight gradients are one
+  contraction over all steps afterwards (each extra per-step output of a
+  loop costs a full pass over a [T, N, H] buffer).
+
+Measured on the paper-size head (N = 50,000 tokens, H = 32, 2 CPU cores; BUILD.md):
+forward 1.35 s -> 0.38 s, forward + backward 3.3 s -> 2.0 s.
 """
 
 from __future__ import annotations
@@ -25,8 +29,6 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import flax.linen as nn
-import os
-_UNROLL = int(os.environ.get("GRU_UNROLL", "1"))
 
 
 def split_gates(w: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:

@@ -152,16 +152,17 @@ class ObsHead(nn.Module):
 
     def body(carry, xs):
       s, prev = carry  # [K, G], int32[K] local id of the previous dimension
-      u_d, base_d, rw_d, rb_d, tables_d = xs
+      u_d, base_d, rw_d, rb_d, table_d = xs
       # A one-hot product, not table_d[prev]: XLA CPU gathers are slow inside loops.
-      onehot = jax.nn.one_hot(prev, enc.MAX_VOCAB, dtype=tables_d[0].dtype)
-      s = gru_cell(s, tuple(onehot @ t for t in tables_d), w_h, b_h)
+      # One [K, V] x [V, 3G] product (K rows are few; the split is cheap at this size).
+      x_proj = jax.nn.one_hot(prev, enc.MAX_VOCAB, dtype=table_d.dtype) @ table_d
+      s = gru_cell(s, split_gates(x_proj), w_h, b_h)
       ids = prng.categorical(base_d + s @ rw_d + rb_d, u_d)  # [K]
       return (s, ids), ids
 
     num_samples = u.shape[1]
     carry0 = (jnp.broadcast_to(s0, (num_samples,) + s0.shape),
               jnp.zeros((num_samples,), jnp.int32))
-    xs = (u, base, self.readout_w, self.readout_b, split_gates(table))
+    xs = (u, base, self.readout_w, self.readout_b, table)
     _, ids = jax.lax.scan(body, carry0, xs)  # [39, K]
     return ids.T
