@@ -108,3 +108,31 @@ def test_four_devices_equal_one_device():
   np.testing.assert_allclose(out["1"][0], out["4"][0], rtol=1e-4)
   for a, b in zip(out["1"][1], out["4"][1]):
     np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
+
+
+_TRAIN_ON_4 = """
+import sys, json
+sys.path.insert(0, {root!r})
+import jax, numpy as np
+from configs.world_model import get_config
+from mbalchemy import train
+c = get_config("smoke"); c.train.update(batch_size=8, num_steps=2, checkpoint_every=2, eval_every=0)
+state = train.train(c, {workdir!r}, progress=False)
+print(json.dumps([len(jax.devices()), float(sum(np.abs(np.asarray(x)).sum()
+                                           for x in jax.tree.leaves(state.params)))]))
+"""
+
+
+def test_checkpoint_from_four_devices_restores_on_one(tmp_path):
+  """A run trained on 4 devices restores its params in a 1-device process (no topology error)."""
+  env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
+  workdir = str(tmp_path / "run4")
+  proc = subprocess.run([sys.executable, "-c", _TRAIN_ON_4.format(root=ROOT, workdir=workdir)],
+                        capture_output=True, text=True, env=env, cwd=ROOT)
+  assert proc.returncode == 0, proc.stderr[-3000:]
+  devices, abs_sum = json.loads(proc.stdout.strip().splitlines()[-1])
+  assert devices == 4 and jax.device_count() == 1
+  _, params, step = train.restore_params(workdir)
+  assert step == 2
+  np.testing.assert_allclose(sum(np.abs(np.asarray(x)).sum() for x in jax.tree.leaves(params)),
+                             abs_sum, rtol=1e-6)

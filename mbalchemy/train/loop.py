@@ -186,7 +186,12 @@ def restore_params(workdir: str, config=None, step: int | None = None):
   step = mngr.latest_step() if step is None else step
   if step is None:
     raise FileNotFoundError(f"{ckpt_dir} holds no checkpoint")
-  abstract = jax.eval_shape(lambda: init_state(net, tx, jax.random.key(0)))
+  # Restore onto this process's devices (replicated), whatever device count saved it: a run
+  # trained on 2 devices is evaluated on 1 (without a target sharding orbax refuses the
+  # "topology mismatch").
+  rep = state_lib.replicated(state_lib.data_mesh())
+  abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=rep),
+                          jax.eval_shape(lambda: init_state(net, tx, jax.random.key(0))))
   try:
     restored = mngr.restore(step, args=ocp.args.StandardRestore(abstract))
   except Exception as e:  # Orbax raises several types for structure mismatches.
