@@ -64,18 +64,23 @@ def gru_cell(h: jax.Array, x_gates, w_h: jax.Array, b_h: jax.Array) -> jax.Array
   return (1.0 - z) * n + z * h
 
 
-@jax.custom_vjp
 def gru_scan(h0: jax.Array, x_gates, w_h: jax.Array, b_h: jax.Array) -> jax.Array:
   """The GRU over the leading axis of its inputs.
 
   Args:
     h0: [..., H] initial state.
     x_gates: (xr, xz, xn), each [T, ..., H].
-    w_h: [H, 3H]; b_h: [3H] (same dtype as h0).
+    w_h: [H, 3H]; b_h: [3H] (all cast to h0's dtype).
 
   Returns:
     [T, ..., H]: the state after each step (equal to scanning `gru_cell`).
   """
+  cast = lambda a: a.astype(h0.dtype)  # noqa: E731
+  return _gru_scan(h0, tuple(map(cast, x_gates)), cast(w_h), cast(b_h))
+
+
+@jax.custom_vjp
+def _gru_scan(h0, x_gates, w_h, b_h):
   return _scan_fwd(h0, x_gates, w_h, b_h)[0]
 
 
@@ -121,7 +126,7 @@ def _scan_bwd(res, g_hs):
   return dh0, (da_r, da_z, da_n), dw.astype(w_h.dtype), db.astype(b_h.dtype)
 
 
-gru_scan.defvjp(_scan_fwd, _scan_bwd)
+_gru_scan.defvjp(_scan_fwd, _scan_bwd)
 
 
 class GateDense(nn.Module):
@@ -150,8 +155,8 @@ class GRULayer(nn.Module):
 
   def __call__(self, x_BxTxI: jax.Array, h0_BxH: jax.Array) -> jax.Array:
     """Runs over T. Returns [B, T, H], the state after each input."""
-    x_gates = tuple(jnp.swapaxes(x, 0, 1).astype(h0_BxH.dtype) for x in self.w_i(x_BxTxI))
-    hs = gru_scan(h0_BxH, x_gates, self.w_h.astype(h0_BxH.dtype), self.b_h.astype(h0_BxH.dtype))
+    x_gates = tuple(jnp.swapaxes(x, 0, 1) for x in self.w_i(x_BxTxI))  # 3 x [T, B, H]
+    hs = gru_scan(h0_BxH, x_gates, self.w_h, self.b_h)
     return jnp.swapaxes(hs, 0, 1)
 
   def step(self, x_I: jax.Array, h: jax.Array) -> jax.Array:

@@ -113,9 +113,7 @@ class ObsHead(nn.Module):
     poison = jnp.moveaxis(poison, -1, 0)[..., None]  # [39, ..., 1]
     x_gates = tuple(jnp.einsum("...dv,dvg->d...g", onehot, t) + poison
                     for t in split_gates(self._input_table()))  # 3 x [39, ..., G]
-    x_gates = tuple(x.astype(s0.dtype) for x in x_gates)
-    states = gru_scan(s0, x_gates, self.gru_w_h.astype(s0.dtype),
-                      self.gru_b_h.astype(s0.dtype))  # [39, ..., G]
+    states = gru_scan(s0, x_gates, self.gru_w_h, self.gru_b_h)  # [39, ..., G]
     gru_logits = jnp.einsum("d...g,dgv->...dv", states, self.readout_w) + self.readout_b
     return mask_logits(base + gru_logits)
 
