@@ -23,7 +23,8 @@ def get_config(preset: str = "smoke") -> ml_collections.ConfigDict:
       seed=0, level="perceptual_mapping_randomized_with_random_bottleneck",
       num_episodes=1_000_000, source="generate", files_dir=""))
   c.train = ml_collections.ConfigDict(dict(
-      seed=0, batch_size=250, num_steps=750_000, learning_rate=1e-4, warmup_steps=0, grad_clip=0.0,
+      seed=0, batch_size=250, num_steps=750_000, learning_rate=1e-4, warmup_steps=0, decay_steps=0,
+      grad_clip=0.0,
       log_every=100, eval_every=10_000, eval_episodes=1000, eval_batch_size=50,
       checkpoint_every=5_000, keep_checkpoints=3))
   if preset == "cpu":
@@ -34,8 +35,8 @@ def get_config(preset: str = "smoke") -> ml_collections.ConfigDict:
     # training loss). History of this preset: BUILD.md.
     c.model.update(num_layers=3, d_model=128, num_heads=4, mlp_dim=256, head_mlp_dim=256,
                    dropout_rate=0.0)
-    c.train.update(batch_size=16, num_steps=10_000, learning_rate=1e-3, warmup_steps=500,
-                   grad_clip=1.0, log_every=50, eval_every=1_000, eval_episodes=200,
+    c.train.update(batch_size=16, num_steps=11_000, learning_rate=1e-3, warmup_steps=500,
+                   decay_steps=3_000, grad_clip=1.0, log_every=50, eval_every=1_000, eval_episodes=200,
                    checkpoint_every=500)
   elif preset == "smoke":
     # Seconds: for tests and the demo pipeline.

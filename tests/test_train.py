@@ -61,6 +61,30 @@ def test_resume_equals_uninterrupted(tmp_path):
     train.restore_params(str(tmp_path / "nothing"), bad)
 
 
+def test_schedule_warmup_stable_decay_by_hand():
+  c = smoke(num_steps=10, learning_rate=2.0, warmup_steps=4, decay_steps=4).train
+  lr = train.learning_rate_schedule(c)
+  np.testing.assert_allclose([float(lr(s)) for s in range(11)],
+                             [0.0, 0.5, 1.0, 1.5, 2.0, 2.0, 2.0, 1.5, 1.0, 0.5, 0.0], rtol=1e-6)
+  assert float(train.learning_rate_schedule(smoke(learning_rate=3e-4).train)(123)) == pytest.approx(3e-4)
+  with pytest.raises(ValueError, match="decay_steps=8"):
+    train.learning_rate_schedule(smoke(num_steps=10, warmup_steps=4, decay_steps=8).train)
+
+
+def test_cool_down_added_on_resume_equals_a_run_planned_with_it(tmp_path):
+  """A constant-rate run resumed with a cool-down ≡ a run configured with it from the start."""
+  planned = train.train(smoke(num_steps=6, decay_steps=2), str(tmp_path / "a"), progress=False)
+  train.train(smoke(num_steps=4), str(tmp_path / "b"), progress=False)
+  resumed = train.train(smoke(num_steps=6, decay_steps=2), str(tmp_path / "b"), progress=False)
+  for x, y in zip(_params(planned), _params(resumed)):
+    np.testing.assert_array_equal(x, y)
+  # A cool-down that would have started before the restored step is refused, config untouched.
+  saved = open(tmp_path / "b" / "config.json").read()
+  with pytest.raises(ValueError, match="changes the learning rate of step 5"):
+    train.train(smoke(num_steps=8, decay_steps=4), str(tmp_path / "b"), progress=False)
+  assert open(tmp_path / "b" / "config.json").read() == saved
+
+
 def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(tmp_path):
   c = smoke(num_steps=6, learning_rate=1e30)  # Diverges within a few steps.
   with pytest.raises(train.NonFiniteLossError, match="non-finite loss"):

@@ -128,20 +128,47 @@ def _compiled_step(config_json: str, mesh):
   raise ValueError(f"config.data.source={config.data.source!r}: expected 'generate' or 'files'")
 
 
-def _check_or_write_config(workdir: str, config) -> None:
+# Fields a resumed run may change: how long it runs, how often it logs, and the schedule's
+# cool-down (checked separately: the learning rates of the steps already taken must not change).
+_RESUMABLE_CHANGES = {"num_steps", "log_every", "eval_every", "checkpoint_every", "decay_steps"}
+
+
+def _check_config(workdir: str, config) -> dict | None:
+  """The saved config of `workdir` (None for a new run); raises if `config` cannot resume it."""
   path = os.path.join(workdir, CONFIG_FILE)
+  if not os.path.exists(path):
+    return None
+  with open(path) as f:
+    saved = json.load(f)
   current = json.loads(config.to_json_best_effort())
-  if os.path.exists(path):
-    with open(path) as f:
-      saved = json.load(f)
-    ignore = {"num_steps", "log_every", "eval_every", "checkpoint_every"}
-    strip = lambda c: {k: ({kk: vv for kk, vv in v.items() if kk not in ignore} if isinstance(v, dict) else v)
-                       for k, v in c.items()}
-    if strip(saved) != strip(current):
-      raise ValueError(f"{workdir} holds a run with an incompatible config ({path}); use a new "
-                       f"--workdir or the same config.\nsaved:   {saved}\nrequested: {current}")
-  with open(path, "w") as f:
-    json.dump(current, f, indent=1)
+  strip = lambda c: {k: ({kk: vv for kk, vv in v.items() if kk not in _RESUMABLE_CHANGES}
+                         if isinstance(v, dict) else v) for k, v in c.items()}
+  if strip(saved) != strip(current):
+    raise ValueError(f"{workdir} holds a run with an incompatible config ({path}); use a new "
+                     f"--workdir or the same config.\nsaved:   {saved}\nrequested: {current}")
+  return saved
+
+
+def _check_schedule_history(saved: dict, config, done: int) -> None:
+  """Raises if resuming at step `done` with `config` changes the learning rate of a past step."""
+  if done == 0:
+    return
+  steps = jnp.arange(done)
+  old = state_lib.learning_rate_schedule(ml_collections.ConfigDict(saved["train"]))(steps)
+  new = state_lib.learning_rate_schedule(config.train)(steps)
+  changed = np.flatnonzero(~np.isclose(np.asarray(old), np.asarray(new), rtol=1e-6, atol=0.0))
+  if changed.size:
+    s = int(changed[0])
+    raise ValueError(
+        f"resuming at step {done} with train.num_steps={config.train.num_steps}, "
+        f"train.decay_steps={config.train.get('decay_steps', 0)} changes the learning rate of "
+        f"step {s} (already taken) from {float(old[s]):.3g} to {float(new[s]):.3g}; a cool-down "
+        f"may only start at or after the restored step (num_steps - decay_steps >= {done})")
+
+
+def _write_config(workdir: str, config) -> None:
+  with open(os.path.join(workdir, CONFIG_FILE), "w") as f:
+    json.dump(json.loads(config.to_json_best_effort()), f, indent=1)
 
 
 def _append_metrics(workdir: str, record: dict) -> None:
@@ -218,7 +245,7 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, mesh=None, progres
     NonFiniteLossError: on a NaN/inf loss; the last good checkpoint is kept.
   """
   os.makedirs(workdir, exist_ok=True)
-  _check_or_write_config(workdir, config)
+  saved_config = _check_config(workdir, config)
   mesh = mesh or state_lib.data_mesh()
   net, tx, spec = build(config)
   tc = config.train
@@ -230,6 +257,9 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, mesh=None, progres
     state = mngr.restore(mngr.latest_step(), args=ocp.args.StandardRestore(state))
     logging.info("resumed from step %d", int(state.step))
   start = int(state.step)
+  if saved_config is not None:
+    _check_schedule_history(saved_config, config, start)
+  _write_config(workdir, config)
   _truncate_metrics(workdir, start)
 
   step_fn = _compiled_step(config.to_json_best_effort(), mesh)

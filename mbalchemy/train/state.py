@@ -18,11 +18,34 @@ class TrainState:
   opt_state: optax.OptState
 
 
-def make_optimizer(config) -> optax.GradientTransformation:
-  """Adam (paper: lr 1e-4), optional global-norm clipping and linear warmup."""
+def learning_rate_schedule(config) -> optax.Schedule:
+  """Warmup-stable-decay: linear warmup from 0 over `warmup_steps`, constant `learning_rate`,
+  then (if `decay_steps` > 0) linear decay to 0 over the last `decay_steps` of `num_steps`.
+
+  With the defaults (no warmup, no decay) this is the paper's constant 1e-4. Because the decay
+  is anchored at the end of the run, a run can be extended or given a cool-down on resume as
+  long as the schedule of the steps already taken does not change (`train` checks this).
+  """
   lr = config.learning_rate
-  if config.get("warmup_steps", 0):
-    lr = optax.linear_schedule(0.0, config.learning_rate, config.warmup_steps)
+  warmup = int(config.get("warmup_steps", 0))
+  decay = int(config.get("decay_steps", 0))
+  if decay < 0 or warmup < 0 or warmup + decay > config.num_steps:
+    raise ValueError(f"train.warmup_steps={warmup} and train.decay_steps={decay}: expected "
+                     f"non-negative values with warmup + decay <= num_steps={config.num_steps}")
+  pieces, boundaries = [], []
+  if warmup:
+    pieces.append(optax.linear_schedule(0.0, lr, warmup))
+    boundaries.append(warmup)
+  pieces.append(optax.constant_schedule(lr))
+  if decay:
+    boundaries.append(config.num_steps - decay)
+    pieces.append(optax.linear_schedule(lr, 0.0, decay))
+  return optax.join_schedules(pieces, boundaries) if boundaries else pieces[0]
+
+
+def make_optimizer(config) -> optax.GradientTransformation:
+  """Adam (paper: lr 1e-4) on `learning_rate_schedule`, optional global-norm clipping."""
+  lr = learning_rate_schedule(config)
   parts = []
   if config.get("grad_clip", 0.0):
     parts.append(optax.clip_by_global_norm(config.grad_clip))
