@@ -26,7 +26,10 @@ def get_config(preset: str = "smoke") -> ml_collections.ConfigDict:
       seed=0, batch_size=250, num_steps=750_000, learning_rate=1e-4, warmup_steps=0, decay_steps=0,
       grad_clip=0.0,
       log_every=100, eval_every=10_000, eval_episodes=1000, eval_batch_size=50,
-      checkpoint_every=5_000, keep_checkpoints=3))
+      checkpoint_every=5_000, keep_checkpoints=3,
+      # Episodes per gradient-accumulation micro-batch: -1 auto (<= 25 on CPU, where a smaller
+      # working set stays in cache; the whole batch on accelerators), 0 whole batch, or a size.
+      microbatch_size=-1))
   if preset == "cpu":
     # About 1.7 hours on 2 CPU cores (run with two XLA CPU devices, BUILD.md): the paper's
     # depth and heads (GRU hidden 32) on a narrower Transformer, small batches, a higher

@@ -26,6 +26,8 @@ from mbalchemy.train import state as sl
 _PRESETS = flags.DEFINE_list("presets", ["paper", "cpu"], "Config presets to measure.")
 _REPEATS = flags.DEFINE_integer("repeats", 3, "Timed steps per preset (best reported).")
 _BATCH = flags.DEFINE_integer("batch_size", None, "Override the preset's batch size.")
+_MICRO = flags.DEFINE_list("microbatch_size", ["-1"],
+                           "train.microbatch_size values to time (-1 auto, 0 whole batch); a row each.")
 
 
 def best_of(fn, repeats):
@@ -56,8 +58,9 @@ def main(argv):
   del argv
   peak = dot_peak()
   print(f"jax {jax.__version__} on {jax.devices()}; jnp.dot peak {peak / 1e9:.1f} GFLOP/s")
-  print("| preset | batch | step (s) | tokens/s | model GFLOP/step | achieved GFLOP/s | fraction of dot peak | data gen share |")
-  print("|---|---:|---:|---:|---:|---:|---:|---:|")
+  print("| preset | batch | micro-batches | step (s) | tokens/s | model GFLOP/step | achieved GFLOP/s "
+        "| fraction of dot peak | data gen share |")
+  print("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
   for preset in _PRESETS.value:
     config = get_config(preset)
     if _BATCH.value:
@@ -66,23 +69,30 @@ def main(argv):
     net, tx, spec = train.build(config)
     mesh = sl.data_mesh()
     state = jax.device_put(train.init_state(net, tx, jax.random.key(0)), sl.replicated(mesh))
-    step = train.make_train_step(net, tx, spec, b, mesh)
     key = jax.random.key(1)
-    compiled = step.lower(state, key).compile()
-    holder = {"s": state}
-
-    def run():
-      holder["s"], m = compiled(holder["s"], key)
-      return m
-
-    t_step = best_of(run, _REPEATS.value)
     gen = jax.jit(lambda s: data.train_batch(spec, s, b).obs.sum())
+    # Model FLOPs: cost analysis of the whole-batch step minus the data generation (XLA counts
+    # a loop body once, so a micro-batched step's own count would be too small).
+    # The step donates its state: lower against shapes, carry the live state across variants.
+    shapes = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding), state)
+    holder = {"s": state}
+    plain = train.make_train_step(net, tx, spec, b, mesh).lower(shapes, key).compile()
+    flops = flops_of(plain) - flops_of(gen.lower(0).compile())
     t_gen = best_of(lambda: gen(0), _REPEATS.value)
-    # FLOPs of the model alone (cost analysis of the step minus the data generation).
-    flops = flops_of(compiled) - flops_of(gen.lower(0).compile())
-    tokens = b * 200
-    print(f"| {preset} | {b} | {t_step:.3f} | {tokens / t_step:,.0f} | {flops / 1e9:.1f} | "
-          f"{flops / t_step / 1e9:.1f} | {flops / t_step / peak:.3f} | {t_gen / t_step:.1%} |", flush=True)
+    for value in _MICRO.value:
+      config.train.microbatch_size = int(value)
+      n = train.num_microbatches(config.train, mesh.size)
+      compiled = train.make_train_step(net, tx, spec, b, mesh, n).lower(shapes, key).compile()
+
+      def run():
+        holder["s"], m = compiled(holder["s"], key)
+        return m
+
+      t_step = best_of(run, _REPEATS.value)
+      tokens = b * 200
+      print(f"| {preset} | {b} | {n} x {b // n} | {t_step:.3f} | {tokens / t_step:,.0f} | {flops / 1e9:.1f} | "
+            f"{flops / t_step / 1e9:.1f} | {flops / t_step / peak:.3f} | {t_gen / t_step:.1%} |",
+            flush=True)
 
 
 if __name__ == "__main__":

@@ -8,6 +8,7 @@ import sys
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 
 from configs.world_model import get_config
@@ -96,6 +97,40 @@ def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(tmp_path):
     assert all(np.isfinite(x).all() for x in jax.tree.leaves(params))
 
 
+def test_microbatched_step_equals_whole_batch_step():
+  """Gradient accumulation over micro-batches ≡ one whole-batch step (no dropout in smoke)."""
+  c = smoke()
+  net, _, spec = train.build(c)
+  tx = optax.sgd(1.0)  # params - gradient: compares gradients (Adam's first step is ~sign(g)).
+  mesh = train.data_mesh()
+  out = {}
+  for n in (1, 2, 4):
+    step = train.make_train_step(net, tx, spec, 8, mesh, n)
+    st, m = step(train.init_state(net, tx, jax.random.key(0)), jax.random.key(1))
+    out[n] = (_params(st), {k: float(v) for k, v in m.items()})
+  for n in (2, 4):
+    for x, y in zip(out[1][0], out[n][0]):
+      np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-6)
+    for k in ("total", "trial_start", "chemistry", "rest", "grad_norm"):
+      assert out[n][1][k] == pytest.approx(out[1][1][k], rel=1e-5), k
+
+
+def test_num_microbatches_resolution():
+  t = lambda **kw: smoke(**kw).train  # noqa: E731
+  # Auto on CPU: the largest size <= 25 that divides the batch and splits over the devices.
+  assert train.num_microbatches(t(batch_size=250), 1) == 10      # 10 x 25
+  assert train.num_microbatches(t(batch_size=250), 2) == 25      # 25 x 10 (5 per device)
+  assert train.num_microbatches(t(batch_size=16), 2) == 1        # 16 <= 25: whole batch
+  assert train.num_microbatches(t(batch_size=250, microbatch_size=0), 1) == 1
+  assert train.num_microbatches(t(batch_size=8, microbatch_size=2), 2) == 4
+  with pytest.raises(ValueError, match="microbatch_size=3 must divide"):
+    train.num_microbatches(t(batch_size=8, microbatch_size=3), 1)
+  with pytest.raises(ValueError, match="microbatch_size=2 must divide.*4 devices"):
+    train.num_microbatches(t(batch_size=8, microbatch_size=2), 4)
+  with pytest.raises(ValueError, match="microbatch_size=-2"):
+    train.num_microbatches(t(microbatch_size=-2), 1)
+
+
 _SHARDED = r"""
 import sys, json, numpy as np, jax
 sys.path.insert(0, {root!r})
@@ -109,29 +144,31 @@ params0 = train.init_state(net, tx, jax.random.key(0)).params
 batch = data.train_batch(spec, 0, 8)
 grad_fn = jax.jit(jax.grad(lambda p, b: train.loss_parts(net, p, b)["total"]))
 out = {{}}
-for n in (1, 4):
+for n, micro in ((1, 1), (4, 1), (4, 2)):  # devices, micro-batches (2 x 4 episodes, 1 per device)
   mesh = sl.data_mesh(jax.devices()[:n])
   st = jax.device_put(train.init_state(net, tx, jax.random.key(0)), sl.replicated(mesh))
-  step = train.make_train_step(net, tx, spec, 8, mesh)
+  step = train.make_train_step(net, tx, spec, 8, mesh, micro)
   metrics = []
   for _ in range(3):
     st, m = step(st, jax.random.key(1)); metrics.append([float(m["total"]), float(m["grad_norm"])])
   g = grad_fn(jax.device_put(params0, sl.replicated(mesh)), jax.device_put(batch, sl.batch_sharded(mesh)))
-  out[n] = (metrics, [np.asarray(x).ravel().tolist() for x in jax.tree.leaves(g)])
+  out[f"{{n}}x{{micro}}"] = (metrics, [np.asarray(x).ravel().tolist() for x in jax.tree.leaves(g)])
 print(json.dumps(out))
 """
 
 
 def test_four_devices_equal_one_device():
-  """Data parallelism over 4 fake CPU devices gives the same losses and gradients as 1 device."""
+  """Data parallelism over 4 fake CPU devices (also with 2 micro-batches) gives the same losses
+  and gradients as 1 device."""
   env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
   proc = subprocess.run([sys.executable, "-c", _SHARDED.format(root=ROOT)], capture_output=True,
                         text=True, env=env, cwd=ROOT)
   assert proc.returncode == 0, proc.stderr[-3000:]
   out = json.loads(proc.stdout.strip().splitlines()[-1])
-  np.testing.assert_allclose(out["1"][0], out["4"][0], rtol=1e-4)
-  for a, b in zip(out["1"][1], out["4"][1]):
-    np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
+  for run in ("4x1", "4x2"):
+    np.testing.assert_allclose(out["1x1"][0], out[run][0], rtol=1e-4)
+    for a, b in zip(out["1x1"][1], out[run][1]):
+      np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
 
 
 _TRAIN_ON_4 = """

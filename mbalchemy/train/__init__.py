@@ -3,13 +3,13 @@
 from mbalchemy.train.losses import CHEMISTRY_DIMS, split_nll, trial_start_mask
 from mbalchemy.train.loop import (
     NonFiniteLossError, build, checkpoint_manager, evaluate, init_state, loss_parts, make_train_step,
-    make_update, read_metrics, restore_params, train)
+    make_update, num_microbatches, read_metrics, restore_params, train)
 from mbalchemy.train.quiet import quiet_checkpoint_logs
 from mbalchemy.train.state import TrainState, data_mesh, learning_rate_schedule, make_optimizer
 
 __all__ = [
     "CHEMISTRY_DIMS", "NonFiniteLossError", "TrainState", "build", "checkpoint_manager", "data_mesh",
     "evaluate", "init_state", "learning_rate_schedule", "loss_parts", "make_optimizer",
-    "make_train_step", "make_update", "quiet_checkpoint_logs", "read_metrics", "restore_params",
-    "split_nll", "train", "trial_start_mask",
+    "make_train_step", "make_update", "num_microbatches", "quiet_checkpoint_logs", "read_metrics",
+    "restore_params", "split_nll", "train", "trial_start_mask",
 ]

@@ -53,17 +53,73 @@ def loss_parts(net, params, batch: data.Trajectories, dropout_key=None) -> dict:
   return losses.split_nll(nll.obs, nll.reward)
 
 
-def make_update(net, tx):
-  """update(state, batch, key) -> (state, metrics): one Adam step on a batch."""
+# Largest micro-batch (episodes) of the automatic setting on CPU (BUILD.md: paper size, 25 x 10
+# episodes vs 250 at once).
+CPU_MICROBATCH = 25
 
-  def update(state, batch, key):
-    dropout_key = jax.random.fold_in(key, state.step)
 
+def num_microbatches(train_config, num_devices: int = 1) -> int:
+  """How many micro-batches a step runs, from `train.microbatch_size` (episodes per micro-batch):
+
+  * 0 or >= batch_size: 1 (the whole batch at once);
+  * > 0: batch_size / microbatch_size (it must divide the batch and split over the devices);
+  * -1 (auto): on CPU, the largest size <= CPU_MICROBATCH that qualifies (or the whole batch
+    if none does): it keeps the working set in cache; on accelerators, the whole batch.
+  """
+  batch, size = int(train_config.batch_size), int(train_config.get("microbatch_size", -1))
+  if size == -1:
+    if jax.default_backend() != "cpu":
+      return 1
+    fits = [d for d in range(num_devices, CPU_MICROBATCH + 1, num_devices) if batch % d == 0]
+    size = max(fits, default=0)
+  if size < -1:
+    raise ValueError(f"train.microbatch_size={size}: expected -1 (auto), 0 (off) or episodes")
+  if size == 0 or size >= batch:
+    return 1
+  if batch % size or size % num_devices:
+    raise ValueError(f"train.microbatch_size={size} must divide train.batch_size={batch} and be "
+                     f"divisible by the {num_devices} devices (or be 0 / -1)")
+  return batch // size
+
+
+def make_update(net, tx, num_microbatches: int = 1):
+  """update(state, batch, key) -> (state, metrics): one Adam step on a batch.
+
+  With `num_microbatches` = n > 1 the loss and its gradient are accumulated over n
+  micro-batches of the batch (one after the other in a `lax.scan`), then averaged: the
+  same step as on the whole batch (up to float rounding; dropout masks differ), with a
+  working set n times smaller. Micro-batch j holds episodes j, j + n, j + 2n, ... so that
+  every device keeps its share of the (batch-sharded) rows.
+  """
+
+  def grads_and_parts(params, batch, dropout_key):
     def loss_fn(params):
       parts = loss_parts(net, params, batch, dropout_key)
       return parts["total"], parts
 
-    (loss, parts), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
+    (_, parts), grads = jax.value_and_grad(loss_fn, has_aux=True)(params)
+    return grads, parts
+
+  def update(state, batch, key):
+    dropout_key = jax.random.fold_in(key, state.step)
+    if num_microbatches == 1:
+      grads, parts = grads_and_parts(state.params, batch, dropout_key)
+    else:
+      n = num_microbatches
+      micro = jax.tree.map(lambda a: jnp.swapaxes(a.reshape((a.shape[0] // n, n) + a.shape[1:]), 0, 1),
+                           batch)
+
+      def body(acc, xs):
+        j, mb = xs
+        out = grads_and_parts(state.params, mb, jax.random.fold_in(dropout_key, j))
+        return jax.tree.map(jnp.add, acc, out), None
+
+      zeros = jax.tree.map(jnp.zeros_like, jax.eval_shape(grads_and_parts, state.params,
+                                                          jax.tree.map(lambda a: a[0], micro),
+                                                          dropout_key))
+      total, _ = jax.lax.scan(body, zeros, (jnp.arange(n), micro))
+      grads, parts = jax.tree.map(lambda a: a / n, total)
+    loss = parts["total"]
     updates, opt_state = tx.update(grads, state.opt_state, state.params)
     params = jax.tree.map(lambda p, u: p + u, state.params, updates)
     grad_norm = jnp.sqrt(sum(jnp.vdot(g, g) for g in jax.tree.leaves(grads)))
@@ -73,12 +129,13 @@ def make_update(net, tx):
   return update
 
 
-def make_train_step(net, tx, spec: data.DatasetSpec, batch_size: int, mesh):
-  """Jitted step(state, key) that generates its batch on the devices."""
-  update = make_update(net, tx)
-  sharded = state_lib.batch_sharded(mesh)
+def make_train_step(net, tx, spec: data.DatasetSpec, batch_size: int, mesh,
+                    num_microbatches: int = 1):
+  """Jitted step(state, key) that generates its batch on the devices (see `make_update`)."""
   if batch_size % mesh.size:
     raise ValueError(f"batch_size={batch_size} must be divisible by the {mesh.size} devices")
+  update = make_update(net, tx, num_microbatches)
+  sharded = state_lib.batch_sharded(mesh)
 
   def step(state, key):
     indices = jax.lax.with_sharding_constraint(data.train_indices(spec, state.step, batch_size), sharded)
@@ -90,10 +147,10 @@ def make_train_step(net, tx, spec: data.DatasetSpec, batch_size: int, mesh):
   return jax.jit(step, in_shardings=(rep, rep), out_shardings=(rep, rep), donate_argnums=0)
 
 
-def make_file_train_step(net, tx, mesh):
+def make_file_train_step(net, tx, mesh, num_microbatches: int = 1):
   """Jitted step(state, batch, key) for batches read from files."""
   rep, sharded = state_lib.replicated(mesh), state_lib.batch_sharded(mesh)
-  return jax.jit(make_update(net, tx), in_shardings=(rep, sharded, rep), out_shardings=(rep, rep),
+  return jax.jit(make_update(net, tx, num_microbatches), in_shardings=(rep, sharded, rep), out_shardings=(rep, rep),
                  donate_argnums=0)
 
 
@@ -121,16 +178,19 @@ def _compiled_step(config_json: str, mesh):
   """The jitted step of a config, cached so that a resumed run in the same process reuses it."""
   config = ml_collections.ConfigDict(json.loads(config_json))
   net, tx, spec = build(config)
+  n = num_microbatches(config.train, mesh.size)
   if config.data.source == "generate":
-    return make_train_step(net, tx, spec, config.train.batch_size, mesh)
+    return make_train_step(net, tx, spec, config.train.batch_size, mesh, n)
   if config.data.source == "files":
-    return make_file_train_step(net, tx, mesh)
+    return make_file_train_step(net, tx, mesh, n)
   raise ValueError(f"config.data.source={config.data.source!r}: expected 'generate' or 'files'")
 
 
-# Fields a resumed run may change: how long it runs, how often it logs, and the schedule's
-# cool-down (checked separately: the learning rates of the steps already taken must not change).
-_RESUMABLE_CHANGES = {"num_steps", "log_every", "eval_every", "checkpoint_every", "decay_steps"}
+# Fields a resumed run may change: how long it runs, how often it logs, the schedule's
+# cool-down (checked separately: the learning rates of the steps already taken must not change)
+# and the micro-batching (only float rounding changes, and dropout masks where dropout is on).
+_RESUMABLE_CHANGES = {"num_steps", "log_every", "eval_every", "checkpoint_every", "decay_steps",
+                      "microbatch_size"}
 
 
 def _check_config(workdir: str, config) -> dict | None:
