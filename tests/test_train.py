@@ -12,7 +12,7 @@ import optax
 import pytest
 
 from configs.world_model import get_config
-from mbalchemy import train
+from mbalchemy import data, train
 from tests.conftest import ROOT
 
 
@@ -104,15 +104,29 @@ def test_microbatched_step_equals_whole_batch_step():
   tx = optax.sgd(1.0)  # params - gradient: compares gradients (Adam's first step is ~sign(g)).
   mesh = train.data_mesh()
   out = {}
-  for n in (1, 2, 4):
+  for n in (1, 4):  # (2 micro-batches: the 4-device test)
     step = train.make_train_step(net, tx, spec, 8, mesh, n)
     st, m = step(train.init_state(net, tx, jax.random.key(0)), jax.random.key(1))
     out[n] = (_params(st), {k: float(v) for k, v in m.items()})
-  for n in (2, 4):
-    for x, y in zip(out[1][0], out[n][0]):
-      np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-6)
-    for k in ("total", "trial_start", "chemistry", "rest", "grad_norm"):
-      assert out[n][1][k] == pytest.approx(out[1][1][k], rel=1e-5), k
+  for x, y in zip(out[1][0], out[4][0]):
+    np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-6)
+  for k in ("total", "trial_start", "chemistry", "rest", "grad_norm"):
+    assert out[4][1][k] == pytest.approx(out[1][1][k], rel=1e-5), k
+
+
+def test_training_from_exported_files_resumes_exactly(tmp_path):
+  """source="files" (with 2 micro-batches): an interrupted run resumes as if uninterrupted."""
+  c = smoke(microbatch_size=4)
+  _, _, spec = train.build(c)
+  data.export(spec, str(tmp_path / "files"), num_episodes=20, shard_size=10, progress=False)
+  c.data.update(source="files", files_dir=str(tmp_path / "files"))
+  full = train.train(c, str(tmp_path / "a"), progress=False)
+  train.train(c, str(tmp_path / "b"), progress=False, stop_at=2)
+  resumed = train.train(c, str(tmp_path / "b"), progress=False)
+  for x, y in zip(_params(full), _params(resumed)):
+    np.testing.assert_array_equal(x, y)
+  losses = [r["total"] for r in train.read_metrics(str(tmp_path / "a"))]
+  assert len(losses) == 4 and np.isfinite(losses).all() and losses[-1] < losses[0]
 
 
 def test_num_microbatches_resolution():
