@@ -3,9 +3,11 @@
 For each preset (default paper and cpu): train-step time (best of --repeats), tokens/s, the
 model FLOPs per step from XLA's cost analysis of the compiled step, achieved FLOP/s as a
 fraction of a `jnp.dot` peak measured in the same run, and the share of the step spent on
-generating the batch on the device.
+generating the batch on the device; one row per `--microbatch_size` setting (gradient
+accumulation, `train.num_microbatches`). XLA counts a loop body once, so the FLOPs are those of
+the whole-batch step and a lower bound (the GRU head's 39-step loop is counted as one step).
 
-  python experiments/bench_train.py --presets=paper,cpu
+  python experiments/bench_train.py --presets=paper,cpu --microbatch_size=0,-1
 """
 
 from __future__ import annotations
@@ -26,8 +28,8 @@ from mbalchemy.train import state as sl
 _PRESETS = flags.DEFINE_list("presets", ["paper", "cpu"], "Config presets to measure.")
 _REPEATS = flags.DEFINE_integer("repeats", 3, "Timed steps per preset (best reported).")
 _BATCH = flags.DEFINE_integer("batch_size", None, "Override the preset's batch size.")
-_MICRO = flags.DEFINE_list("microbatch_size", ["-1"],
-                           "train.microbatch_size values to time (-1 auto, 0 whole batch); a row each.")
+_MICRO = flags.DEFINE_list(
+    "microbatch_size", ["-1"], "train.microbatch_size values to time (-1 auto, 0 whole batch).")
 
 
 def best_of(fn, repeats):
@@ -74,7 +76,8 @@ def main(argv):
     # Model FLOPs: cost analysis of the whole-batch step minus the data generation (XLA counts
     # a loop body once, so a micro-batched step's own count would be too small).
     # The step donates its state: lower against shapes, carry the live state across variants.
-    shapes = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding), state)
+    shapes = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding),
+                          state)
     holder = {"s": state}
     plain = train.make_train_step(net, tx, spec, b, mesh).lower(shapes, key).compile()
     flops = flops_of(plain) - flops_of(gen.lower(0).compile())
@@ -90,7 +93,8 @@ def main(argv):
 
       t_step = best_of(run, _REPEATS.value)
       tokens = b * 200
-      print(f"| {preset} | {b} | {n} x {b // n} | {t_step:.3f} | {tokens / t_step:,.0f} | {flops / 1e9:.1f} | "
+      print(f"| {preset} | {b} | {n} x {b // n} | {t_step:.3f} | {tokens / t_step:,.0f} | "
+            f"{flops / 1e9:.1f} | "
             f"{flops / t_step / 1e9:.1f} | {flops / t_step / peak:.3f} | {t_gen / t_step:.1%} |",
             flush=True)
 

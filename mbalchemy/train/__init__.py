@@ -2,8 +2,8 @@
 
 from mbalchemy.train.losses import CHEMISTRY_DIMS, split_nll, trial_start_mask
 from mbalchemy.train.loop import (
-    NonFiniteLossError, build, checkpoint_manager, evaluate, init_state, loss_parts, make_train_step,
-    make_update, num_microbatches, read_metrics, restore_params, train)
+    NonFiniteLossError, build, checkpoint_manager, evaluate, init_state, loss_parts,
+    make_train_step, make_update, num_microbatches, read_metrics, restore_params, train)
 from mbalchemy.train.quiet import quiet_checkpoint_logs
 from mbalchemy.train.state import TrainState, data_mesh, learning_rate_schedule, make_optimizer
 

@@ -106,8 +106,9 @@ def make_update(net, tx, num_microbatches: int = 1):
       grads, parts = grads_and_parts(state.params, batch, dropout_key)
     else:
       n = num_microbatches
-      micro = jax.tree.map(lambda a: jnp.swapaxes(a.reshape((a.shape[0] // n, n) + a.shape[1:]), 0, 1),
-                           batch)
+      # [B, ...] -> [n, B / n, ...]: micro-batch j = episodes j, j + n, ... (the sharded axis
+      # stays the episode axis, so no device exchanges rows).
+      micro = jax.tree.map(lambda a: jnp.swapaxes(a.reshape((-1, n) + a.shape[1:]), 0, 1), batch)
 
       def body(acc, xs):
         j, mb = xs
@@ -150,7 +151,8 @@ def make_train_step(net, tx, spec: data.DatasetSpec, batch_size: int, mesh,
 def make_file_train_step(net, tx, mesh, num_microbatches: int = 1):
   """Jitted step(state, batch, key) for batches read from files."""
   rep, sharded = state_lib.replicated(mesh), state_lib.batch_sharded(mesh)
-  return jax.jit(make_update(net, tx, num_microbatches), in_shardings=(rep, sharded, rep), out_shardings=(rep, rep),
+  return jax.jit(make_update(net, tx, num_microbatches), in_shardings=(rep, sharded, rep),
+                 out_shardings=(rep, rep),
                  donate_argnums=0)
 
 
