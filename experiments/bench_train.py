@@ -79,13 +79,20 @@ def main(argv):
     shapes = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding),
                           state)
     holder = {"s": state}
-    plain = train.make_train_step(net, tx, spec, b, mesh).lower(shapes, key).compile()
-    flops = flops_of(plain) - flops_of(gen.lower(0).compile())
+    compiled_steps = {}  # micro-batch count -> compiled step (each compiled once)
+
+    def compiled_step(n):
+      if n not in compiled_steps:
+        step = train.make_train_step(net, tx, spec, b, mesh, n)
+        compiled_steps[n] = step.lower(shapes, key).compile()
+      return compiled_steps[n]
+
+    flops = flops_of(compiled_step(1)) - flops_of(gen.lower(0).compile())
     t_gen = best_of(lambda: gen(0), _REPEATS.value)
     for value in _MICRO.value:
       config.train.microbatch_size = int(value)
       n = train.num_microbatches(config.train, mesh.size)
-      compiled = train.make_train_step(net, tx, spec, b, mesh, n).lower(shapes, key).compile()
+      compiled = compiled_step(n)
 
       def run():
         holder["s"], m = compiled(holder["s"], key)

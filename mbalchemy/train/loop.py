@@ -67,13 +67,13 @@ def num_microbatches(train_config, num_devices: int = 1) -> int:
     if none does): it keeps the working set in cache; on accelerators, the whole batch.
   """
   batch, size = int(train_config.batch_size), int(train_config.get("microbatch_size", -1))
+  if size < -1:
+    raise ValueError(f"train.microbatch_size={size}: expected -1 (auto), 0 (off) or episodes")
   if size == -1:
     if jax.default_backend() != "cpu":
       return 1
     fits = [d for d in range(num_devices, CPU_MICROBATCH + 1, num_devices) if batch % d == 0]
     size = max(fits, default=0)
-  if size < -1:
-    raise ValueError(f"train.microbatch_size={size}: expected -1 (auto), 0 (off) or episodes")
   if size == 0 or size >= batch:
     return 1
   if batch % size or size % num_devices:

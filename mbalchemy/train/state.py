@@ -25,6 +25,8 @@ def learning_rate_schedule(config) -> optax.Schedule:
   With the defaults (no warmup, no decay) this is the paper's constant 1e-4. Because the decay
   is anchored at the end of the run, a run can be extended or given a cool-down on resume as
   long as the schedule of the steps already taken does not change (`train` checks this).
+  It is a schedule even when constant, so the optimiser state (which then holds a step count)
+  has one structure whatever the schedule, and a cool-down can be added to any run.
   """
   lr = config.learning_rate
   warmup = int(config.get("warmup_steps", 0))
