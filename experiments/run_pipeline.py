@@ -54,7 +54,7 @@ def main(argv):
   train.train(config, model_dir)
   net, params, step = train.restore_params(model_dir)
   val = train.evaluate(net, params, spec, config.train.eval_episodes, config.train.eval_batch_size)
-  print("      validation entropy (nats/step): " + ", ".join(f"{k} {v:.3f}" for k, v in val.items())
+  print("      validation entropy (nats/step): " + ", ".join(f"{k} {val[k]:.3f}" for k in train.losses.PARTS)
         + "  (paper: total 1.31, chemistry 0.066)")
 
   expansions = [int(e) for e in _EXPANSIONS.value]

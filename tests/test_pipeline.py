@@ -27,3 +27,14 @@ def test_tiny_pipeline_end_to_end(tmp_path):
   again = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
   assert again.returncode == 0, again.stderr[-4000:]
   assert json.loads((workdir / "evaluation" / "results.json").read_text())["rows"] == rows
+  # The validation-entropy CLI on the pipeline's model: table per trial, JSON and plot.
+  out, png = tmp_path / "eval.json", tmp_path / "by_trial.png"
+  ev = subprocess.run([sys.executable, os.path.join(ROOT, "experiments", "eval_world_model.py"),
+                       f"--workdir={workdir / 'model'}", "--episodes=4", "--batch=2",
+                       f"--output={out}", f"--plot={png}"], capture_output=True, text=True, cwd=ROOT)
+  assert ev.returncode == 0, ev.stderr[-4000:]
+  assert "| 10 |" in ev.stdout and png.exists()
+  result = json.loads(out.read_text())
+  assert result["step"] == 2 and result["episodes"] == 4
+  for part in ("total", "trial_start", "chemistry", "rest"):
+    assert abs(sum(result["by_trial"][part]) - result[part]) < 1e-4 * abs(result[part]) + 1e-6

@@ -34,6 +34,26 @@ def test_split_parts_add_up_and_select_the_right_entries():
   assert train.trial_start_mask().sum() == 9 and not train.trial_start_mask()[199]
 
 
+def test_split_by_trial_adds_up_to_the_split_and_places_each_step():
+  obs = (jax.random.uniform(jax.random.key(0), (3, 200, 39))
+         .at[:, 19, 0].set(5.0).at[:, 199, 3].set(7.0).at[:, 0, 2].set(11.0))
+  reward = jax.random.uniform(jax.random.key(1), (3, 200))
+  parts, by_trial = train.split_nll(obs, reward), train.split_by_trial(obs, reward)
+  for k in parts:
+    assert by_trial[k].shape == (10,)
+    np.testing.assert_allclose(by_trial[k].sum(), parts[k], rtol=1e-5)
+  assert float(by_trial["trial_start"][0]) == 0.0  # o_0 is not predicted
+  # Hand-placed spikes: step 19 predicts trial 2's first observation (index 1), step 199 the
+  # last observation of trial 10 (index 9), step 0 an observation of trial 1 (index 0).
+  base = train.split_by_trial(obs.at[:, 19, 0].set(0.0).at[:, 199, 3].set(0.0).at[:, 0, 2].set(0.0),
+                              reward)
+  diff = {k: np.asarray(by_trial[k] - base[k]) * 200 for k in by_trial}
+  np.testing.assert_allclose(diff["trial_start"], np.eye(10)[1] * 5.0, atol=1e-4)
+  np.testing.assert_allclose(diff["chemistry"], np.eye(10)[9] * 7.0 + np.eye(10)[0] * 11.0, atol=1e-4)
+  np.testing.assert_allclose(diff["rest"], 0.0, atol=1e-4)
+  assert np.bincount(train.trial_of_prediction()).tolist() == [19] + [20] * 8 + [21]
+
+
 def _params(state):
   return jax.tree.leaves(jax.device_get(state.params))
 

@@ -25,6 +25,7 @@ from mbalchemy import data
 from mbalchemy import model as wm
 from mbalchemy.train import losses
 from mbalchemy.train import state as state_lib
+from mbalchemy.train.validation import evaluate
 
 METRICS_FILE = "metrics.jsonl"
 CONFIG_FILE = "config.json"
@@ -154,22 +155,6 @@ def make_file_train_step(net, tx, mesh, num_microbatches: int = 1):
   return jax.jit(make_update(net, tx, num_microbatches), in_shardings=(rep, sharded, rep),
                  out_shardings=(rep, rep),
                  donate_argnums=0)
-
-
-@functools.partial(jax.jit, static_argnums=(0, 2, 3, 4))
-def _validation_sums(net, params, spec, start, batch_size):
-  batch = data.validation_batch(spec, start, batch_size)
-  return loss_parts(net, params, batch)
-
-
-def evaluate(net, params, spec: data.DatasetSpec, num_episodes: int, batch_size: int = 50) -> dict:
-  """Validation entropy (total and split) on held-out episodes [0, num_episodes)."""
-  batch_size = min(batch_size, num_episodes)
-  if num_episodes % batch_size:
-    raise ValueError(f"num_episodes={num_episodes} must be a multiple of batch_size={batch_size}")
-  parts = [jax.device_get(_validation_sums(net, params, spec, s, batch_size))
-           for s in range(0, num_episodes, batch_size)]
-  return {k: float(np.mean([p[k] for p in parts])) for k in parts[0]}
 
 
 # ------------------------------------------------------------------ the training loop
@@ -358,7 +343,9 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, mesh=None, progres
     if tc.eval_every and (done % tc.eval_every == 0 or done == tc.num_steps):
       ev = evaluate(net, state.params, spec, tc.eval_episodes, tc.eval_batch_size)
       _append_metrics(workdir, {"step": done, "split": "validation", **ev})
-      logging.info("step %d validation %s", done, ev)
+      logging.info("step %d validation %s (chemistry by trial %s)", done,
+                   {k: round(v, 4) for k, v in ev.items() if k != "by_trial"},
+                   np.round(ev["by_trial"]["chemistry"], 4).tolist())
     if done % tc.checkpoint_every == 0 or done == end:
       mngr.save(done, args=ocp.args.StandardSave(state))
     bar.update(1)

@@ -10,6 +10,10 @@ the reward, averaged over the 200 predicted steps of an episode. The split
   perceived features and reward indicator of the 3 stones, 12 dims) at the
   other steps: the part that depends on inferring the chemistry (paper 0.066);
 * `rest`: everything else (used flags, potion colours, reward) at the other steps.
+
+`split_by_trial` spreads the same parts over the 10 trials (by the trial of the
+predicted observation): a model that infers the chemistry from the history has
+a chemistry part that falls from trial to trial, one that does not is flat.
 """
 
 from __future__ import annotations
@@ -23,6 +27,8 @@ from mbalchemy.env import constants as C
 CHEMISTRY_DIMS = np.array([5 * s + j for s in range(C.NUM_STONES) for j in range(4)])
 _CHEM_MASK = np.zeros(C.OBS_DIM, bool)
 _CHEM_MASK[CHEMISTRY_DIMS] = True
+
+PARTS = ("total", "trial_start", "chemistry", "rest")
 
 
 def trial_start_mask(num_steps: int = C.EPISODE_LENGTH) -> np.ndarray:
@@ -49,5 +55,32 @@ def split_nll(obs_nll, reward_nll) -> dict:
   total = per_step.sum() * norm
   trial_start = jnp.where(start, per_step, 0.0).sum() * norm
   chemistry = jnp.where(start, 0.0, chem).sum() * norm
+  return {"total": total, "trial_start": trial_start, "chemistry": chemistry,
+          "rest": total - trial_start - chemistry}
+
+
+def trial_of_prediction(num_steps: int = C.EPISODE_LENGTH) -> np.ndarray:
+  """int[T]: trial (0..9) of the observation o_{t+1} that step t predicts."""
+  nxt = np.arange(1, num_steps + 1)
+  return np.minimum(nxt // C.STEPS_PER_TRIAL, C.NUM_TRIALS - 1)
+
+
+def split_by_trial(obs_nll, reward_nll) -> dict:
+  """The parts of `split_nll` per trial: {"total", "trial_start", "chemistry", "rest"}: float[10].
+
+  Entry k sums the steps whose predicted observation lies in trial k (its start
+  included: `trial_start[k]` is the NLL of trial k's fresh items, 0 for k = 0),
+  in the same unit as `split_nll`, so each part's 10 entries add up to that part.
+  """
+  b, t = reward_nll.shape
+  start = jnp.asarray(trial_start_mask(t))[None, :]
+  onehot = jnp.asarray(np.eye(C.NUM_TRIALS, dtype=np.float32)[trial_of_prediction(t)])  # [T, 10]
+  per_step = obs_nll.sum(-1) + reward_nll
+  chem = jnp.where(jnp.asarray(_CHEM_MASK), obs_nll, 0.0).sum(-1)
+  norm = 1.0 / (b * C.EPISODE_LENGTH)
+  per_trial = lambda x: (x.sum(0) @ onehot) * norm  # [B, T] -> [10]
+  total = per_trial(per_step)
+  trial_start = per_trial(jnp.where(start, per_step, 0.0))
+  chemistry = per_trial(jnp.where(start, 0.0, chem))
   return {"total": total, "trial_start": trial_start, "chemistry": chemistry,
           "rest": total - trial_start - chemistry}
