@@ -10,8 +10,12 @@ Typical use:
     loss = wm.sequence_nll(net, params, obs, rewards, actions, dropout_key=k).total.mean()
     e, cache = wm.append(net, params, wm.init_cache(net, B, 201), o_t, r_t, a_t)
     next_obs_ids, next_reward_ids = wm.sample_next(net, params, key, e[0], 16)
+
+`wm.bayes` is the exact Bayesian predictor (posterior over every chemistry of a level): the
+entropy floor the learned model is measured against.
 """
 
+from mbalchemy.model import bayes
 from mbalchemy.model.config import BACKBONES, LAYER_NORMS, OBS_HEADS, ModelConfig
 from mbalchemy.model.encoding import (
     MAX_VOCAB,
@@ -78,6 +82,7 @@ __all__ = [
     "ZERO_REWARD_ID",
     "append",
     "apply",
+    "bayes",
     "cache_context",
     "check_actions",
     "check_obs_ids",
