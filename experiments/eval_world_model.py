@@ -2,6 +2,7 @@
 
   python experiments/eval_world_model.py --workdir=runs/cpu --episodes=1000 --output=runs/cpu/eval.json
   ... --plot=docs/by_trial.png --plot_with=artifacts/cpu_world_model_v2/eval_11000.json
+  python experiments/eval_world_model.py --plot=docs/by_trial.png --plot_with=a.json,b.json  # redraw
   python experiments/eval_world_model.py --bayes --episodes=200 --output=docs/bayes_floor.json
 
 `--bayes` evaluates the exact Bayesian predictor (`mbalchemy.model.bayes`: the posterior
@@ -48,8 +49,13 @@ FRESH_ITEMS_NATS = bayes.FRESH_ITEMS_NATS  # 3 ln 8 + 12 ln 6: a trial's fresh i
 def main(argv):
   if len(argv) > 1:
     raise app.UsageError(f"unexpected arguments: {argv[1:]}")
-  if _BAYES.value == bool(_WORKDIR.value):
-    raise app.UsageError("give exactly one of --workdir=DIR and --bayes")
+  if _BAYES.value and _WORKDIR.value:
+    raise app.UsageError("give one of --workdir=DIR and --bayes, not both")
+  if not (_BAYES.value or _WORKDIR.value):
+    if not (_PLOT.value and _PLOT_WITH.value):
+      raise app.UsageError("give --workdir=DIR or --bayes (or only --plot with --plot_with)")
+    _plot([_load(p) for p in _PLOT_WITH.value], _PLOT.value)  # redraw from saved results
+    return
   train.quiet_checkpoint_logs()
   start = time.perf_counter()
   if _BAYES.value:
@@ -82,7 +88,7 @@ def main(argv):
     with open(_OUTPUT.value, "w") as f:
       json.dump(out, f, indent=1)
   if _PLOT.value:
-    _plot([out] + [_load(p) for p in _PLOT_WITH.value], steps, _PLOT.value)
+    _plot([out] + [_load(p) for p in _PLOT_WITH.value], _PLOT.value)
 
 
 def _load(path):
@@ -93,11 +99,12 @@ def _load(path):
   return out
 
 
-def _plot(results, steps, path):
+def _plot(results, path):
   import matplotlib
   matplotlib.use("Agg")
   import matplotlib.pyplot as plt
   fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
+  steps = np.bincount(train.trial_of_prediction(), minlength=10)  # predicted steps per trial
   trials = np.arange(1, len(steps) + 1)
   for r in results:
     name = "exact Bayesian predictor" if r["workdir"] == "bayes" else f"{r['workdir']} @ {r['step']}"
@@ -106,6 +113,8 @@ def _plot(results, steps, path):
     start = np.asarray(r["by_trial"]["trial_start"]) * len(train.trial_of_prediction())
     axes[0].plot(trials, chem, "o-", label=label)
     axes[1].plot(trials[1:], start[1:] - FRESH_ITEMS_NATS, "o-", label=label)
+  axes[0].axhline(PAPER["chemistry"], color="k", ls=":", lw=1,
+                  label=f"paper's model: {PAPER['chemistry']} (mean over the episode, quoted)")
   axes[0].set(xlabel="trial", ylabel="nats per predicted step",
               title="chemistry part (stones inside a trial)")
   axes[1].set(xlabel="trial", ylabel="nats above the fresh items' entropy",
