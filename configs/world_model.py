@@ -31,15 +31,16 @@ def get_config(preset: str = "smoke") -> ml_collections.ConfigDict:
       # working set stays in cache; the whole batch on accelerators), 0 whole batch, or a size.
       microbatch_size=-1))
   if preset == "cpu":
-    # About 2 h 10 min on 2 CPU cores (run with two XLA CPU devices, BUILD.md): the paper's
-    # depth and heads (GRU hidden 32) on a narrower Transformer, small batches, a higher
-    # learning rate with warmup and a linear cool-down over the last 3,000 steps, and no
-    # dropout (a run sees < 1/3 of the 10^6 episodes once, so there is nothing to regularise;
-    # dropout 0.1 cost the 64-wide model 0.4 nats of training loss). History: BUILD.md.
+    # About one hour on 2 CPU cores (run with two XLA CPU devices, BUILD.md): the paper's depth
+    # and heads (GRU hidden 32) on a narrower Transformer with pre-LN, small batches, a higher
+    # learning rate with warmup and a linear cool-down over the last 2,000 steps, and no
+    # dropout (a run sees < 1/10 of the 10^6 episodes once, so there is nothing to regularise;
+    # dropout 0.1 cost the 64-wide model 0.4 nats of training loss). Preset v3: reaches v2's
+    # entropy (post-LN, 11,000 steps, ~2 h 10 min) to 0.012 nats in 6,000 steps. History: BUILD.md.
     c.model.update(num_layers=3, d_model=128, num_heads=4, mlp_dim=256, head_mlp_dim=256,
-                   dropout_rate=0.0)
-    c.train.update(batch_size=16, num_steps=11_000, learning_rate=1e-3, warmup_steps=500,
-                   decay_steps=3_000, grad_clip=1.0, log_every=50, eval_every=1_000,
+                   dropout_rate=0.0, layer_norm="pre")
+    c.train.update(batch_size=16, num_steps=6_000, learning_rate=1e-3, warmup_steps=500,
+                   decay_steps=2_000, grad_clip=1.0, log_every=50, eval_every=1_000,
                    eval_episodes=200, checkpoint_every=500)
   elif preset == "smoke":
     # Seconds: for tests and the demo pipeline.

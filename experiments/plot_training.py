@@ -2,10 +2,12 @@
 
   python experiments/plot_training.py --workdir=runs/cpu --output=docs/cpu_training.png
   ... --compare=artifacts/cpu_world_model   # another run's validation points, dashed
+  ... --floor=docs/bayes_floor.json          # the exact Bayesian predictor's parts, dotted
 """
 
 from __future__ import annotations
 
+import json
 import os
 
 import matplotlib
@@ -20,6 +22,9 @@ _OUTPUT = flags.DEFINE_string("output", None, "PNG path (default <workdir>/train
 _COMPARE = flags.DEFINE_string("compare", None, "Another run directory whose validation points are "
                                "drawn dashed for comparison (e.g. an earlier preset).")
 
+_FLOOR = flags.DEFINE_string("floor", None, "JSON of `eval_world_model.py --bayes --output`: its "
+                             "total and chemistry parts are drawn as the floor.")
+
 PAPER = {"total": 1.31, "chemistry": 0.066}
 FLOOR_TRIAL_START = 9 * (3 * 2.0794415 + 12 * 1.7917595) / 200  # Irreducible: fresh items.
 
@@ -28,6 +33,10 @@ def main(argv):
   del argv
   records = train.read_metrics(_WORKDIR.value)
   compare = train.read_metrics(_COMPARE.value) if _COMPARE.value else []
+  floor = {}
+  if _FLOOR.value:
+    with open(_FLOOR.value) as f:
+      floor = json.load(f)
   name = os.path.basename(os.path.normpath(_COMPARE.value or ""))
   fig, axes = plt.subplots(1, 2, figsize=(11, 4))
   for ax, parts in zip(axes, (("total", "trial_start"), ("chemistry", "rest"))):
@@ -42,6 +51,9 @@ def main(argv):
           ax.plot(*zip(*pts), "x--", ms=4, color="gray", lw=1, label=f"{part} (validation, {name})")
       if part in PAPER:
         ax.axhline(PAPER[part], color="k", ls="--", lw=1, label=f"paper {part} {PAPER[part]}")
+      if part in PAPER and part in floor:
+        ax.axhline(floor[part], color="tab:green", ls=":", lw=1.5,
+                   label=f"exact Bayesian predictor {part} {floor[part]:.3f}")
     if "trial_start" in parts:
       ax.axhline(FLOOR_TRIAL_START, color="gray", ls=":", lw=1,
                  label=f"trial-start floor {FLOOR_TRIAL_START:.3f}")

@@ -231,3 +231,17 @@ def test_checkpoint_from_four_devices_restores_on_one(tmp_path):
   assert step == 2
   np.testing.assert_allclose(sum(np.abs(np.asarray(x)).sum() for x in jax.tree.leaves(params)),
                              abs_sum, rtol=1e-6)
+
+
+def test_committed_cpu_artifact_is_the_cpu_preset_run():
+  """artifacts/cpu_world_model_v3 was trained with the current `cpu` preset to its last step, and
+  its evaluation JSON is the one documented (BUILD.md: 2.2414 nats per predicted step)."""
+  workdir = os.path.join(ROOT, "artifacts", "cpu_world_model_v3")
+  with open(os.path.join(workdir, "config.json")) as f:
+    assert json.load(f) == json.loads(get_config("cpu").to_json_best_effort())
+  _, params, step = train.restore_params(workdir)
+  assert step == get_config("cpu").train.num_steps
+  assert all(np.isfinite(x).all() for x in jax.tree.leaves(params))
+  with open(os.path.join(workdir, "eval_6000.json")) as f:
+    result = json.load(f)
+  assert result["step"] == step and abs(result["total"] - 2.2414) < 5e-5
