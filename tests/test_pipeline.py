@@ -1,4 +1,5 @@
-"""A tiny end-to-end run of the main job: smoke model, 2 episodes, 4 expansions."""
+"""A tiny end-to-end run of the main job (smoke model, 2 episodes, 4 expansions); the
+validation-entropy CLI."""
 
 import json
 import os
@@ -27,14 +28,22 @@ def test_tiny_pipeline_end_to_end(tmp_path):
   again = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
   assert again.returncode == 0, again.stderr[-4000:]
   assert json.loads((workdir / "evaluation" / "results.json").read_text())["rows"] == rows
-  # The validation-entropy CLI on the pipeline's model: table per trial, JSON and plot.
+
+
+def test_eval_world_model_cli_per_trial_table_json_and_plot(tmp_path):
+  """The validation-entropy CLI on the committed `cpu` model: table per trial, JSON, plot."""
   out, png = tmp_path / "eval.json", tmp_path / "by_trial.png"
   ev = subprocess.run([sys.executable, os.path.join(ROOT, "experiments", "eval_world_model.py"),
-                       f"--workdir={workdir / 'model'}", "--episodes=4", "--batch=2",
-                       f"--output={out}", f"--plot={png}"], capture_output=True, text=True, cwd=ROOT)
+                       f"--workdir={os.path.join(ROOT, 'artifacts', 'cpu_world_model_v3')}",
+                       "--episodes=2", "--batch=2", f"--output={out}", f"--plot={png}"],
+                      capture_output=True, text=True, cwd=ROOT)
   assert ev.returncode == 0, ev.stderr[-4000:]
   assert "| 10 |" in ev.stdout and png.exists()
   result = json.loads(out.read_text())
-  assert result["step"] == 2 and result["episodes"] == 4
+  assert result["step"] == 6000 and result["episodes"] == 2
   for part in ("total", "trial_start", "chemistry", "rest"):
     assert abs(sum(result["by_trial"][part]) - result[part]) < 1e-4 * abs(result[part]) + 1e-6
+  # Neither a checkpoint nor --bayes: a usage error naming both.
+  bad = subprocess.run([sys.executable, os.path.join(ROOT, "experiments", "eval_world_model.py")],
+                       capture_output=True, text=True, cwd=ROOT)
+  assert bad.returncode != 0 and "--workdir=DIR or --bayes" in bad.stderr + bad.stdout
