@@ -42,7 +42,10 @@ _NUM_CODES = 27  # Perceived stone features in {-1, 0, 1}^3, coded sum_i (f_i + 
 
 @struct.dataclass
 class Hypotheses:
-  """Every chemistry of a level's support, as lookup tables (H hypotheses)."""
+  """Every chemistry of a level's support, as lookup tables (H hypotheses).
+
+  Ordered by (rotation, stone map index, potion map index, graph index), the graph fastest.
+  """
   log_prior: chex.Array      # float32[H], normalised.
   latent_of_code: chex.Array  # int32[H, 27]: perceived-feature code -> latent vertex (-1: none).
   code_of_latent: chex.Array  # int32[H, 8]: latent vertex -> perceived-feature code.
