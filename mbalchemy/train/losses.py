@@ -47,16 +47,7 @@ def split_nll(obs_nll, reward_nll) -> dict:
     {"total", "trial_start", "chemistry", "rest"}: scalars, mean over the batch
     of (sum over the episode's steps) / 200.
   """
-  b, t = reward_nll.shape
-  start = jnp.asarray(trial_start_mask(t))[None, :]
-  per_step = obs_nll.sum(-1) + reward_nll
-  chem = jnp.where(jnp.asarray(_CHEM_MASK), obs_nll, 0.0).sum(-1)
-  norm = 1.0 / (b * C.EPISODE_LENGTH)
-  total = per_step.sum() * norm
-  trial_start = jnp.where(start, per_step, 0.0).sum() * norm
-  chemistry = jnp.where(start, 0.0, chem).sum() * norm
-  return {"total": total, "trial_start": trial_start, "chemistry": chemistry,
-          "rest": total - trial_start - chemistry}
+  return _parts(obs_nll, reward_nll, lambda x: x.sum())
 
 
 def trial_of_prediction(num_steps: int = C.EPISODE_LENGTH) -> np.ndarray:
@@ -72,15 +63,20 @@ def split_by_trial(obs_nll, reward_nll) -> dict:
   included: `trial_start[k]` is the NLL of trial k's fresh items, 0 for k = 0),
   in the same unit as `split_nll`, so each part's 10 entries add up to that part.
   """
+  onehot = jnp.asarray(np.eye(C.NUM_TRIALS, dtype=np.float32)[trial_of_prediction(
+      reward_nll.shape[1])])  # [T, 10]
+  return _parts(obs_nll, reward_nll, lambda x: x.sum(0) @ onehot)
+
+
+def _parts(obs_nll, reward_nll, reduce) -> dict:
+  """The four parts, each `reduce`d from its float[B, T] per-step NLL, in nats per step."""
   b, t = reward_nll.shape
   start = jnp.asarray(trial_start_mask(t))[None, :]
-  onehot = jnp.asarray(np.eye(C.NUM_TRIALS, dtype=np.float32)[trial_of_prediction(t)])  # [T, 10]
   per_step = obs_nll.sum(-1) + reward_nll
   chem = jnp.where(jnp.asarray(_CHEM_MASK), obs_nll, 0.0).sum(-1)
   norm = 1.0 / (b * C.EPISODE_LENGTH)
-  per_trial = lambda x: (x.sum(0) @ onehot) * norm  # [B, T] -> [10]
-  total = per_trial(per_step)
-  trial_start = per_trial(jnp.where(start, per_step, 0.0))
-  chemistry = per_trial(jnp.where(start, 0.0, chem))
+  total = reduce(per_step) * norm
+  trial_start = reduce(jnp.where(start, per_step, 0.0)) * norm
+  chemistry = reduce(jnp.where(start, 0.0, chem)) * norm
   return {"total": total, "trial_start": trial_start, "chemistry": chemistry,
           "rest": total - trial_start - chemistry}
