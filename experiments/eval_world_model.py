@@ -42,7 +42,7 @@ _OUTPUT = flags.DEFINE_string("output", None, "Optional JSON output path.")
 _PLOT = flags.DEFINE_string("plot", None, "Optional PNG: chemistry part per trial.")
 _PLOT_WITH = flags.DEFINE_list("plot_with", [], "Earlier --output JSON files drawn in the plot too.")
 
-PAPER = {"total": 1.31, "chemistry": 0.066}
+PAPER = train.losses.PAPER
 FRESH_ITEMS_NATS = bayes.FRESH_ITEMS_NATS  # 3 ln 8 + 12 ln 6: a trial's fresh items if uniform.
 
 

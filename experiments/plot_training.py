@@ -15,6 +15,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 from absl import app, flags
 
+from mbalchemy import model as wm
 from mbalchemy import train
 
 _WORKDIR = flags.DEFINE_string("workdir", None, "Training run directory.", required=True)
@@ -25,8 +26,9 @@ _COMPARE = flags.DEFINE_string("compare", None, "Another run directory whose val
 _FLOOR = flags.DEFINE_string("floor", None, "JSON of `eval_world_model.py --bayes --output`: its "
                              "total and chemistry parts are drawn as the floor.")
 
-PAPER = {"total": 1.31, "chemistry": 0.066}
-FLOOR_TRIAL_START = 9 * (3 * 2.0794415 + 12 * 1.7917595) / 200  # Irreducible: fresh items.
+PAPER = train.losses.PAPER
+# Irreducible: the fresh items of the 9 in-episode trial starts, per predicted step.
+FLOOR_TRIAL_START = 9 * wm.bayes.FRESH_ITEMS_NATS / 200
 
 
 def main(argv):

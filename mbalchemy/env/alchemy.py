@@ -89,7 +89,7 @@ def observation(state: EnvState, params: EnvParams) -> chex.Array:
   aligned = (chem.stone_signs * z).astype(jnp.float32)              # [3, 3]
   inv_rot = jnp.asarray(chem_lib.INVERSE_ROTATIONS)[chem.rotation]  # [3, 3]
   features = aligned @ inv_rot.T                                    # [3, 3]
-  indicator = jnp.asarray(_INDICATOR_BY_VERTEX)[state.stones]      # [3]
+  indicator = jnp.asarray(C.INDICATOR_BY_VERTEX)[state.stones]     # [3]
   stone_obs = jnp.concatenate([features, indicator[:, None]], axis=1)
   stone_obs = jnp.where(state.stone_exists[:, None], stone_obs, C.USED_STONE_VALUE)
   stone_obs = jnp.concatenate(
@@ -102,7 +102,6 @@ def observation(state: EnvState, params: EnvParams) -> chex.Array:
   return jnp.concatenate([stone_obs.reshape(-1), potion_obs.reshape(-1)])
 
 
-_INDICATOR_BY_VERTEX = (C.VERTEX_COORDS.sum(1) / 3.0).astype(np.float32)
 _COLOUR_VALUE = (np.arange(6) / 3.0 - 1.0).astype(np.float32)
 
 

@@ -39,6 +39,8 @@ BONUS = 12
 VERTEX_REWARD = (
     VERTEX_COORDS.sum(axis=1) + BONUS * (VERTEX_COORDS.sum(axis=1) == 3)
 ).astype(np.float32)  # [8]: -3, -1, -1, 1, -1, 1, 1, 15.
+# Reward indicator shown for a stone at each latent vertex: sum of coordinates / 3.
+INDICATOR_BY_VERTEX = (VERTEX_COORDS.sum(axis=1) / 3.0).astype(np.float32)  # [8]
 REWARD_VALUES = np.array([-3.0, -1.0, 0.0, 1.0, 15.0], dtype=np.float32)
 
 # The 12 cube edges in the canonical order of spec §3.1.

@@ -114,7 +114,7 @@ def _stones_match(hyp: Hypotheses, obs) -> jax.Array:
   present = stones[:, 4] == 0
   code = feature_code(stones[:, :3])                                    # [3]
   z = hyp.latent_of_code[:, jnp.maximum(code, 0)]                        # [H, 3]
-  indicator = jnp.asarray(C.VERTEX_COORDS.sum(1) / 3.0, jnp.float32)[jnp.maximum(z, 0)]
+  indicator = jnp.asarray(C.INDICATOR_BY_VERTEX)[jnp.maximum(z, 0)]
   ok = (code >= 0) & (z >= 0) & (jnp.abs(indicator - stones[:, 3]) < 1e-4)
   return jnp.all(ok | ~present, axis=-1)
 
@@ -139,7 +139,7 @@ def _dip_match(hyp: Hypotheses, obs, action, next_obs) -> tuple[jax.Array, jax.A
   new_z = jnp.where(moves, zc ^ (1 << k), zc)
   predicted = jnp.take_along_axis(hyp.code_of_latent, new_z[:, None], 1)[:, 0]
   seen = feature_code(jax.lax.dynamic_slice(next_obs, (base,), (3,)))
-  indicator = jnp.asarray(C.VERTEX_COORDS.sum(1) / 3.0, jnp.float32)[new_z]
+  indicator = jnp.asarray(C.INDICATOR_BY_VERTEX)[new_z]
   match = (z >= 0) & (predicted == seen) & (jnp.abs(indicator - next_obs[base + 3]) < 1e-4)
   return is_dip, match
 

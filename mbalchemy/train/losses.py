@@ -29,6 +29,7 @@ _CHEM_MASK = np.zeros(C.OBS_DIM, bool)
 _CHEM_MASK[CHEMISTRY_DIMS] = True
 
 PARTS = ("total", "trial_start", "chemistry", "rest")
+PAPER = {"total": 1.31, "chemistry": 0.066}  # The paper's validation entropy (quoted).
 
 
 def trial_start_mask(num_steps: int = C.EPISODE_LENGTH) -> np.ndarray:
