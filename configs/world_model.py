@@ -17,14 +17,17 @@ def get_config(preset: str = "smoke") -> ml_collections.ConfigDict:
   # Architecture (paper Table 3); see mbalchemy.model.ModelConfig.
   c.model = ml_collections.ConfigDict(dict(
       backbone="transformer", obs_head="gru+linear", num_layers=3, d_model=256, num_heads=4,
-      mlp_dim=256, dropout_rate=0.1, layer_norm="post", head_mlp_dim=512, gru_hidden=32,
-      rnn_layers=3, rnn_dim=512, dtype="float32"))
+      mlp_dim=256, dropout_rate=0.1, layer_norm="post", positions="sinusoidal", head_mlp_dim=512,
+      gru_hidden=32, rnn_layers=3, rnn_dim=512, dtype="float32", chemistry_probe=False))
   c.data = ml_collections.ConfigDict(dict(
       seed=0, level="perceptual_mapping_randomized_with_random_bottleneck",
       num_episodes=1_000_000, source="generate", files_dir=""))
   c.train = ml_collections.ConfigDict(dict(
       seed=0, batch_size=250, num_steps=750_000, learning_rate=1e-4, warmup_steps=0, decay_steps=0,
       grad_clip=0.0,
+      # Weight of the chemistry probe's auxiliary loss (needs model.chemistry_probe; not in the
+      # paper; mbalchemy.model.probe). 0 trains on the next-step likelihood alone.
+      probe_weight=0.0,
       log_every=100, eval_every=10_000, eval_episodes=1000, eval_batch_size=50,
       checkpoint_every=5_000, keep_checkpoints=3,
       # Episodes per gradient-accumulation micro-batch: -1 auto (<= 25 on CPU, where a smaller

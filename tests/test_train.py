@@ -176,7 +176,7 @@ c = get_config("smoke"); c.train.batch_size = 8
 net, tx, spec = train.build(c)
 params0 = train.init_state(net, tx, jax.random.key(0)).params
 batch = data.train_batch(spec, 0, 8)
-grad_fn = jax.jit(jax.grad(lambda p, b: train.loss_parts(net, p, b)["total"]))
+grad_fn = jax.jit(jax.grad(lambda p, b: train.loss_parts(net, p, b)[0]))
 out = {{}}
 for n, micro in ((1, 1), (4, 1), (4, 2)):  # devices, micro-batches (2 x 4 episodes, 1 per device)
   mesh = sl.data_mesh(jax.devices()[:n])
@@ -238,7 +238,7 @@ def test_committed_cpu_artifact_is_the_cpu_preset_run():
   its evaluation JSON is the one documented (BUILD.md: 2.2414 nats per predicted step)."""
   workdir = os.path.join(ROOT, "artifacts", "cpu_world_model_v3")
   with open(os.path.join(workdir, "config.json")) as f:
-    assert json.load(f) == json.loads(get_config("cpu").to_json_best_effort())
+    assert train.upgrade_saved_config(json.load(f)) == json.loads(get_config("cpu").to_json_best_effort())
   _, params, step = train.restore_params(workdir)
   assert step == get_config("cpu").train.num_steps
   assert all(np.isfinite(x).all() for x in jax.tree.leaves(params))

@@ -18,7 +18,6 @@ import json
 import os
 import time
 import zlib
-from typing import Any, Callable
 
 import jax
 import numpy as np

@@ -14,6 +14,7 @@ observation and r_0 = 0; a_t is taken after o_t and yields (o_{t+1}, r_{t+1}).
 from __future__ import annotations
 
 import dataclasses
+from typing import Optional
 
 import chex
 import jax
@@ -32,6 +33,9 @@ class Trajectories:
   obs: chex.Array      # float32[B, 201, 39]: o_0 .. o_200.
   rewards: chex.Array  # float32[B, 201]: r_0 = 0, r_1 .. r_200.
   actions: chex.Array  # int32[B, 200]: a_0 .. a_199.
+  # The episodes' hidden chemistries (generated batches; None when read from files). Only the
+  # chemistry probe's auxiliary loss reads it (`mbalchemy.model.probe`).
+  chemistry: Optional[aenv.Chemistry] = None
 
   @property
   def batch_size(self) -> int:
@@ -78,7 +82,8 @@ def generate(key: chex.PRNGKey, indices: chex.Array, env_params: aenv.EnvParams)
   _, (obs, rewards) = jax.lax.scan(body, states, actions.T)
   obs = jnp.concatenate([obs0[:, None], jnp.moveaxis(obs, 0, 1)], axis=1)
   rewards = jnp.concatenate([jnp.zeros((indices.shape[0], 1)), rewards.T], axis=1)
-  return Trajectories(obs=obs, rewards=rewards.astype(jnp.float32), actions=actions.astype(jnp.int32))
+  return Trajectories(obs=obs, rewards=rewards.astype(jnp.float32), actions=actions.astype(jnp.int32),
+                      chemistry=states.chemistry)
 
 
 def train_indices(spec: DatasetSpec, step, batch_size: int) -> chex.Array:

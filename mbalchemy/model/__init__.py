@@ -16,6 +16,7 @@ entropy floor the learned model is measured against.
 """
 
 from mbalchemy.model import bayes
+from mbalchemy.model import probe
 from mbalchemy.model.config import BACKBONES, LAYER_NORMS, OBS_HEADS, ModelConfig
 from mbalchemy.model.encoding import (
     MAX_VOCAB,
@@ -55,6 +56,7 @@ from mbalchemy.model.inference import (
     prefill,
     sample_next,
     sequence_nll,
+    sequence_nll_and_probe,
     step,
 )
 from mbalchemy.model.layers import sinusoidal_positions
@@ -100,8 +102,10 @@ __all__ = [
     "nll_from_logits",
     "obs_ids_valid",
     "prefill",
+    "probe",
     "sample_next",
     "sequence_nll",
+    "sequence_nll_and_probe",
     "sinusoidal_positions",
     "step",
 ]

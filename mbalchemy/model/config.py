@@ -13,6 +13,7 @@ from typing import Any, Mapping
 BACKBONES = ("transformer", "gru")
 OBS_HEADS = ("gru+linear", "linear", "gru")
 LAYER_NORMS = ("post", "pre")
+POSITIONS = ("sinusoidal", "none")
 DTYPES = ("float32", "bfloat16")
 
 
@@ -34,6 +35,8 @@ class ModelConfig:
     layer_norm: "post" (LayerNorm after each residual add, as in Vaswani et
       al. and PyTorch's default, the paper's likely setting) or "pre" (LayerNorm
       on each branch input plus a final LayerNorm).
+    positions: "sinusoidal" (paper) or "none" (no position encoding: a causal
+      Transformer still tells positions apart through its mask).
     rnn_layers: layers of the GRU backbone (ablation: 3).
     rnn_dim: width of the GRU backbone (ablation: 512); e_t has this width.
     head_mlp_dim: hidden width of the one-layer reward and observation MLPs.
@@ -41,6 +44,9 @@ class ModelConfig:
       the "gru"-only ablation).
     dtype: compute dtype of dense layers and attention ("float32" or
       "bfloat16"); parameters, softmaxes and logits stay float32.
+    chemistry_probe: adds a linear probe of the hidden chemistry on e_t (a
+      training-only auxiliary loss, `mbalchemy.model.probe`; not in the paper).
+      It adds parameters but changes no prediction.
   """
 
   backbone: str = "transformer"
@@ -51,11 +57,13 @@ class ModelConfig:
   mlp_dim: int = 256
   dropout_rate: float = 0.1
   layer_norm: str = "post"
+  positions: str = "sinusoidal"
   rnn_layers: int = 3
   rnn_dim: int = 512
   head_mlp_dim: int = 512
   gru_hidden: int = 32
   dtype: str = "float32"
+  chemistry_probe: bool = False
 
   def __post_init__(self):
     def choice(name, options):
@@ -66,6 +74,7 @@ class ModelConfig:
     choice("backbone", BACKBONES)
     choice("obs_head", OBS_HEADS)
     choice("layer_norm", LAYER_NORMS)
+    choice("positions", POSITIONS)
     choice("dtype", DTYPES)
     for name in ("num_layers", "d_model", "num_heads", "mlp_dim", "rnn_layers", "rnn_dim",
                  "head_mlp_dim", "gru_hidden"):
@@ -77,6 +86,8 @@ class ModelConfig:
                        f"num_heads={self.num_heads}")
     if self.d_model % 2:
       raise ValueError(f"ModelConfig.d_model={self.d_model} must be even (sinusoidal positions)")
+    if not isinstance(self.chemistry_probe, bool):
+      raise ValueError(f"ModelConfig.chemistry_probe={self.chemistry_probe!r}: expected a bool")
     if not 0.0 <= self.dropout_rate < 1.0:
       raise ValueError(f"ModelConfig.dropout_rate={self.dropout_rate}: expected in [0, 1)")
 

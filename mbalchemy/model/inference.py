@@ -41,6 +41,7 @@ import chex
 from flax import struct
 
 from mbalchemy.model import encoding as enc
+from mbalchemy.model import probe as probe_lib
 from mbalchemy.model.world_model import WorldModel
 
 _DUMMY_T = 2
@@ -176,16 +177,38 @@ def sequence_nll(model: WorldModel, params, obs, rewards, actions, *,
     SequenceNLL with obs [B, T, 39], reward [B, T], total [B, T]: nats of
     (o_{t+1}, r_{t+1}) given the history up to token t.
   """
+  obs_ids, reward_ids, actions = _trajectory_ids(obs, rewards, actions)
+  obs_logits, reward_logits = model.apply(
+      params, obs_ids[:, :-1], reward_ids[:, :-1], actions, obs_ids[:, 1:],
+      deterministic=dropout_key is None, rngs=_rngs(dropout_key))
+  return nll_from_logits(obs_logits, reward_logits, obs_ids[:, 1:], reward_ids[:, 1:])
+
+
+def sequence_nll_and_probe(model: WorldModel, params, obs, rewards, actions, chemistry, *,
+                           dropout_key: Optional[jax.Array] = None):
+  """`sequence_nll` and the chemistry probe's cross-entropy (`probe.nll`) from one forward.
+
+  Needs `ModelConfig.chemistry_probe`. `chemistry`: the B episodes' `env.Chemistry`.
+
+  Returns:
+    (SequenceNLL as in `sequence_nll`, probe NLL float32[B, T] of e_0..e_{T-1}).
+  """
+  obs_ids, reward_ids, actions = _trajectory_ids(obs, rewards, actions)
+  obs_logits, reward_logits, probe_logits = model.apply(
+      params, obs_ids[:, :-1], reward_ids[:, :-1], actions, obs_ids[:, 1:],
+      deterministic=dropout_key is None, rngs=_rngs(dropout_key), method=WorldModel.with_probe)
+  nll = nll_from_logits(obs_logits, reward_logits, obs_ids[:, 1:], reward_ids[:, 1:])
+  return nll, probe_lib.nll(probe_logits, chemistry)
+
+
+def _trajectory_ids(obs, rewards, actions):
   obs_ids, reward_ids, actions = as_obs_ids(obs), as_reward_ids(rewards), as_actions(actions)
   chex.assert_rank([obs_ids, reward_ids, actions], [3, 2, 2])
   b, t1 = reward_ids.shape
   if obs_ids.shape[:2] != (b, t1) or actions.shape != (b, t1 - 1):
     raise ValueError(f"expected obs [B, T+1, 39], rewards [B, T+1], actions [B, T]; got "
                      f"{obs_ids.shape}, {reward_ids.shape}, {actions.shape}")
-  obs_logits, reward_logits = model.apply(
-      params, obs_ids[:, :-1], reward_ids[:, :-1], actions, obs_ids[:, 1:],
-      deterministic=dropout_key is None, rngs=_rngs(dropout_key))
-  return nll_from_logits(obs_logits, reward_logits, obs_ids[:, 1:], reward_ids[:, 1:])
+  return obs_ids, reward_ids, actions
 
 
 # ---------------------------------------------------------------------------- inference

@@ -1,7 +1,8 @@
 """The world model of Pinon et al. 2022 (§2.3, Fig. 3, Table 3) as a Flax module.
 
 Token t is Dense([onehot(o_t) over the 39 padded vocabularies, onehot(r_t),
-onehot(a_t)]) (plus sinusoidal positions for the Transformer). The backbone
+onehot(a_t)]) (plus sinusoidal positions for the Transformer, unless
+`positions="none"`: then only the causal mask tells positions apart). The backbone
 turns tokens 0..t into e_t, from which the heads predict (o_{t+1}, r_{t+1}).
 The reward and the observation are independent given e_t.
 
@@ -16,7 +17,8 @@ Methods (call with `model.apply(params, ..., method=...)`):
   backbone  token embeddings -> e (used by the gradient-causality test);
   step      one token against an explicit K/V context (Transformer);
   rnn_step  one token against a recurrent state (GRU backbone);
-  obs_logits / reward_logits / sample   the heads on given encodings.
+  obs_logits / reward_logits / sample   the heads on given encodings;
+  with_probe  training forward plus the chemistry probe's logits (`probe`).
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ from mbalchemy.model import encoding as enc
 from mbalchemy.model.config import ModelConfig
 from mbalchemy.model.heads import ObsHead, RewardHead
 from mbalchemy.model.gru import GRULayer
+from mbalchemy.model.probe import ChemistryProbe
 from mbalchemy.model.layers import LN_EPSILON, Dropout, TransformerLayer, sinusoidal_positions
 
 
@@ -55,6 +58,8 @@ class WorldModel(nn.Module):
       self.rnn = [GRULayer(c.rnn_dim) for _ in range(c.rnn_layers)]
     self.reward_head = RewardHead(c)
     self.obs_head = ObsHead(c)
+    if c.chemistry_probe:
+      self.probe = ChemistryProbe()
 
   # -- inputs -------------------------------------------------------------------------------
 
@@ -87,6 +92,12 @@ class WorldModel(nn.Module):
 
   # -- backbone -----------------------------------------------------------------------------
 
+  def _positions(self, t):
+    """Position encodings [..., d_model] of positions t (zeros with `positions="none"`)."""
+    if self.config.positions == "none":
+      return jnp.zeros(jnp.shape(t) + (self.config.d_model,), jnp.float32)
+    return sinusoidal_positions(t, self.config.d_model)
+
   def backbone(self, x_BxTxE: jax.Array, deterministic: bool = True):
     """Causal backbone over token embeddings (positions are added here).
 
@@ -102,7 +113,7 @@ class WorldModel(nn.Module):
     c = self.config
     if c.backbone == "transformer":
       t = x_BxTxE.shape[-2]
-      x = x_BxTxE + sinusoidal_positions(jnp.arange(t), c.d_model).astype(x_BxTxE.dtype)
+      x = x_BxTxE + self._positions(jnp.arange(t)).astype(x_BxTxE.dtype)
       x = self.input_drop(x, deterministic=deterministic)
       kvs = []
       for layer in self.layers:
@@ -164,7 +175,7 @@ class WorldModel(nn.Module):
     """Shared body of `step` / `step_split`; layer_step(i, layer, x) -> (x, kv)."""
     c = self.config
     x = self.embed(obs_ids, reward_id, action)
-    x = x + sinusoidal_positions(position, c.d_model).astype(x.dtype)
+    x = x + self._positions(position).astype(x.dtype)
     token_kv = []
     for i, layer in enumerate(self.layers):
       x, kv = layer_step(i, layer, x)
@@ -251,4 +262,13 @@ class WorldModel(nn.Module):
       reward_logits: float32[B, T, 5].
     """
     e, _ = self.encode(obs_ids, reward_ids, actions, deterministic)
+    if self.config.chemistry_probe and self.is_initializing():
+      self.probe(e)  # Creates the probe's parameters.
     return self.obs_head(e, next_obs_ids), self.reward_head(e)
+
+  def with_probe(self, obs_ids, reward_ids, actions, next_obs_ids, deterministic: bool = True):
+    """`__call__`'s logits plus the chemistry probe's, float32[B, T, 31], from one forward."""
+    if not self.config.chemistry_probe:
+      raise ValueError("WorldModel.with_probe needs ModelConfig.chemistry_probe=True")
+    e, _ = self.encode(obs_ids, reward_ids, actions, deterministic)
+    return self.obs_head(e, next_obs_ids), self.reward_head(e), self.probe(e)

@@ -36,7 +36,6 @@ import functools
 from typing import NamedTuple
 
 import chex
-import jax
 import jax.numpy as jnp
 
 from mbalchemy.env import actions as env_actions

@@ -38,6 +38,7 @@ class NonFiniteLossError(RuntimeError):
 def build(config: ml_collections.ConfigDict):
   """(model, optimizer, dataset spec) of a training config."""
   net = wm.WorldModel(wm.ModelConfig.from_dict(config.model))
+  probe_weight(config)  # Validates the probe settings.
   tx = state_lib.make_optimizer(config.train)
   spec = data.DatasetSpec(seed=config.data.seed, level=config.data.level,
                           num_episodes=config.data.num_episodes)
@@ -49,9 +50,36 @@ def init_state(net, tx, key) -> state_lib.TrainState:
   return state_lib.TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=tx.init(params))
 
 
-def loss_parts(net, params, batch: data.Trajectories, dropout_key=None) -> dict:
-  nll = wm.sequence_nll(net, params, batch.obs, batch.rewards, batch.actions, dropout_key=dropout_key)
-  return losses.split_nll(nll.obs, nll.reward)
+def probe_weight(config: ml_collections.ConfigDict) -> float:
+  """`train.probe_weight` of a config, checked against `model.chemistry_probe` and the data."""
+  weight = float(config.train.get("probe_weight", 0.0))
+  has_probe = bool(config.model.get("chemistry_probe", False))
+  if weight < 0:
+    raise ValueError(f"train.probe_weight={weight}: expected >= 0")
+  if (weight > 0) != has_probe:
+    raise ValueError(f"train.probe_weight={weight} with model.chemistry_probe={has_probe}: the "
+                     "chemistry probe needs a positive weight and a positive weight needs the probe")
+  if weight > 0 and config.data.get("source", "generate") != "generate":
+    raise ValueError(f"train.probe_weight={weight} needs the episodes' chemistries: "
+                     f"data.source='generate', not {config.data.source!r}")
+  return weight
+
+
+def loss_parts(net, params, batch: data.Trajectories, dropout_key=None, probe_weight: float = 0.0):
+  """The training loss, and its parts in nats per predicted step (`losses.split_nll`).
+
+  The loss is the validation entropy's `total`, plus `probe_weight` times the chemistry
+  probe's cross-entropy (`parts["probe"]`, nats per encoding) when the probe is on.
+  """
+  if probe_weight == 0.0:
+    nll = wm.sequence_nll(net, params, batch.obs, batch.rewards, batch.actions,
+                          dropout_key=dropout_key)
+    parts = losses.split_nll(nll.obs, nll.reward)
+    return parts["total"], parts
+  nll, probe_nll = wm.sequence_nll_and_probe(net, params, batch.obs, batch.rewards, batch.actions,
+                                             batch.chemistry, dropout_key=dropout_key)
+  parts = dict(losses.split_nll(nll.obs, nll.reward), probe=probe_nll.mean())
+  return parts["total"] + probe_weight * parts["probe"], parts
 
 
 # Largest micro-batch (episodes) of the automatic setting on CPU (BUILD.md: paper size, 25 x 10
@@ -83,7 +111,7 @@ def num_microbatches(train_config, num_devices: int = 1) -> int:
   return batch // size
 
 
-def make_update(net, tx, num_microbatches: int = 1):
+def make_update(net, tx, num_microbatches: int = 1, probe_weight: float = 0.0):
   """update(state, batch, key) -> (state, metrics): one Adam step on a batch.
 
   With `num_microbatches` = n > 1 the loss and its gradient are accumulated over n
@@ -95,8 +123,7 @@ def make_update(net, tx, num_microbatches: int = 1):
 
   def grads_and_parts(params, batch, dropout_key):
     def loss_fn(params):
-      parts = loss_parts(net, params, batch, dropout_key)
-      return parts["total"], parts
+      return loss_parts(net, params, batch, dropout_key, probe_weight)
 
     (_, parts), grads = jax.value_and_grad(loss_fn, has_aux=True)(params)
     return grads, parts
@@ -132,11 +159,11 @@ def make_update(net, tx, num_microbatches: int = 1):
 
 
 def make_train_step(net, tx, spec: data.DatasetSpec, batch_size: int, mesh,
-                    num_microbatches: int = 1):
+                    num_microbatches: int = 1, probe_weight: float = 0.0):
   """Jitted step(state, key) that generates its batch on the devices (see `make_update`)."""
   if batch_size % mesh.size:
     raise ValueError(f"batch_size={batch_size} must be divisible by the {mesh.size} devices")
-  update = make_update(net, tx, num_microbatches)
+  update = make_update(net, tx, num_microbatches, probe_weight)
   sharded = state_lib.batch_sharded(mesh)
 
   def step(state, key):
@@ -167,7 +194,7 @@ def _compiled_step(config_json: str, mesh):
   net, tx, spec = build(config)
   n = num_microbatches(config.train, mesh.size)
   if config.data.source == "generate":
-    return make_train_step(net, tx, spec, config.train.batch_size, mesh, n)
+    return make_train_step(net, tx, spec, config.train.batch_size, mesh, n, probe_weight(config))
   if config.data.source == "files":
     return make_file_train_step(net, tx, mesh, n)
   raise ValueError(f"config.data.source={config.data.source!r}: expected 'generate' or 'files'")
@@ -180,13 +207,26 @@ _RESUMABLE_CHANGES = {"num_steps", "log_every", "eval_every", "checkpoint_every"
                       "microbatch_size"}
 
 
+# Config fields added after runs were saved, with the value that reproduces those runs.
+_ADDED_FIELDS = {"model": {"chemistry_probe": False, "positions": "sinusoidal"}, "train": {"probe_weight": 0.0}}
+
+
+def upgrade_saved_config(saved: dict) -> dict:
+  """A saved config.json dict with the fields added since filled in at their neutral values."""
+  saved = {k: dict(v) if isinstance(v, dict) else v for k, v in saved.items()}
+  for section, fields in _ADDED_FIELDS.items():
+    for name, value in fields.items():
+      saved.setdefault(section, {}).setdefault(name, value)
+  return saved
+
+
 def _check_config(workdir: str, config) -> dict | None:
   """The saved config of `workdir` (None for a new run); raises if `config` cannot resume it."""
   path = os.path.join(workdir, CONFIG_FILE)
   if not os.path.exists(path):
     return None
   with open(path) as f:
-    saved = json.load(f)
+    saved = upgrade_saved_config(json.load(f))
   current = json.loads(config.to_json_best_effort())
   strip = lambda c: {k: ({kk: vv for kk, vv in v.items() if kk not in _RESUMABLE_CHANGES}
                          if isinstance(v, dict) else v) for k, v in c.items()}
@@ -211,6 +251,9 @@ def _check_schedule_history(saved: dict, config, done: int) -> None:
         f"train.decay_steps={config.train.get('decay_steps', 0)} changes the learning rate of "
         f"step {s} (already taken) from {float(old[s]):.3g} to {float(new[s]):.3g}; a cool-down "
         f"may only start at or after the restored step (num_steps - decay_steps >= {done})")
+
+
+_LOGGED = ("total", "trial_start", "chemistry", "rest", "probe", "grad_norm")
 
 
 def _write_config(workdir: str, config) -> None:
@@ -254,7 +297,7 @@ def restore_params(workdir: str, config=None, step: int | None = None):
     raise FileNotFoundError(f"no checkpoints under {workdir} (expected {ckpt_dir})")
   if config is None:
     with open(os.path.join(workdir, CONFIG_FILE)) as f:
-      config = ml_collections.ConfigDict(json.load(f))
+      config = ml_collections.ConfigDict(upgrade_saved_config(json.load(f)))
   net, tx, _ = build(config)
   mngr = checkpoint_manager(workdir)
   step = mngr.latest_step() if step is None else step
@@ -335,8 +378,7 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, mesh=None, progres
     if done % tc.log_every == 0 or done == end:
       dt = time.perf_counter() - t0
       record = {"step": done, "split": "train", "steps_per_s": len(window) / dt,
-                **{k: float(np.mean([m[k] for m in window])) for k in ("total", "trial_start",
-                                                                         "chemistry", "rest", "grad_norm")}}
+                **{k: float(np.mean([m[k] for m in window])) for k in _LOGGED if k in metrics}}
       _append_metrics(workdir, record)
       bar.set_postfix(loss=f"{record['total']:.3f}", chem=f"{record['chemistry']:.3f}")
       window, t0 = [], time.perf_counter()
