@@ -1,4 +1,5 @@
-"""The chemistry probe: targets, its cross-entropy, that it changes no prediction, its training loss."""
+"""The chemistry probe (targets, its cross-entropy, that it changes no prediction, its training
+loss) and the other switches of the cpu experiments (positions="none", scale_embeddings)."""
 
 import math
 
@@ -110,3 +111,22 @@ def test_loss_adds_the_weighted_probe_and_config_checks():
     bad.model.chemistry_probe, bad.train.probe_weight, bad.data.source = model_probe, weight, source
     with pytest.raises(ValueError, match=match):
       train.build(bad)
+
+
+def test_position_and_embedding_switches():
+  """scale_embeddings multiplies the token embeddings by sqrt(d_model); with positions="none" a
+  run of identical tokens gets identical encodings (only positions could tell them apart)."""
+  obs_ids = jnp.asarray(testing.random_obs_ids(np.random.default_rng(0), (1, 4)))
+  rew, act = jnp.zeros((1, 4), jnp.int32), jnp.arange(4, dtype=jnp.int32)[None]
+  plain = wm.WorldModel(testing.tiny_config())
+  scaled = wm.WorldModel(testing.tiny_config(scale_embeddings=True))
+  params = testing.random_params(plain)
+  embed = lambda net: net.apply(params, obs_ids, rew, act, method=wm.WorldModel.embed)
+  np.testing.assert_allclose(embed(scaled), 4.0 * embed(plain), rtol=1e-6)  # d_model 16.
+  same = (jnp.repeat(obs_ids[:, :1], 4, axis=1), rew, jnp.zeros_like(act))
+  encode = lambda net: net.apply(params, *same, method=wm.WorldModel.encode)[0][0]
+  e_none, e_sin = encode(wm.WorldModel(testing.tiny_config(positions="none"))), encode(plain)
+  np.testing.assert_allclose(e_none, jnp.broadcast_to(e_none[0], e_none.shape), rtol=1e-5, atol=1e-6)
+  assert np.abs(e_sin - e_sin[0]).max() > 1e-2
+  with pytest.raises(ValueError, match="positions"):
+    testing.tiny_config(positions="learned")

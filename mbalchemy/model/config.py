@@ -37,6 +37,9 @@ class ModelConfig:
       on each branch input plus a final LayerNorm).
     positions: "sinusoidal" (paper) or "none" (no position encoding: a causal
       Transformer still tells positions apart through its mask).
+    scale_embeddings: multiplies the token embeddings by sqrt(d_model) before the
+      positions are added (Vaswani et al. §3.4), so that a token's content
+      outweighs its position encoding from the start.
     rnn_layers: layers of the GRU backbone (ablation: 3).
     rnn_dim: width of the GRU backbone (ablation: 512); e_t has this width.
     head_mlp_dim: hidden width of the one-layer reward and observation MLPs.
@@ -58,6 +61,7 @@ class ModelConfig:
   dropout_rate: float = 0.1
   layer_norm: str = "post"
   positions: str = "sinusoidal"
+  scale_embeddings: bool = False
   rnn_layers: int = 3
   rnn_dim: int = 512
   head_mlp_dim: int = 512
@@ -86,6 +90,8 @@ class ModelConfig:
                        f"num_heads={self.num_heads}")
     if self.d_model % 2:
       raise ValueError(f"ModelConfig.d_model={self.d_model} must be even (sinusoidal positions)")
+    if not isinstance(self.scale_embeddings, bool):
+      raise ValueError(f"ModelConfig.scale_embeddings={self.scale_embeddings!r}: expected a bool")
     if not isinstance(self.chemistry_probe, bool):
       raise ValueError(f"ModelConfig.chemistry_probe={self.chemistry_probe!r}: expected a bool")
     if not 0.0 <= self.dropout_rate < 1.0:

@@ -81,7 +81,8 @@ class WorldModel(nn.Module):
         jax.nn.one_hot(reward_ids, enc.NUM_REWARDS, dtype=dtype),
         jax.nn.one_hot(actions, enc.NUM_ACTIONS, dtype=dtype),
     ], axis=-1)  # [..., 39 * V + 5 + 40]
-    return self.token_embed(onehot)
+    x = self.token_embed(onehot)
+    return x * jnp.sqrt(float(self.config.d_model)).astype(x.dtype) if self.config.scale_embeddings else x
 
   @staticmethod
   def token_valid(obs_ids: jax.Array, reward_ids: jax.Array, actions: jax.Array) -> jax.Array:
