@@ -30,6 +30,7 @@ def _assert_causal(jac):
     (dict(layer_norm="pre"), False),
     (dict(backbone="gru"), False),
     (dict(layer_norm="pre", positions="none"), False),
+    (dict(layer_norm="pre", token_shift=True), False),
 ])
 def test_gradient_causality_of_the_backbone(kw, train):
   """d e_t / d x_s is 0 exactly for s > t and nonzero for s <= t (x: input tokens)."""

@@ -130,3 +130,38 @@ def test_position_and_embedding_switches():
   assert np.abs(e_sin - e_sin[0]).max() > 1e-2
   with pytest.raises(ValueError, match="positions"):
     testing.tiny_config(positions="learned")
+
+
+def test_token_shift_adds_a_dense_map_of_the_previous_token():
+  """token_shift: with its weights zeroed the model is the plain one (bit for bit); the backbone
+  input at t is x_t + W x_{t-1} (checked with positions off and a one-layer identity probe: the
+  backbone's first token is unchanged); the single-token paths and the planner refuse it."""
+  cfg = dict(layer_norm="pre", positions="none")
+  plain, shifted = wm.WorldModel(testing.tiny_config(**cfg)), wm.WorldModel(
+      testing.tiny_config(token_shift=True, **cfg))
+  params = testing.random_params(shifted)
+  assert "shift_embed" in params["params"]
+  obs_ids = jnp.asarray(testing.random_obs_ids(np.random.default_rng(1), (2, 6)))
+  rew, act = jnp.zeros((2, 6), jnp.int32), jnp.int32([[3, 1, 4, 1, 5, 9], [2, 6, 5, 3, 5, 8]])
+  encode = lambda net, p: net.apply(p, obs_ids, rew, act, method=wm.WorldModel.encode)[0]
+  zeroed = jax.tree.map(lambda a: a, params)
+  zeroed["params"]["shift_embed"]["kernel"] = jnp.zeros_like(params["params"]["shift_embed"]["kernel"])
+  base = {"params": {k: v for k, v in params["params"].items() if k != "shift_embed"}}
+  np.testing.assert_array_equal(encode(shifted, zeroed), encode(plain, base))
+  e_shift, e_plain = encode(shifted, params), encode(plain, base)
+  np.testing.assert_array_equal(e_shift[:, 0], e_plain[:, 0])  # x_{-1} = 0: token 0 unchanged.
+  assert np.abs(e_shift[:, 1:] - e_plain[:, 1:]).min() > 0  # Every later token moves.
+  # The backbone's input is x_t + W x_{t-1}: feeding x + W shift(x) to the plain backbone agrees.
+  x = plain.apply(base, obs_ids, rew, act, method=wm.WorldModel.embed)
+  kernel = params["params"]["shift_embed"]["kernel"]
+  x_in = x + jnp.pad(x[:, :-1], [(0, 0), (1, 0), (0, 0)]) @ kernel
+  manual = plain.apply(base, x_in, method=wm.WorldModel.backbone)[0]
+  np.testing.assert_allclose(shifted.apply(params, x, method=wm.WorldModel.backbone)[0], manual,
+                             rtol=1e-5, atol=1e-6)
+  with pytest.raises(NotImplementedError, match="token_shift"):
+    wm.append(shifted, params, wm.init_cache(shifted, 2, 8), obs_ids[:, 0], rew[:, 0], act[:, 0])
+  from mbalchemy.search import learned
+  with pytest.raises(ValueError, match="token_shift"):
+    learned.learned_model(shifted)
+  with pytest.raises(ValueError, match="token_shift"):
+    testing.tiny_config(token_shift=True, backbone="gru")

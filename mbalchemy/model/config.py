@@ -47,6 +47,12 @@ class ModelConfig:
       the "gru"-only ablation).
     dtype: compute dtype of dense layers and attention ("float32" or
       "bfloat16"); parameters, softmaxes and logits stay float32.
+    token_shift: adds Dense(x_{t-1}) to each token embedding x_t (x_{-1} = 0), a
+      width-2 causal convolution before the Transformer (RWKV's "token shift",
+      Primer's depthwise convolution; not in the paper). A token then sees the
+      previous step's observation and action without an attention hop. Training
+      and full-sequence evaluation only: the single-token `step` paths (the KV
+      cache, the planner's tree) refuse it.
     chemistry_probe: adds a linear probe of the hidden chemistry on e_t (a
       training-only auxiliary loss, `mbalchemy.model.probe`; not in the paper).
       It adds parameters but changes no prediction.
@@ -67,6 +73,7 @@ class ModelConfig:
   head_mlp_dim: int = 512
   gru_hidden: int = 32
   dtype: str = "float32"
+  token_shift: bool = False
   chemistry_probe: bool = False
 
   def __post_init__(self):
@@ -92,6 +99,11 @@ class ModelConfig:
       raise ValueError(f"ModelConfig.d_model={self.d_model} must be even (sinusoidal positions)")
     if not isinstance(self.scale_embeddings, bool):
       raise ValueError(f"ModelConfig.scale_embeddings={self.scale_embeddings!r}: expected a bool")
+    if not isinstance(self.token_shift, bool):
+      raise ValueError(f"ModelConfig.token_shift={self.token_shift!r}: expected a bool")
+    if self.token_shift and self.backbone != "transformer":
+      raise ValueError(f"ModelConfig.token_shift=True with backbone={self.backbone!r}: the token "
+                       "shift is a Transformer option (a recurrent backbone sees x_{t-1} already)")
     if not isinstance(self.chemistry_probe, bool):
       raise ValueError(f"ModelConfig.chemistry_probe={self.chemistry_probe!r}: expected a bool")
     if not 0.0 <= self.dropout_rate < 1.0:

@@ -2,7 +2,8 @@
 
 Token t is Dense([onehot(o_t) over the 39 padded vocabularies, onehot(r_t),
 onehot(a_t)]) (plus sinusoidal positions for the Transformer, unless
-`positions="none"`: then only the causal mask tells positions apart). The backbone
+`positions="none"`: then only the causal mask tells positions apart; plus
+Dense(token t-1) with `token_shift`). The backbone
 turns tokens 0..t into e_t, from which the heads predict (o_{t+1}, r_{t+1}).
 The reward and the observation are independent given e_t.
 
@@ -50,6 +51,8 @@ class WorldModel(nn.Module):
     dtype = jnp.dtype(c.dtype)
     self.token_embed = nn.Dense(c.embed_dim, dtype=dtype)
     self.input_drop = Dropout(c.dropout_rate)
+    if c.token_shift:
+      self.shift_embed = nn.Dense(c.embed_dim, use_bias=False, dtype=dtype)
     if c.backbone == "transformer":
       self.layers = [TransformerLayer(c) for _ in range(c.num_layers)]
       if c.layer_norm == "pre":
@@ -114,7 +117,11 @@ class WorldModel(nn.Module):
     c = self.config
     if c.backbone == "transformer":
       t = x_BxTxE.shape[-2]
-      x = x_BxTxE + self._positions(jnp.arange(t)).astype(x_BxTxE.dtype)
+      x = x_BxTxE
+      if c.token_shift:  # x_t + Dense(x_{t-1}), x_{-1} = 0.
+        previous = jnp.pad(x[..., :-1, :], [(0, 0)] * (x.ndim - 2) + [(1, 0), (0, 0)])
+        x = x + self.shift_embed(previous)
+      x = x + self._positions(jnp.arange(t)).astype(x.dtype)
       x = self.input_drop(x, deterministic=deterministic)
       kvs = []
       for layer in self.layers:
@@ -175,6 +182,10 @@ class WorldModel(nn.Module):
   def _step_token(self, obs_ids, reward_id, action, position, layer_step):
     """Shared body of `step` / `step_split`; layer_step(i, layer, x) -> (x, kv)."""
     c = self.config
+    if c.token_shift:
+      raise NotImplementedError(
+          "ModelConfig.token_shift=True: single-token steps (KV cache, planner tree) would need "
+          "the previous token's embedding; use the full-sequence methods (encode, __call__).")
     x = self.embed(obs_ids, reward_id, action)
     x = x + self._positions(position).astype(x.dtype)
     token_kv = []

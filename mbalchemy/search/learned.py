@@ -228,6 +228,9 @@ def _check_net(net: WorldModel) -> None:
   if net.config.backbone != "transformer":
     raise ValueError(f"learned_model: net.config.backbone={net.config.backbone!r}; the tree "
                      "KV cache needs the 'transformer' backbone.")
+  if net.config.token_shift:
+    raise ValueError("learned_model: net.config.token_shift=True; the tree's single-token "
+                     "expansions do not carry the previous token's embedding that it needs.")
 
 
 @functools.lru_cache(maxsize=None)

@@ -52,8 +52,8 @@ def init_state(net, tx, key) -> state_lib.TrainState:
 
 def probe_weight(config: ml_collections.ConfigDict) -> float:
   """`train.probe_weight` of a config, checked against `model.chemistry_probe` and the data."""
-  weight = float(config.train.get("probe_weight", 0.0))
-  has_probe = bool(config.model.get("chemistry_probe", False))
+  weight = float(config.train.get("probe_weight", _ADDED_FIELDS["train"]["probe_weight"]))
+  has_probe = bool(config.model.get("chemistry_probe", _ADDED_FIELDS["model"]["chemistry_probe"]))
   if weight < 0:
     raise ValueError(f"train.probe_weight={weight}: expected >= 0")
   if (weight > 0) != has_probe:
@@ -209,7 +209,7 @@ _RESUMABLE_CHANGES = {"num_steps", "log_every", "eval_every", "checkpoint_every"
 
 # Config fields added after runs were saved, with the value that reproduces those runs.
 _ADDED_FIELDS = {"model": {"chemistry_probe": False, "positions": "sinusoidal",
-                           "scale_embeddings": False}, "train": {"probe_weight": 0.0}}
+                           "scale_embeddings": False, "token_shift": False}, "train": {"probe_weight": 0.0}}
 
 
 def upgrade_saved_config(saved: dict) -> dict:
