@@ -208,8 +208,11 @@ _RESUMABLE_CHANGES = {"num_steps", "log_every", "eval_every", "checkpoint_every"
 
 
 # Config fields added after runs were saved, with the value that reproduces those runs.
-_ADDED_FIELDS = {"model": {"chemistry_probe": False, "positions": "sinusoidal",
-                           "scale_embeddings": False, "token_shift": False}, "train": {"probe_weight": 0.0}}
+_ADDED_FIELDS = {
+    "model": {"chemistry_probe": False, "positions": "sinusoidal", "scale_embeddings": False,
+              "token_shift": False},
+    "train": {"probe_weight": 0.0},
+}
 
 
 def upgrade_saved_config(saved: dict) -> dict:
