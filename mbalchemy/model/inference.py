@@ -177,11 +177,8 @@ def sequence_nll(model: WorldModel, params, obs, rewards, actions, *,
     SequenceNLL with obs [B, T, 39], reward [B, T], total [B, T]: nats of
     (o_{t+1}, r_{t+1}) given the history up to token t.
   """
-  obs_ids, reward_ids, actions = _trajectory_ids(obs, rewards, actions)
-  obs_logits, reward_logits = model.apply(
-      params, obs_ids[:, :-1], reward_ids[:, :-1], actions, obs_ids[:, 1:],
-      deterministic=dropout_key is None, rngs=_rngs(dropout_key))
-  return nll_from_logits(obs_logits, reward_logits, obs_ids[:, 1:], reward_ids[:, 1:])
+  nll, _ = _teacher_forced(model, params, obs, rewards, actions, dropout_key, WorldModel.__call__)
+  return nll
 
 
 def sequence_nll_and_probe(model: WorldModel, params, obs, rewards, actions, chemistry, *,
@@ -193,12 +190,18 @@ def sequence_nll_and_probe(model: WorldModel, params, obs, rewards, actions, che
   Returns:
     (SequenceNLL as in `sequence_nll`, probe NLL float32[B, T] of e_0..e_{T-1}).
   """
-  obs_ids, reward_ids, actions = _trajectory_ids(obs, rewards, actions)
-  obs_logits, reward_logits, probe_logits = model.apply(
-      params, obs_ids[:, :-1], reward_ids[:, :-1], actions, obs_ids[:, 1:],
-      deterministic=dropout_key is None, rngs=_rngs(dropout_key), method=WorldModel.with_probe)
-  nll = nll_from_logits(obs_logits, reward_logits, obs_ids[:, 1:], reward_ids[:, 1:])
+  nll, (probe_logits,) = _teacher_forced(model, params, obs, rewards, actions, dropout_key,
+                                         WorldModel.with_probe)
   return nll, probe_lib.nll(probe_logits, chemistry)
+
+
+def _teacher_forced(model, params, obs, rewards, actions, dropout_key, method):
+  """Runs `method` (`__call__` or `with_probe`) on whole trajectories: (SequenceNLL, extra outputs)."""
+  obs_ids, reward_ids, actions = _trajectory_ids(obs, rewards, actions)
+  obs_logits, reward_logits, *extra = model.apply(
+      params, obs_ids[:, :-1], reward_ids[:, :-1], actions, obs_ids[:, 1:],
+      deterministic=dropout_key is None, rngs=_rngs(dropout_key), method=method)
+  return nll_from_logits(obs_logits, reward_logits, obs_ids[:, 1:], reward_ids[:, 1:]), tuple(extra)
 
 
 def _trajectory_ids(obs, rewards, actions):
