@@ -27,7 +27,9 @@ def _prefill(net, params, obs, rew, act, max_len):
 
 @pytest.mark.parametrize("kw", [dict(), dict(layer_norm="pre"), dict(backbone="gru"),
                                 dict(layer_norm="pre", positions="none", chemistry_probe=True),
-                                dict(layer_norm="pre", scale_embeddings=True)])
+                                dict(layer_norm="pre", scale_embeddings=True),
+                                dict(action_features=True),
+                                dict(backbone="gru", action_features=True)])
 def test_cached_decoding_equals_full_forward(kw):
   """Appending T tokens one at a time (scanned) from an empty cache gives the
   encodings and K/V of one full causal forward."""

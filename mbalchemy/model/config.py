@@ -53,6 +53,12 @@ class ModelConfig:
       previous step's observation and action without an attention hop. Training
       and full-sequence evaluation only: the single-token `step` paths (the KV
       cache, the planner's tree) refuse it.
+    action_features: adds Dense(the one-hot features of the stone and the potion
+      that a_t selects, and its kind) to token t (`mbalchemy.model.selection`; not
+      in the paper). Every path supports it, the planner included.
+    transition_features: adds Dense(transition t-1: a_{t-1}'s selection from
+      o_{t-1} and that stone's features in o_t) to token t (`selection`; not in
+      the paper). Full-sequence paths only, like `token_shift`.
     chemistry_probe: adds a linear probe of the hidden chemistry on e_t (a
       training-only auxiliary loss, `mbalchemy.model.probe`; not in the paper).
       It adds parameters but changes no prediction.
@@ -74,6 +80,8 @@ class ModelConfig:
   gru_hidden: int = 32
   dtype: str = "float32"
   token_shift: bool = False
+  action_features: bool = False
+  transition_features: bool = False
   chemistry_probe: bool = False
 
   def __post_init__(self):
@@ -97,15 +105,13 @@ class ModelConfig:
                        f"num_heads={self.num_heads}")
     if self.d_model % 2:
       raise ValueError(f"ModelConfig.d_model={self.d_model} must be even (sinusoidal positions)")
-    if not isinstance(self.scale_embeddings, bool):
-      raise ValueError(f"ModelConfig.scale_embeddings={self.scale_embeddings!r}: expected a bool")
-    if not isinstance(self.token_shift, bool):
-      raise ValueError(f"ModelConfig.token_shift={self.token_shift!r}: expected a bool")
+    for name in ("scale_embeddings", "token_shift", "action_features", "transition_features",
+                 "chemistry_probe"):
+      if not isinstance(getattr(self, name), bool):
+        raise ValueError(f"ModelConfig.{name}={getattr(self, name)!r}: expected a bool")
     if self.token_shift and self.backbone != "transformer":
       raise ValueError(f"ModelConfig.token_shift=True with backbone={self.backbone!r}: the token "
                        "shift is a Transformer option (a recurrent backbone sees x_{t-1} already)")
-    if not isinstance(self.chemistry_probe, bool):
-      raise ValueError(f"ModelConfig.chemistry_probe={self.chemistry_probe!r}: expected a bool")
     if not 0.0 <= self.dropout_rate < 1.0:
       raise ValueError(f"ModelConfig.dropout_rate={self.dropout_rate}: expected in [0, 1)")
 

@@ -3,7 +3,9 @@
 Token t is Dense([onehot(o_t) over the 39 padded vocabularies, onehot(r_t),
 onehot(a_t)]) (plus sinusoidal positions for the Transformer, unless
 `positions="none"`: then only the causal mask tells positions apart; plus
-Dense(token t-1) with `token_shift`). The backbone
+Dense(token t-1) with `token_shift`; plus Dense of the items a_t selects with
+`action_features`, of transition t-1 with `transition_features`: see
+`selection`). The backbone
 turns tokens 0..t into e_t, from which the heads predict (o_{t+1}, r_{t+1}).
 The reward and the observation are independent given e_t.
 
@@ -30,6 +32,7 @@ import flax.linen as nn
 
 from mbalchemy import prng
 from mbalchemy.model import encoding as enc
+from mbalchemy.model import selection
 from mbalchemy.model.config import ModelConfig
 from mbalchemy.model.heads import ObsHead, RewardHead
 from mbalchemy.model.gru import GRULayer
@@ -53,6 +56,10 @@ class WorldModel(nn.Module):
     self.input_drop = Dropout(c.dropout_rate)
     if c.token_shift:
       self.shift_embed = nn.Dense(c.embed_dim, use_bias=False, dtype=dtype)
+    if c.action_features:
+      self.select_embed = nn.Dense(c.embed_dim, use_bias=False, dtype=dtype)
+    if c.transition_features:
+      self.transition_embed = nn.Dense(c.embed_dim, use_bias=False, dtype=dtype)
     if c.backbone == "transformer":
       self.layers = [TransformerLayer(c) for _ in range(c.num_layers)]
       if c.layer_norm == "pre":
@@ -70,22 +77,27 @@ class WorldModel(nn.Module):
     """Token embeddings without positions: Dense of the concatenated one-hots.
 
     Args:
-      obs_ids: int[..., 39] ids of o_t.
+      obs_ids: int[..., 39] ids of o_t (int[..., T, 39] with `transition_features`).
       reward_ids: int[...] ids of r_t.
       actions: int[...] a_t in [0, 40).
 
     Returns:
       [..., E] tokens (finite even for out-of-range ids; see `token_valid`).
     """
-    dtype = jnp.dtype(self.config.dtype)
+    c = self.config
+    dtype = jnp.dtype(c.dtype)
+    obs_onehot = jax.nn.one_hot(obs_ids, enc.MAX_VOCAB, dtype=dtype)  # [..., 39, V]
     onehot = jnp.concatenate([
-        jax.nn.one_hot(obs_ids, enc.MAX_VOCAB, dtype=dtype).reshape(
-            obs_ids.shape[:-1] + (enc.OBS_DIM * enc.MAX_VOCAB,)),
+        obs_onehot.reshape(obs_ids.shape[:-1] + (enc.OBS_DIM * enc.MAX_VOCAB,)),
         jax.nn.one_hot(reward_ids, enc.NUM_REWARDS, dtype=dtype),
         jax.nn.one_hot(actions, enc.NUM_ACTIONS, dtype=dtype),
     ], axis=-1)  # [..., 39 * V + 5 + 40]
     x = self.token_embed(onehot)
-    return x * jnp.sqrt(float(self.config.d_model)).astype(x.dtype) if self.config.scale_embeddings else x
+    if c.action_features:
+      x = x + self.select_embed(selection.action_features(obs_onehot, actions))
+    if c.transition_features:
+      x = x + self.transition_embed(selection.transition_features(obs_onehot, actions))
+    return x * jnp.sqrt(float(c.d_model)).astype(x.dtype) if c.scale_embeddings else x
 
   @staticmethod
   def token_valid(obs_ids: jax.Array, reward_ids: jax.Array, actions: jax.Array) -> jax.Array:
@@ -182,10 +194,11 @@ class WorldModel(nn.Module):
   def _step_token(self, obs_ids, reward_id, action, position, layer_step):
     """Shared body of `step` / `step_split`; layer_step(i, layer, x) -> (x, kv)."""
     c = self.config
-    if c.token_shift:
-      raise NotImplementedError(
-          "ModelConfig.token_shift=True: single-token steps (KV cache, planner tree) would need "
-          "the previous token's embedding; use the full-sequence methods (encode, __call__).")
+    for name in ("token_shift", "transition_features"):
+      if getattr(c, name):
+        raise NotImplementedError(
+            f"ModelConfig.{name}=True: single-token steps (KV cache, planner tree) would need "
+            "the previous token; use the full-sequence methods (encode, __call__).")
     x = self.embed(obs_ids, reward_id, action)
     x = x + self._positions(position).astype(x.dtype)
     token_kv = []
@@ -227,6 +240,9 @@ class WorldModel(nn.Module):
     """One token of the GRU backbone: state [rnn_layers, rnn_dim] -> (e_t [E], state)."""
     if self.config.backbone != "gru":
       raise NotImplementedError("rnn_step needs the GRU backbone; use step for the Transformer")
+    if self.config.transition_features:
+      raise NotImplementedError("ModelConfig.transition_features=True: rnn_step would need the "
+                                "previous token; use the full-sequence methods (encode, __call__).")
     x = self.embed(obs_ids, reward_id, action)
     x = x + jnp.where(self.token_valid(obs_ids, reward_id, action), 0.0, jnp.nan).astype(x.dtype)
     new = []

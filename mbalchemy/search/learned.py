@@ -228,9 +228,10 @@ def _check_net(net: WorldModel) -> None:
   if net.config.backbone != "transformer":
     raise ValueError(f"learned_model: net.config.backbone={net.config.backbone!r}; the tree "
                      "KV cache needs the 'transformer' backbone.")
-  if net.config.token_shift:
-    raise ValueError("learned_model: net.config.token_shift=True; the tree's single-token "
-                     "expansions do not carry the previous token's embedding that it needs.")
+  for name in ("token_shift", "transition_features"):
+    if getattr(net.config, name):
+      raise ValueError(f"learned_model: net.config.{name}=True; the tree's single-token "
+                       "expansions do not carry the previous token that it needs.")
 
 
 @functools.lru_cache(maxsize=None)

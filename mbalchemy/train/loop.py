@@ -210,7 +210,7 @@ _RESUMABLE_CHANGES = {"num_steps", "log_every", "eval_every", "checkpoint_every"
 # Config fields added after runs were saved, with the value that reproduces those runs.
 _ADDED_FIELDS = {
     "model": {"chemistry_probe": False, "positions": "sinusoidal", "scale_embeddings": False,
-              "token_shift": False},
+              "token_shift": False, "action_features": False, "transition_features": False},
     "train": {"probe_weight": 0.0},
 }
 
