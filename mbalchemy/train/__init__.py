@@ -4,8 +4,8 @@ from mbalchemy.train.losses import (CHEMISTRY_DIMS, split_by_trial, split_nll, t
                                     trial_start_mask)
 from mbalchemy.train.loop import (
     NonFiniteLossError, build, checkpoint_manager, evaluate, init_state, loss_parts,
-    make_train_step, make_update, num_microbatches, probe_weight, read_metrics, restore_params, train,
-    upgrade_saved_config)
+    make_train_step, make_update, num_microbatches, read_metrics, restore_params, train)
+from mbalchemy.train.run_config import probe_weight, upgrade_saved_config
 from mbalchemy.train.quiet import quiet_checkpoint_logs
 from mbalchemy.train.state import TrainState, data_mesh, learning_rate_schedule, make_optimizer
 from mbalchemy.train.validation import evaluate_bayes

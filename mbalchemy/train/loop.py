@@ -24,11 +24,12 @@ from absl import logging
 from mbalchemy import data
 from mbalchemy import model as wm
 from mbalchemy.train import losses
+from mbalchemy.train import run_config
+from mbalchemy.train.run_config import CONFIG_FILE, probe_weight, upgrade_saved_config
 from mbalchemy.train import state as state_lib
 from mbalchemy.train.validation import evaluate
 
 METRICS_FILE = "metrics.jsonl"
-CONFIG_FILE = "config.json"
 
 
 class NonFiniteLossError(RuntimeError):
@@ -48,21 +49,6 @@ def build(config: ml_collections.ConfigDict):
 def init_state(net, tx, key) -> state_lib.TrainState:
   params = wm.init_params(net, key)
   return state_lib.TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=tx.init(params))
-
-
-def probe_weight(config: ml_collections.ConfigDict) -> float:
-  """`train.probe_weight` of a config, checked against `model.chemistry_probe` and the data."""
-  weight = float(config.train.get("probe_weight", _ADDED_FIELDS["train"]["probe_weight"]))
-  has_probe = bool(config.model.get("chemistry_probe", _ADDED_FIELDS["model"]["chemistry_probe"]))
-  if weight < 0:
-    raise ValueError(f"train.probe_weight={weight}: expected >= 0")
-  if (weight > 0) != has_probe:
-    raise ValueError(f"train.probe_weight={weight} with model.chemistry_probe={has_probe}: the "
-                     "chemistry probe needs a positive weight and a positive weight needs the probe")
-  if weight > 0 and config.data.get("source", "generate") != "generate":
-    raise ValueError(f"train.probe_weight={weight} needs the episodes' chemistries: "
-                     f"data.source='generate', not {config.data.source!r}")
-  return weight
 
 
 def loss_parts(net, params, batch: data.Trajectories, dropout_key=None, probe_weight: float = 0.0):
@@ -200,69 +186,7 @@ def _compiled_step(config_json: str, mesh):
   raise ValueError(f"config.data.source={config.data.source!r}: expected 'generate' or 'files'")
 
 
-# Fields a resumed run may change: how long it runs, how often it logs, the schedule's
-# cool-down (checked separately: the learning rates of the steps already taken must not change)
-# and the micro-batching (only float rounding changes, and dropout masks where dropout is on).
-_RESUMABLE_CHANGES = {"num_steps", "log_every", "eval_every", "checkpoint_every", "decay_steps",
-                      "microbatch_size"}
-
-
-# Config fields added after runs were saved, with the value that reproduces those runs.
-_ADDED_FIELDS = {
-    "model": {"chemistry_probe": False, "positions": "sinusoidal", "scale_embeddings": False,
-              "token_shift": False, "action_features": False, "transition_features": False},
-    "train": {"probe_weight": 0.0},
-}
-
-
-def upgrade_saved_config(saved: dict) -> dict:
-  """A saved config.json dict with the fields added since filled in at their neutral values."""
-  saved = {k: dict(v) if isinstance(v, dict) else v for k, v in saved.items()}
-  for section, fields in _ADDED_FIELDS.items():
-    for name, value in fields.items():
-      saved.setdefault(section, {}).setdefault(name, value)
-  return saved
-
-
-def _check_config(workdir: str, config) -> dict | None:
-  """The saved config of `workdir` (None for a new run); raises if `config` cannot resume it."""
-  path = os.path.join(workdir, CONFIG_FILE)
-  if not os.path.exists(path):
-    return None
-  with open(path) as f:
-    saved = upgrade_saved_config(json.load(f))
-  current = json.loads(config.to_json_best_effort())
-  strip = lambda c: {k: ({kk: vv for kk, vv in v.items() if kk not in _RESUMABLE_CHANGES}
-                         if isinstance(v, dict) else v) for k, v in c.items()}
-  if strip(saved) != strip(current):
-    raise ValueError(f"{workdir} holds a run with an incompatible config ({path}); use a new "
-                     f"--workdir or the same config.\nsaved:   {saved}\nrequested: {current}")
-  return saved
-
-
-def _check_schedule_history(saved: dict, config, done: int) -> None:
-  """Raises if resuming at step `done` with `config` changes the learning rate of a past step."""
-  if done == 0:
-    return
-  steps = jnp.arange(done)
-  old = state_lib.learning_rate_schedule(ml_collections.ConfigDict(saved["train"]))(steps)
-  new = state_lib.learning_rate_schedule(config.train)(steps)
-  changed = np.flatnonzero(~np.isclose(np.asarray(old), np.asarray(new), rtol=1e-6, atol=0.0))
-  if changed.size:
-    s = int(changed[0])
-    raise ValueError(
-        f"resuming at step {done} with train.num_steps={config.train.num_steps}, "
-        f"train.decay_steps={config.train.get('decay_steps', 0)} changes the learning rate of "
-        f"step {s} (already taken) from {float(old[s]):.3g} to {float(new[s]):.3g}; a cool-down "
-        f"may only start at or after the restored step (num_steps - decay_steps >= {done})")
-
-
 _LOGGED = ("total", "trial_start", "chemistry", "rest", "probe", "grad_norm")
-
-
-def _write_config(workdir: str, config) -> None:
-  with open(os.path.join(workdir, CONFIG_FILE), "w") as f:
-    json.dump(json.loads(config.to_json_best_effort()), f, indent=1)
 
 
 def _append_metrics(workdir: str, record: dict) -> None:
@@ -339,7 +263,7 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, mesh=None, progres
     NonFiniteLossError: on a NaN/inf loss; the last good checkpoint is kept.
   """
   os.makedirs(workdir, exist_ok=True)
-  saved_config = _check_config(workdir, config)
+  saved_config = run_config.check_resumable(workdir, config)
   mesh = mesh or state_lib.data_mesh()
   net, tx, spec = build(config)
   tc = config.train
@@ -352,8 +276,8 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, mesh=None, progres
     logging.info("resumed from step %d", int(state.step))
   start = int(state.step)
   if saved_config is not None:
-    _check_schedule_history(saved_config, config, start)
-  _write_config(workdir, config)
+    run_config.check_schedule_history(saved_config, config, start)
+  run_config.write_config(workdir, config)
   _truncate_metrics(workdir, start)
 
   step_fn = _compiled_step(config.to_json_best_effort(), mesh)

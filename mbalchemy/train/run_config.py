@@ -1,0 +1,100 @@
+"""A run's saved config: which settings a resumed run may change, and the checks on them.
+
+`train` writes the config of every run to `<workdir>/config.json`. A resumed
+run must be the same experiment: only how long it runs, how often it logs and
+checkpoints, the cool-down (as long as the learning rates of the steps already
+taken stay the same) and the micro-batching may change. Fields added to the
+configs after runs were saved are filled in with the value that reproduces
+those runs, so older workdirs stay resumable and evaluable.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+
+from mbalchemy.train import state as state_lib
+
+CONFIG_FILE = "config.json"
+
+
+# Fields a resumed run may change: how long it runs, how often it logs, the schedule's
+# cool-down (checked separately: the learning rates of the steps already taken must not change)
+# and the micro-batching (only float rounding changes, and dropout masks where dropout is on).
+_RESUMABLE_CHANGES = {"num_steps", "log_every", "eval_every", "checkpoint_every", "decay_steps",
+                      "microbatch_size"}
+
+
+# Config fields added after runs were saved, with the value that reproduces those runs.
+_ADDED_FIELDS = {
+    "model": {"chemistry_probe": False, "positions": "sinusoidal", "scale_embeddings": False,
+              "token_shift": False, "action_features": False, "transition_features": False},
+    "train": {"probe_weight": 0.0},
+}
+
+
+def upgrade_saved_config(saved: dict) -> dict:
+  """A saved config.json dict with the fields added since filled in at their neutral values."""
+  saved = {k: dict(v) if isinstance(v, dict) else v for k, v in saved.items()}
+  for section, fields in _ADDED_FIELDS.items():
+    for name, value in fields.items():
+      saved.setdefault(section, {}).setdefault(name, value)
+  return saved
+
+
+def check_resumable(workdir: str, config) -> dict | None:
+  """The saved config of `workdir` (None for a new run); raises if `config` cannot resume it."""
+  path = os.path.join(workdir, CONFIG_FILE)
+  if not os.path.exists(path):
+    return None
+  with open(path) as f:
+    saved = upgrade_saved_config(json.load(f))
+  current = json.loads(config.to_json_best_effort())
+  strip = lambda c: {k: ({kk: vv for kk, vv in v.items() if kk not in _RESUMABLE_CHANGES}
+                         if isinstance(v, dict) else v) for k, v in c.items()}
+  if strip(saved) != strip(current):
+    raise ValueError(f"{workdir} holds a run with an incompatible config ({path}); use a new "
+                     f"--workdir or the same config.\nsaved:   {saved}\nrequested: {current}")
+  return saved
+
+
+def check_schedule_history(saved: dict, config, done: int) -> None:
+  """Raises if resuming at step `done` with `config` changes the learning rate of a past step."""
+  if done == 0:
+    return
+  steps = jnp.arange(done)
+  old = state_lib.learning_rate_schedule(ml_collections.ConfigDict(saved["train"]))(steps)
+  new = state_lib.learning_rate_schedule(config.train)(steps)
+  changed = np.flatnonzero(~np.isclose(np.asarray(old), np.asarray(new), rtol=1e-6, atol=0.0))
+  if changed.size:
+    s = int(changed[0])
+    raise ValueError(
+        f"resuming at step {done} with train.num_steps={config.train.num_steps}, "
+        f"train.decay_steps={config.train.get('decay_steps', 0)} changes the learning rate of "
+        f"step {s} (already taken) from {float(old[s]):.3g} to {float(new[s]):.3g}; a cool-down "
+        f"may only start at or after the restored step (num_steps - decay_steps >= {done})")
+
+
+def probe_weight(config: ml_collections.ConfigDict) -> float:
+  """`train.probe_weight` of a config, checked against `model.chemistry_probe` and the data."""
+  weight = float(config.train.get("probe_weight", _ADDED_FIELDS["train"]["probe_weight"]))
+  has_probe = bool(config.model.get("chemistry_probe", _ADDED_FIELDS["model"]["chemistry_probe"]))
+  if weight < 0:
+    raise ValueError(f"train.probe_weight={weight}: expected >= 0")
+  if (weight > 0) != has_probe:
+    raise ValueError(f"train.probe_weight={weight} with model.chemistry_probe={has_probe}: the "
+                     "chemistry probe needs a positive weight and a positive weight needs the probe")
+  if weight > 0 and config.data.get("source", "generate") != "generate":
+    raise ValueError(f"train.probe_weight={weight} needs the episodes' chemistries: "
+                     f"data.source='generate', not {config.data.source!r}")
+  return weight
+
+
+
+def write_config(workdir: str, config) -> None:
+  with open(os.path.join(workdir, CONFIG_FILE), "w") as f:
+    json.dump(json.loads(config.to_json_best_effort()), f, indent=1)
