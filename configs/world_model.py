@@ -19,7 +19,7 @@ def get_config(preset: str = "smoke") -> ml_collections.ConfigDict:
       backbone="transformer", obs_head="gru+linear", num_layers=3, d_model=256, num_heads=4,
       mlp_dim=256, dropout_rate=0.1, layer_norm="post", positions="sinusoidal",
       scale_embeddings=False, token_shift=False, action_features=False,
-      transition_features=False, head_mlp_dim=512,
+      transition_features=False, trial_clock=False, head_mlp_dim=512,
       gru_hidden=32, rnn_layers=3, rnn_dim=512, dtype="float32", chemistry_probe=False))
   c.data = ml_collections.ConfigDict(dict(
       seed=0, level="perceptual_mapping_randomized_with_random_bottleneck",

@@ -105,3 +105,29 @@ def test_single_token_paths_accept_action_features_and_refuse_transition_feature
     learned.learned_model(net)
   with pytest.raises(ValueError, match="action_features"):
     testing.tiny_config(action_features=1)
+
+
+def test_trial_clock_adds_the_embedding_of_the_step_within_the_trial():
+  """trial_clock: e_t = plain e_t + Embed(t mod 20) exactly (t and t + 20 get the same vector),
+  in the full forward and in single-token steps; the GRU backbone refuses it."""
+  kw = dict(layer_norm="pre", positions="none")
+  plain, clocked = wm.WorldModel(testing.tiny_config(**kw)), wm.WorldModel(
+      testing.tiny_config(trial_clock=True, **kw))
+  params = testing.random_params(clocked)
+  base = {"params": {k: v for k, v in params["params"].items() if k != "clock_embed"}}
+  table = np.asarray(params["params"]["clock_embed"]["embedding"])  # [20, d_model]
+  assert table.shape == (C.STEPS_PER_TRIAL, 16)
+  obs, rew, act = testing.random_batch(3, 2, 23)
+  obs_ids, rew_ids = enc.encode_obs(jnp.asarray(obs[:, :-1]))[0], enc.encode_reward(jnp.asarray(rew[:, :-1]))[0]
+  encode = lambda net, p: np.asarray(net.apply(p, obs_ids, rew_ids, act, method=wm.WorldModel.encode)[0])
+  e_clock, e_plain = encode(clocked, params), encode(plain, base)
+  np.testing.assert_allclose(e_clock - e_plain, np.broadcast_to(table[np.arange(23) % 20], e_plain.shape),
+                             rtol=0, atol=1e-5)
+  e_inc, _ = wm.prefill(clocked, params, obs[:, :-1], rew[:, :-1], act, max_len=23)
+  cache = wm.init_cache(clocked, 2, 23)
+  for t in range(23):  # Single-token steps (the KV cache and the planner's path) agree.
+    e_t, cache = wm.append(clocked, params, cache, obs[:, t], rew[:, t], act[:, t])
+    np.testing.assert_allclose(e_t, e_clock[:, t], rtol=0, atol=1e-5)
+  np.testing.assert_allclose(e_inc, e_clock, rtol=0, atol=1e-5)
+  with pytest.raises(ValueError, match="trial_clock"):
+    testing.tiny_config(trial_clock=True, backbone="gru")

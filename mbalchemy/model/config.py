@@ -59,6 +59,10 @@ class ModelConfig:
     transition_features: adds Dense(transition t-1: a_{t-1}'s selection from
       o_{t-1} and that stone's features in o_t) to token t (`selection`; not in
       the paper). Full-sequence paths only, like `token_shift`.
+    trial_clock: adds a learned embedding of the step within the trial (t mod 20)
+      to e_t, after the backbone (Transformer only; not in the paper). The heads
+      then know exactly when the next observation starts a new trial, even with
+      `positions="none"`.
     chemistry_probe: adds a linear probe of the hidden chemistry on e_t (a
       training-only auxiliary loss, `mbalchemy.model.probe`; not in the paper).
       It adds parameters but changes no prediction.
@@ -82,6 +86,7 @@ class ModelConfig:
   token_shift: bool = False
   action_features: bool = False
   transition_features: bool = False
+  trial_clock: bool = False
   chemistry_probe: bool = False
 
   def __post_init__(self):
@@ -106,12 +111,15 @@ class ModelConfig:
     if self.d_model % 2:
       raise ValueError(f"ModelConfig.d_model={self.d_model} must be even (sinusoidal positions)")
     for name in ("scale_embeddings", "token_shift", "action_features", "transition_features",
-                 "chemistry_probe"):
+                 "trial_clock", "chemistry_probe"):
       if not isinstance(getattr(self, name), bool):
         raise ValueError(f"ModelConfig.{name}={getattr(self, name)!r}: expected a bool")
     if self.token_shift and self.backbone != "transformer":
       raise ValueError(f"ModelConfig.token_shift=True with backbone={self.backbone!r}: the token "
                        "shift is a Transformer option (a recurrent backbone sees x_{t-1} already)")
+    if self.trial_clock and self.backbone != "transformer":
+      raise ValueError(f"ModelConfig.trial_clock=True with backbone={self.backbone!r}: the clock "
+                       "is a Transformer option (rnn_step does not see positions)")
     if not 0.0 <= self.dropout_rate < 1.0:
       raise ValueError(f"ModelConfig.dropout_rate={self.dropout_rate}: expected in [0, 1)")
 

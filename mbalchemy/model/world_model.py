@@ -6,6 +6,7 @@ onehot(a_t)]) (plus sinusoidal positions for the Transformer, unless
 Dense(token t-1) with `token_shift`; plus Dense of the items a_t selects with
 `action_features`, of transition t-1 with `transition_features`: see
 `selection`). The backbone
+(plus a learned embedding of the step within the trial with `trial_clock`)
 turns tokens 0..t into e_t, from which the heads predict (o_{t+1}, r_{t+1}).
 The reward and the observation are independent given e_t.
 
@@ -31,6 +32,7 @@ import jax.numpy as jnp
 import flax.linen as nn
 
 from mbalchemy import prng
+from mbalchemy.env import constants
 from mbalchemy.model import encoding as enc
 from mbalchemy.model import selection
 from mbalchemy.model.config import ModelConfig
@@ -64,6 +66,8 @@ class WorldModel(nn.Module):
       self.layers = [TransformerLayer(c) for _ in range(c.num_layers)]
       if c.layer_norm == "pre":
         self.final_norm = nn.LayerNorm(epsilon=LN_EPSILON, dtype=dtype)
+      if c.trial_clock:
+        self.clock_embed = nn.Embed(constants.STEPS_PER_TRIAL, c.d_model)
     else:
       self.rnn = [GRULayer(c.rnn_dim) for _ in range(c.rnn_layers)]
     self.reward_head = RewardHead(c)
@@ -114,6 +118,13 @@ class WorldModel(nn.Module):
       return jnp.zeros(jnp.shape(t) + (self.config.d_model,), jnp.float32)
     return sinusoidal_positions(t, self.config.d_model)
 
+  def _clock(self, x, t):
+    """float32 e_t: the backbone output plus, with `trial_clock`, Embed(t mod 20)."""
+    x = x.astype(jnp.float32)
+    if not self.config.trial_clock:
+      return x
+    return x + self.clock_embed(jnp.asarray(t) % constants.STEPS_PER_TRIAL).astype(jnp.float32)
+
   def backbone(self, x_BxTxE: jax.Array, deterministic: bool = True):
     """Causal backbone over token embeddings (positions are added here).
 
@@ -141,7 +152,7 @@ class WorldModel(nn.Module):
         kvs.append(kv)
       if c.layer_norm == "pre":
         x = self.final_norm(x)
-      return x.astype(jnp.float32), jnp.stack(kvs, axis=2)
+      return self._clock(x, jnp.arange(t)), jnp.stack(kvs, axis=2)
     x = self.input_drop(x_BxTxE, deterministic=deterministic)
     for i, layer in enumerate(self.rnn):
       x = layer(x, jnp.zeros(x.shape[:-2] + (c.rnn_dim,), x.dtype))
@@ -207,6 +218,7 @@ class WorldModel(nn.Module):
       token_kv.append(kv)
     if c.layer_norm == "pre":
       x = self.final_norm(x)
+    x = self._clock(x, position)
     valid = self.token_valid(obs_ids, reward_id, action)
     e = jnp.where(valid, x.astype(jnp.float32), jnp.nan)
     return e, jnp.where(valid, jnp.stack(token_kv, axis=0), jnp.nan)

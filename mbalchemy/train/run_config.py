@@ -32,7 +32,8 @@ _RESUMABLE_CHANGES = {"num_steps", "log_every", "eval_every", "checkpoint_every"
 # Config fields added after runs were saved, with the value that reproduces those runs.
 _ADDED_FIELDS = {
     "model": {"chemistry_probe": False, "positions": "sinusoidal", "scale_embeddings": False,
-              "token_shift": False, "action_features": False, "transition_features": False},
+              "token_shift": False, "action_features": False, "transition_features": False,
+              "trial_clock": False},
     "train": {"probe_weight": 0.0},
 }
 
