@@ -124,10 +124,16 @@ def test_trial_clock_adds_the_embedding_of_the_step_within_the_trial():
   np.testing.assert_allclose(e_clock - e_plain, np.broadcast_to(table[np.arange(23) % 20], e_plain.shape),
                              rtol=0, atol=1e-5)
   e_inc, _ = wm.prefill(clocked, params, obs[:, :-1], rew[:, :-1], act, max_len=23)
-  cache = wm.init_cache(clocked, 2, 23)
-  for t in range(23):  # Single-token steps (the KV cache and the planner's path) agree.
-    e_t, cache = wm.append(clocked, params, cache, obs[:, t], rew[:, t], act[:, t])
-    np.testing.assert_allclose(e_t, e_clock[:, t], rtol=0, atol=1e-5)
+
+  @testing.fast_jit
+  def appended(obs, rew, act):  # Single-token steps (the KV cache and the planner's path).
+    def body(cache, xs):
+      e, cache = wm.append(clocked, params, cache, *xs)
+      return cache, e
+    _, e = jax.lax.scan(body, wm.init_cache(clocked, 2, 23), (jnp.swapaxes(obs, 0, 1), rew.T, act.T))
+    return jnp.swapaxes(e, 0, 1)
+
+  np.testing.assert_allclose(appended(obs[:, :-1], rew[:, :-1], act), e_clock, rtol=0, atol=1e-5)
   np.testing.assert_allclose(e_inc, e_clock, rtol=0, atol=1e-5)
   with pytest.raises(ValueError, match="trial_clock"):
     testing.tiny_config(trial_clock=True, backbone="gru")
