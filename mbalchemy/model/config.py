@@ -128,6 +128,12 @@ class ModelConfig:
     return self.d_model // self.num_heads
 
   @property
+  def full_sequence_switches(self) -> tuple[str, ...]:
+    """The switches that are on and need token t-1 inside token t's embedding: the single-token
+    paths (`WorldModel.step`, `rnn_step`, the planner's tree) refuse a config with any."""
+    return tuple(name for name in ("token_shift", "transition_features") if getattr(self, name))
+
+  @property
   def embed_dim(self) -> int:
     """Width of e_t (and of the input tokens)."""
     return self.d_model if self.backbone == "transformer" else self.rnn_dim

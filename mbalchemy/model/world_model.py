@@ -5,9 +5,8 @@ onehot(a_t)]) (plus sinusoidal positions for the Transformer, unless
 `positions="none"`: then only the causal mask tells positions apart; plus
 Dense(token t-1) with `token_shift`; plus Dense of the items a_t selects with
 `action_features`, of transition t-1 with `transition_features`: see
-`selection`). The backbone
-(plus a learned embedding of the step within the trial with `trial_clock`)
-turns tokens 0..t into e_t, from which the heads predict (o_{t+1}, r_{t+1}).
+`selection`). The backbone turns tokens 0..t into e_t (plus Embed(t mod 20)
+with `trial_clock`), from which the heads predict (o_{t+1}, r_{t+1}).
 The reward and the observation are independent given e_t.
 
 All inputs here are ids (see `encoding`); the public functions in `inference`
@@ -202,14 +201,17 @@ class WorldModel(nn.Module):
     return self._step_token(obs_ids, reward_id, action, position,
                             lambda i, layer, x: layer.step(x, context_kv[:, i], context_mask))
 
+  def _refuse_single_token(self, what: str) -> None:
+    names = self.config.full_sequence_switches
+    if names:
+      raise NotImplementedError(
+          f"ModelConfig {', '.join(f'{n}=True' for n in names)}: {what} would need the previous "
+          "token; use the full-sequence methods (encode, __call__).")
+
   def _step_token(self, obs_ids, reward_id, action, position, layer_step):
     """Shared body of `step` / `step_split`; layer_step(i, layer, x) -> (x, kv)."""
     c = self.config
-    for name in ("token_shift", "transition_features"):
-      if getattr(c, name):
-        raise NotImplementedError(
-            f"ModelConfig.{name}=True: single-token steps (KV cache, planner tree) would need "
-            "the previous token; use the full-sequence methods (encode, __call__).")
+    self._refuse_single_token("single-token steps (KV cache, planner tree)")
     x = self.embed(obs_ids, reward_id, action)
     x = x + self._positions(position).astype(x.dtype)
     token_kv = []
@@ -252,9 +254,7 @@ class WorldModel(nn.Module):
     """One token of the GRU backbone: state [rnn_layers, rnn_dim] -> (e_t [E], state)."""
     if self.config.backbone != "gru":
       raise NotImplementedError("rnn_step needs the GRU backbone; use step for the Transformer")
-    if self.config.transition_features:
-      raise NotImplementedError("ModelConfig.transition_features=True: rnn_step would need the "
-                                "previous token; use the full-sequence methods (encode, __call__).")
+    self._refuse_single_token("rnn_step")
     x = self.embed(obs_ids, reward_id, action)
     x = x + jnp.where(self.token_valid(obs_ids, reward_id, action), 0.0, jnp.nan).astype(x.dtype)
     new = []

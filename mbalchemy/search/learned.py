@@ -228,10 +228,10 @@ def _check_net(net: WorldModel) -> None:
   if net.config.backbone != "transformer":
     raise ValueError(f"learned_model: net.config.backbone={net.config.backbone!r}; the tree "
                      "KV cache needs the 'transformer' backbone.")
-  for name in ("token_shift", "transition_features"):
-    if getattr(net.config, name):
-      raise ValueError(f"learned_model: net.config.{name}=True; the tree's single-token "
-                       "expansions do not carry the previous token that it needs.")
+  names = net.config.full_sequence_switches
+  if names:
+    raise ValueError(f"learned_model: {', '.join(f'net.config.{n}=True' for n in names)}; the "
+                     "tree's single-token expansions do not carry the previous token they need.")
 
 
 @functools.lru_cache(maxsize=None)

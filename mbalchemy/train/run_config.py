@@ -95,7 +95,7 @@ def probe_weight(config: ml_collections.ConfigDict) -> float:
   return weight
 
 
-
 def write_config(workdir: str, config) -> None:
+  """Writes `config` as `<workdir>/config.json` (what `check_resumable` reads back)."""
   with open(os.path.join(workdir, CONFIG_FILE), "w") as f:
     json.dump(json.loads(config.to_json_best_effort()), f, indent=1)
