@@ -1,4 +1,4 @@
-"""World-model training configs. Presets: paper | cpu | smoke.
+"""World-model training configs. Presets: paper | cpu | cpu_icl | smoke.
 
   python experiments/train_world_model.py --config=configs/world_model.py:cpu --workdir=runs/cpu
   ... --config.train.batch_size=64   # any field can be overridden
@@ -6,7 +6,7 @@
 
 import ml_collections
 
-PRESETS = ("paper", "cpu", "smoke")
+PRESETS = ("paper", "cpu", "cpu_icl", "smoke")
 
 
 def get_config(preset: str = "smoke") -> ml_collections.ConfigDict:
@@ -17,25 +17,21 @@ def get_config(preset: str = "smoke") -> ml_collections.ConfigDict:
   # Architecture (paper Table 3); see mbalchemy.model.ModelConfig.
   c.model = ml_collections.ConfigDict(dict(
       backbone="transformer", obs_head="gru+linear", num_layers=3, d_model=256, num_heads=4,
-      mlp_dim=256, dropout_rate=0.1, layer_norm="post", positions="sinusoidal",
-      scale_embeddings=False, token_shift=False, action_features=False,
-      transition_features=False, trial_clock=False, head_mlp_dim=512,
-      gru_hidden=32, rnn_layers=3, rnn_dim=512, dtype="float32", chemistry_probe=False))
+      mlp_dim=256, dropout_rate=0.1, layer_norm="post", action_features=False,
+      outcome_memory=False, copy_edit_head=False, head_mlp_dim=512, gru_hidden=32, rnn_layers=3,
+      rnn_dim=512, dtype="float32"))
   c.data = ml_collections.ConfigDict(dict(
       seed=0, level="perceptual_mapping_randomized_with_random_bottleneck",
       num_episodes=1_000_000, source="generate", files_dir=""))
   c.train = ml_collections.ConfigDict(dict(
       seed=0, batch_size=250, num_steps=750_000, learning_rate=1e-4, warmup_steps=0, decay_steps=0,
       grad_clip=0.0,
-      # Weight of the chemistry probe's auxiliary loss (needs model.chemistry_probe; not in the
-      # paper; mbalchemy.model.probe). 0 trains on the next-step likelihood alone.
-      probe_weight=0.0,
       log_every=100, eval_every=10_000, eval_episodes=1000, eval_batch_size=50,
       checkpoint_every=5_000, keep_checkpoints=3,
       # Episodes per gradient-accumulation micro-batch: -1 auto (<= 25 on CPU, where a smaller
       # working set stays in cache; the whole batch on accelerators), 0 whole batch, or a size.
       microbatch_size=-1))
-  if preset == "cpu":
+  if preset in ("cpu", "cpu_icl"):
     # About one hour on 2 CPU cores (run with two XLA CPU devices, BUILD.md): the paper's depth
     # and heads (GRU hidden 32) on a narrower Transformer with pre-LN, small batches, a higher
     # learning rate with warmup and a linear cool-down over the last 2,000 steps, and no
@@ -47,6 +43,12 @@ def get_config(preset: str = "smoke") -> ml_collections.ConfigDict:
     c.train.update(batch_size=16, num_steps=6_000, learning_rate=1e-3, warmup_steps=500,
                    decay_steps=2_000, grad_clip=1.0, log_every=50, eval_every=1_000,
                    eval_episodes=200, checkpoint_every=500)
+    if preset == "cpu_icl":
+      # cpu + the inputs that make the in-context inference learnable on 2 cores (BUILD.md,
+      # session 10): the outcome memory (what each potion colour did to each perceived stone
+      # so far, `mbalchemy.model.memory`), the items a_t selects in the token, and the
+      # copy-and-edit observation head. Every path supports them, the planner included.
+      c.model.update(outcome_memory=True, copy_edit_head=True, action_features=True)
   elif preset == "smoke":
     # Seconds: for tests and the demo pipeline.
     c.model.update(num_layers=1, d_model=32, num_heads=2, mlp_dim=64, head_mlp_dim=64, gru_hidden=16,

@@ -30,7 +30,8 @@ from tqdm import tqdm
 from mbalchemy import data, train
 from mbalchemy import model as wm
 from mbalchemy.env import constants as C
-from mbalchemy.model import inference, probe
+from mbalchemy.env import chemistry as chem_lib
+from mbalchemy.model import inference
 from mbalchemy.train import losses
 
 _CONFIG = config_flags.DEFINE_config_file("config", "configs/world_model.py:cpu", "Model config.")
@@ -45,11 +46,17 @@ _VAL = flags.DEFINE_integer("val_episodes", 200, "Validation episodes (multiple 
 _OUTPUT = flags.DEFINE_string("output", None, "JSON-lines file (appended).", required=True)
 
 _CHEM_FEATURES = 9 + 18  # one-hot potion permutation + potion signs, stone signs, 12 edges.
+# (vertex, axis) of each cube edge: edges[u, axis] with u ^ v = 1 << axis.
+_EDGE_VERTEX = C.CUBE_EDGES[:, 0]
+_EDGE_AXIS = np.log2(C.CUBE_EDGES[:, 1] ^ C.CUBE_EDGES[:, 0]).astype(np.int32)
 
 
-def _chem_features(chem) -> jax.Array:
-  perm, binary, _ = probe.targets(chem)
-  return jnp.concatenate([jax.nn.one_hot(perm, 3).reshape(perm.shape[0], 9), binary], -1)
+def _chem_features(chem: chem_lib.Chemistry) -> jax.Array:
+  """[B, 27]: one-hot potion permutation, potion signs > 0, stone signs > 0, the 12 edges."""
+  edges = chem.edges[..., _EDGE_VERTEX, _EDGE_AXIS]
+  binary = jnp.concatenate([chem.potion_signs > 0, chem.stone_signs > 0, edges], -1)
+  perm = jax.nn.one_hot(chem.potion_perm, 3).reshape(chem.potion_perm.shape[0], 9)
+  return jnp.concatenate([perm, binary.astype(jnp.float32)], -1)
 
 
 def _oracle_nll(net, params, batch: data.Trajectories) -> wm.SequenceNLL:

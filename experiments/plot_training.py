@@ -1,4 +1,6 @@
-"""Plots a training run's entropy (total and split) against steps, next to the paper's values.
+"""Plots a training run's entropy (total and split) against steps, next to the paper's values,
+and the chemistry part per trial at each validation (the in-context inference: a falling
+profile), against the exact Bayesian predictor's profile.
 
   python experiments/plot_training.py --workdir=runs/cpu --output=docs/cpu_training.png
   ... --compare=artifacts/cpu_world_model   # another run's validation points, dashed
@@ -31,6 +33,26 @@ PAPER = train.losses.PAPER
 FLOOR_TRIAL_START = 9 * wm.bayes.FRESH_ITEMS_NATS / 200
 
 
+def _plot_profiles(ax, records, floor):
+  """Chemistry part per trial (nats per predicted step of the trial) of each validation."""
+  per_step = 200 / 20  # by_trial entries are in the episode unit (per 200 steps)
+  evals = [r for r in records if r["split"] == "validation" and "by_trial" in r]
+  cmap = plt.get_cmap("viridis")
+  trials = range(1, 11)
+  for i, r in enumerate(evals):
+    ax.plot(trials, [x * per_step for x in r["by_trial"]["chemistry"]], "o-", ms=3,
+            color=cmap(i / max(len(evals) - 1, 1)), label=f"step {r['step']}")
+  if "by_trial" in floor:
+    ax.plot(trials, [x * per_step for x in floor["by_trial"]["chemistry"]], "s:", ms=3,
+            color="tab:green", label="exact Bayesian predictor")
+  ax.set_yscale("log")
+  ax.set_xticks(list(trials))
+  ax.set_xlabel("trial")
+  ax.set_ylabel("chemistry part, nats per predicted step")
+  ax.set_title("in-context inference: chemistry part per trial", fontsize=9)
+  ax.legend(fontsize=6, ncol=2)
+
+
 def main(argv):
   del argv
   records = train.read_metrics(_WORKDIR.value)
@@ -40,7 +62,8 @@ def main(argv):
     with open(_FLOOR.value) as f:
       floor = json.load(f)
   name = os.path.basename(os.path.normpath(_COMPARE.value or ""))
-  fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+  fig, axes = plt.subplots(1, 3, figsize=(16, 4))
+  _plot_profiles(axes[2], records, floor)
   for ax, parts in zip(axes, (("total", "trial_start"), ("chemistry", "rest"))):
     for part in parts:
       for split, style in (("train", "-"), ("validation", "o-")):

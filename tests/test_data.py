@@ -77,3 +77,15 @@ def test_export_and_read_back(tmp_path):
   with pytest.raises(FileNotFoundError, match="incomplete"):
     data.FileDataset(str(out))
   assert C.OBS_DIM == back.obs.shape[-1]
+
+
+def test_generated_batches_carry_the_reset_chemistry():
+  spec = data.DatasetSpec(seed=5, num_episodes=100)
+  batch = jax.jit(data.validation_batch, static_argnums=(0, 1, 2))(spec, 7, 3)
+  # Episode i's reset key, as `data.generate` derives it.
+  keys = jax.vmap(lambda i: jax.random.split(jax.random.fold_in(
+      spec.split_key(data.VALIDATION), i))[0])(7 + jnp.arange(3))
+  _, states = jax.jit(jax.vmap(lambda k: aenv.reset(k, spec.env_params)))(keys)
+  for got, want in zip(jax.tree.leaves(batch.chemistry), jax.tree.leaves(states.chemistry)):
+    np.testing.assert_array_equal(got, want)
+  assert len(np.unique(np.asarray(batch.chemistry.potion_map_index))) > 1  # Not one repeated.

@@ -26,35 +26,41 @@ def _prefill(net, params, obs, rew, act, max_len):
 
 
 @pytest.mark.parametrize("kw", [dict(), dict(layer_norm="pre"), dict(backbone="gru"),
-                                dict(layer_norm="pre", positions="none", chemistry_probe=True),
-                                dict(layer_norm="pre", scale_embeddings=True),
                                 dict(action_features=True),
-                                dict(backbone="gru", action_features=True)])
+                                dict(backbone="gru", action_features=True),
+                                dict(copy_edit_head=True),
+                                dict(layer_norm="pre", outcome_memory=True, copy_edit_head=True,
+                                     action_features=True),
+                                dict(outcome_memory=True),
+                                dict(backbone="gru", outcome_memory=True, copy_edit_head=True)])
 def test_cached_decoding_equals_full_forward(kw):
-  """Appending T tokens one at a time (scanned) from an empty cache gives the
-  encodings and K/V of one full causal forward."""
+  """Appending T tokens one at a time (scanned) from an empty cache, and `prefill`, give the
+  encodings and K/V of one full causal forward; the heads on the cached encodings (with the
+  cache's `head_context`) give the training loss."""
   net, params, obs, rew, act = _setup(**kw)
 
   @testing.fast_jit
   def run(obs, rew, act):
     def body(cache, xs):
       e, cache = wm.append(net, params, cache, *xs)
-      return cache, e
-    if net.config.backbone == "gru":  # prefill is a scan of append from an empty cache
-      e_inc, cache = wm.prefill(net, params, obs, rew, act, max_len=T + 2)
-    else:
-      xs = (jnp.swapaxes(obs, 0, 1), rew.T, act.T)
-      cache, e_inc = jax.lax.scan(body, wm.init_cache(net, B, T + 2), xs)
-      e_inc = jnp.swapaxes(e_inc, 0, 1)
-    # The heads on cached encodings give the training loss of the same steps.
-    lp = wm.log_prob(net, params, e_inc[:, :-1], obs[:, 1:], rew[:, 1:])
+      return cache, (e, wm.head_context(net, cache))
+    xs = (jnp.swapaxes(obs, 0, 1), rew.T, act.T)
+    cache, (e_inc, ctx) = jax.lax.scan(body, wm.init_cache(net, B, T + 2), xs)
+    e_inc, ctx = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), (e_inc, ctx))
+    e_pre, cache_pre = wm.prefill(net, params, obs, rew, act, max_len=T + 2)
+    lp = wm.log_prob(net, params, e_inc[:, :-1], obs[:, 1:], rew[:, 1:],
+                     **jax.tree.map(lambda x: x[:, :-1], ctx))
     nll = wm.sequence_nll(net, params, obs, rew, act[:, :-1]).total
-    return wm.encode(net, params, obs, rew, act), e_inc, cache, (lp, nll)
+    return wm.encode(net, params, obs, rew, act), e_inc, e_pre, cache, cache_pre, (lp, nll)
 
-  (e_full, kv_full), e_inc, cache, (lp, nll) = run(obs, rew, act)
+  (e_full, kv_full), e_inc, e_pre, cache, cache_pre, (lp, nll) = run(obs, rew, act)
   np.testing.assert_allclose(e_inc, e_full, rtol=0, atol=TOL)
+  np.testing.assert_allclose(e_pre, e_full, rtol=0, atol=TOL)
   np.testing.assert_allclose(-lp, nll, rtol=1e-5, atol=1e-4)
   np.testing.assert_array_equal(cache.length, [T] * B)
+  if net.config.outcome_memory:  # prefill's table, last token = the appended one's
+    for name in ("memory", "last_obs", "last_action"):
+      np.testing.assert_array_equal(getattr(cache_pre, name), getattr(cache, name))
   if net.config.backbone == "transformer":
     np.testing.assert_allclose(cache.kv[:, :T], kv_full, rtol=0, atol=TOL)
     assert (np.asarray(cache.kv[:, T:]) == 0).all()

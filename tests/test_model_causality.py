@@ -29,8 +29,6 @@ def _assert_causal(jac):
     (dict(), True),  # dropout on (fixed key): still causal
     (dict(layer_norm="pre"), False),
     (dict(backbone="gru"), False),
-    (dict(layer_norm="pre", positions="none"), False),
-    (dict(layer_norm="pre", token_shift=True), False),
 ])
 def test_gradient_causality_of_the_backbone(kw, train):
   """d e_t / d x_s is 0 exactly for s > t and nonzero for s <= t (x: input tokens)."""
@@ -60,9 +58,12 @@ def test_gradient_causality_of_the_predictions():
   _assert_causal(testing.fast_jit(jax.jacrev(logits))(x))
 
 
-def test_perturbing_future_tokens_leaves_past_outputs_unchanged():
-  """Changing (o_s, r_s, a_s) for s >= 3 keeps the logits of steps < 3 and changes the rest."""
-  net = wm.WorldModel(testing.tiny_config())
+@pytest.mark.parametrize("kw", [dict(), dict(outcome_memory=True, copy_edit_head=True,
+                                              action_features=True)])
+def test_perturbing_future_tokens_leaves_past_outputs_unchanged(kw):
+  """Changing (o_s, r_s, a_s) for s >= 3 keeps the logits of steps < 3 and changes the rest
+  (with the outcome memory too: its table after token t reads tokens <= t only)."""
+  net = wm.WorldModel(testing.tiny_config(**kw))
   params = testing.random_params(net)
   obs, rew, act = testing.random_batch(0, 1, T)
   obs2, rew2, act2 = testing.random_batch(1, 1, T)
@@ -74,21 +75,33 @@ def test_perturbing_future_tokens_leaves_past_outputs_unchanged():
   assert (np.abs(nll[:, 3:] - nll2[:, 3:]) > 1e-3).all()
 
 
-@pytest.mark.parametrize("obs_head", ["gru+linear", "gru", "linear"])
+@pytest.mark.parametrize("obs_head", ["gru+linear", "gru", "linear", "memory"])
 def test_teacher_forcing_dimension_i_sees_only_true_dimensions_below_i(obs_head):
-  """For every i: replacing the true o_{t+1}[i:] keeps the logits of dims <= i unchanged."""
-  net = wm.WorldModel(testing.tiny_config(obs_head=obs_head))
+  """For every i: replacing the true o_{t+1}[i:] keeps the logits of dims <= i unchanged
+  ("memory": the copy-and-edit head with the outcome memory, whose indicator lookup reads the
+  stone's features drawn before its indicator)."""
+  kw = (dict(obs_head="gru+linear", copy_edit_head=True, outcome_memory=True)
+        if obs_head == "memory" else dict(obs_head=obs_head))
+  net = wm.WorldModel(testing.tiny_config(**kw))
   params = testing.random_params(net, scale=2.0)
   e = jax.random.normal(jax.random.key(0), (net.config.embed_dim,))
   rng = np.random.default_rng(0)
+  head = {}
+  if obs_head == "memory":
+    head = dict(obs_ids=jnp.asarray(testing.random_obs_ids(rng, ())), actions=jnp.int32(20),
+                memory=jnp.asarray((rng.random(wm.memory.MEMORY_SIZE) < 0.5), jnp.float32))
   true = testing.random_obs_ids(rng, ())  # [39]
   shift = 1 + np.floor(rng.random(enc.OBS_DIM) * (enc.OBS_VOCAB_SIZES - 1)).astype(np.int32)
   other = (true + shift) % enc.OBS_VOCAB_SIZES  # differs from true in every dimension
   assert (other != true).all()
   dims = np.arange(enc.OBS_DIM)
   perturbed = np.where(dims[None, :] >= dims[:, None], other[None], true[None])  # [39 (i), 39]
-  logits_fn = testing.fast_jit(lambda n: net.apply(params, jnp.broadcast_to(e, n.shape[:-1] + e.shape), n,
-                                          method=wm.WorldModel.obs_logits))
+  def logits_fn(n):
+    lead = n.shape[:-1]
+    ctx = {k: jnp.broadcast_to(v, lead + v.shape) for k, v in head.items()}
+    return net.apply(params, jnp.broadcast_to(e, lead + e.shape), n, **ctx,
+                     method=wm.WorldModel.obs_logits)
+  logits_fn = testing.fast_jit(logits_fn)
   base = np.asarray(logits_fn(true[None]))[0]  # [39, V]
   pert = np.asarray(logits_fn(jnp.asarray(perturbed)))  # [39 (i), 39, V]
   mask = enc.OBS_VOCAB_MASK

@@ -245,3 +245,20 @@ def test_committed_cpu_artifact_is_the_cpu_preset_run():
   with open(os.path.join(workdir, "eval_6000.json")) as f:
     result = json.load(f)
   assert result["step"] == step and abs(result["total"] - 2.2414) < 5e-5
+
+
+def test_saved_configs_with_retired_switches_load_or_name_the_commit():
+  """A config.json written before the experimental switches were retired (they sit at their
+  neutral values) upgrades to the current preset; one that used a retired switch is refused
+  with a message naming the switch and the commit that has it."""
+  from mbalchemy.train import run_config
+  current = json.loads(get_config("cpu").to_json_best_effort())
+  old = json.loads(json.dumps(current))
+  old["model"].update(token_shift=False, positions="sinusoidal", chemistry_probe=False,
+                      transition_features=False, trial_clock=False, scale_embeddings=False)
+  old["train"]["probe_weight"] = 0.0
+  del old["model"]["outcome_memory"]  # saved before the field existed
+  assert train.upgrade_saved_config(old) == current
+  old["model"]["trial_clock"] = True
+  with pytest.raises(ValueError, match=f"model.trial_clock=True.*{run_config.RETIRED_AT}"):
+    train.upgrade_saved_config(old)

@@ -35,6 +35,7 @@ from mbalchemy.agents.base import Policy
 from mbalchemy.env import constants as C
 from mbalchemy.env.levels import EnvParams
 from mbalchemy.model import encoding as enc
+from mbalchemy.model import memory as memory_lib
 from mbalchemy.model.world_model import WorldModel
 from mbalchemy.search import learned
 from mbalchemy.search import oracle
@@ -51,11 +52,14 @@ class PlannerState:
     prev_obs: ids of o_{t-1} (zeros before the first step).
     prev_reward: id of r_{t-1}.
     prev_action: a_{t-1}.
+    memory: with `outcome_memory`, the packed outcome memory after prev_obs (zeros before
+      the first step), else None.
   """
   history: learned.RootContext  # per layer [H, 200, Dh]; length [] int32
   prev_obs: chex.Array  # [39] int8
   prev_reward: chex.Array  # [] int8
   prev_action: chex.Array  # [] int32
+  memory: chex.Array | None = None  # [WORDS] uint32
 
 
 def _check(search_config, num_expansions, who):
@@ -113,20 +117,29 @@ def learned_planner(net: WorldModel, search_config: SearchConfig = SearchConfig(
     return PlannerState(history=learned.init_root_context(net, C.EPISODE_LENGTH),
                         prev_obs=jnp.zeros((enc.OBS_DIM,), jnp.int8),
                         prev_reward=jnp.int8(enc.ZERO_REWARD_ID),
-                        prev_action=jnp.int32(0))
+                        prev_action=jnp.int32(0),
+                        memory=(jnp.zeros((memory_lib.WORDS,), jnp.uint32)
+                                if net.config.outcome_memory else None))
 
   def act(params, key, state: PlannerState, obs, reward, t, env_state, env_params):
     del env_state, env_params
     # Token t-1 (dropped at t = 0, where prev_* are placeholders).
     grown = learned.append_token(net, params, state.history, state.prev_obs,
-                                 state.prev_reward, state.prev_action)
+                                 state.prev_reward, state.prev_action, state.memory)
     history = jax.tree.map(lambda new, old: jnp.where(t > 0, new, old), grown, state.history)
     obs_ids = enc.encode_obs(obs)[0].astype(jnp.int8)
     reward_id = enc.encode_reward(reward)[0].astype(jnp.int8)
+    memory = None
+    if net.config.outcome_memory:  # The table after o_t (at t = 0: o_0's indicators only).
+      onehot = lambda x: jax.nn.one_hot(x, enc.MAX_VOCAB)
+      memory = memory_lib.pack(memory_lib.update(
+          memory_lib.unpack(state.memory), onehot(state.prev_obs), state.prev_action,
+          onehot(obs_ids), t))
 
     def plan(capacity, history):
       context = learned.truncate_root(jax.tree.map(lambda x: x[None], history), capacity)
-      root = learned.learned_root(context, obs_ids[None], reward_id[None])
+      root = learned.learned_root(context, obs_ids[None], reward_id[None],
+                                  None if memory is None else memory[None])
       return run_search(params, key, root, model, search_config, num_expansions).action[0]
 
     if len(capacities) == 1:
@@ -135,7 +148,7 @@ def learned_planner(net: WorldModel, search_config: SearchConfig = SearchConfig(
       bucket = jnp.sum(jnp.asarray(capacities) < t)
       action = jax.lax.switch(bucket, [functools.partial(plan, c) for c in capacities], history)
     return action, PlannerState(history=history, prev_obs=obs_ids, prev_reward=reward_id,
-                                prev_action=action)
+                                prev_action=action, memory=memory)
 
   return Policy(name=f"learned_planner_{num_expansions}", init=init, act=act)
 

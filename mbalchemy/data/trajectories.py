@@ -33,8 +33,9 @@ class Trajectories:
   obs: chex.Array      # float32[B, 201, 39]: o_0 .. o_200.
   rewards: chex.Array  # float32[B, 201]: r_0 = 0, r_1 .. r_200.
   actions: chex.Array  # int32[B, 200]: a_0 .. a_199.
-  # The episodes' hidden chemistries (generated batches; None when read from files). Only the
-  # chemistry probe's auxiliary loss reads it (`mbalchemy.model.probe`).
+  # The episodes' hidden chemistries (generated batches; None when read from files): for
+  # diagnostics (e.g. `experiments/diagnose_world_model.py --mode=oracle_input`), never a model
+  # input.
   chemistry: Optional[aenv.Chemistry] = None
 
   @property

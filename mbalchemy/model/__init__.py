@@ -16,7 +16,7 @@ entropy floor the learned model is measured against.
 """
 
 from mbalchemy.model import bayes
-from mbalchemy.model import probe
+from mbalchemy.model import memory
 from mbalchemy.model.config import BACKBONES, LAYER_NORMS, OBS_HEADS, ModelConfig
 from mbalchemy.model.encoding import (
     MAX_VOCAB,
@@ -49,6 +49,7 @@ from mbalchemy.model.inference import (
     apply,
     cache_context,
     encode,
+    head_context,
     init_cache,
     init_params,
     log_prob,
@@ -56,7 +57,6 @@ from mbalchemy.model.inference import (
     prefill,
     sample_next,
     sequence_nll,
-    sequence_nll_and_probe,
     step,
 )
 from mbalchemy.model.layers import sinusoidal_positions
@@ -96,16 +96,16 @@ __all__ = [
     "encode_obs_checked",
     "encode_reward",
     "encode_reward_checked",
+    "head_context",
     "init_cache",
     "init_params",
     "log_prob",
+    "memory",
     "nll_from_logits",
     "obs_ids_valid",
     "prefill",
-    "probe",
     "sample_next",
     "sequence_nll",
-    "sequence_nll_and_probe",
     "sinusoidal_positions",
     "step",
 ]

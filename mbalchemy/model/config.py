@@ -13,7 +13,6 @@ from typing import Any, Mapping
 BACKBONES = ("transformer", "gru")
 OBS_HEADS = ("gru+linear", "linear", "gru")
 LAYER_NORMS = ("post", "pre")
-POSITIONS = ("sinusoidal", "none")
 DTYPES = ("float32", "bfloat16")
 
 
@@ -35,11 +34,6 @@ class ModelConfig:
     layer_norm: "post" (LayerNorm after each residual add, as in Vaswani et
       al. and PyTorch's default, the paper's likely setting) or "pre" (LayerNorm
       on each branch input plus a final LayerNorm).
-    positions: "sinusoidal" (paper) or "none" (no position encoding: a causal
-      Transformer still tells positions apart through its mask).
-    scale_embeddings: multiplies the token embeddings by sqrt(d_model) before the
-      positions are added (Vaswani et al. §3.4), so that a token's content
-      outweighs its position encoding from the start.
     rnn_layers: layers of the GRU backbone (ablation: 3).
     rnn_dim: width of the GRU backbone (ablation: 512); e_t has this width.
     head_mlp_dim: hidden width of the one-layer reward and observation MLPs.
@@ -47,25 +41,18 @@ class ModelConfig:
       the "gru"-only ablation).
     dtype: compute dtype of dense layers and attention ("float32" or
       "bfloat16"); parameters, softmaxes and logits stay float32.
-    token_shift: adds Dense(x_{t-1}) to each token embedding x_t (x_{-1} = 0), a
-      width-2 causal convolution before the Transformer (RWKV's "token shift",
-      Primer's depthwise convolution; not in the paper). A token then sees the
-      previous step's observation and action without an attention hop. Training
-      and full-sequence evaluation only: the single-token `step` paths (the KV
-      cache, the planner's tree) refuse it.
     action_features: adds Dense(the one-hot features of the stone and the potion
       that a_t selects, and its kind) to token t (`mbalchemy.model.selection`; not
       in the paper). Every path supports it, the planner included.
-    transition_features: adds Dense(transition t-1: a_{t-1}'s selection from
-      o_{t-1} and that stone's features in o_t) to token t (`selection`; not in
-      the paper). Full-sequence paths only, like `token_shift`.
-    trial_clock: adds a learned embedding of the step within the trial (t mod 20)
-      to e_t, after the backbone (Transformer only; not in the paper). The heads
-      then know exactly when the next observation starts a new trial, even with
-      `positions="none"`.
-    chemistry_probe: adds a linear probe of the hidden chemistry on e_t (a
-      training-only auxiliary loss, `mbalchemy.model.probe`; not in the paper).
-      It adds parameters but changes no prediction.
+    outcome_memory: gives token t the outcome memory (`mbalchemy.model.memory`: what each
+      potion colour did to each perceived stone so far, the reward indicator seen on each
+      perceived stone, and their reads keyed on a_t), a causal table written by fixed rules;
+      not in the paper. The single-token paths carry the table as state.
+    copy_edit_head: the observation head's GRU also reads, at dimension i, the current value
+      o_t[i], whether dimension i belongs to the stone or the potion that a_t selects, and
+      (with `outcome_memory`) the recorded outcome of that dip for the stone's features and,
+      at each stone's reward indicator, the indicator recorded for the features just drawn
+      for it; the head then only has to learn what changes (not in the paper).
   """
 
   backbone: str = "transformer"
@@ -76,18 +63,14 @@ class ModelConfig:
   mlp_dim: int = 256
   dropout_rate: float = 0.1
   layer_norm: str = "post"
-  positions: str = "sinusoidal"
-  scale_embeddings: bool = False
   rnn_layers: int = 3
   rnn_dim: int = 512
   head_mlp_dim: int = 512
   gru_hidden: int = 32
   dtype: str = "float32"
-  token_shift: bool = False
   action_features: bool = False
-  transition_features: bool = False
-  trial_clock: bool = False
-  chemistry_probe: bool = False
+  outcome_memory: bool = False
+  copy_edit_head: bool = False
 
   def __post_init__(self):
     def choice(name, options):
@@ -98,7 +81,6 @@ class ModelConfig:
     choice("backbone", BACKBONES)
     choice("obs_head", OBS_HEADS)
     choice("layer_norm", LAYER_NORMS)
-    choice("positions", POSITIONS)
     choice("dtype", DTYPES)
     for name in ("num_layers", "d_model", "num_heads", "mlp_dim", "rnn_layers", "rnn_dim",
                  "head_mlp_dim", "gru_hidden"):
@@ -110,28 +92,18 @@ class ModelConfig:
                        f"num_heads={self.num_heads}")
     if self.d_model % 2:
       raise ValueError(f"ModelConfig.d_model={self.d_model} must be even (sinusoidal positions)")
-    for name in ("scale_embeddings", "token_shift", "action_features", "transition_features",
-                 "trial_clock", "chemistry_probe"):
+    for name in ("action_features", "outcome_memory", "copy_edit_head"):
       if not isinstance(getattr(self, name), bool):
         raise ValueError(f"ModelConfig.{name}={getattr(self, name)!r}: expected a bool")
-    if self.token_shift and self.backbone != "transformer":
-      raise ValueError(f"ModelConfig.token_shift=True with backbone={self.backbone!r}: the token "
-                       "shift is a Transformer option (a recurrent backbone sees x_{t-1} already)")
-    if self.trial_clock and self.backbone != "transformer":
-      raise ValueError(f"ModelConfig.trial_clock=True with backbone={self.backbone!r}: the clock "
-                       "is a Transformer option (rnn_step does not see positions)")
+    if self.copy_edit_head and self.obs_head == "linear":
+      raise ValueError("ModelConfig.copy_edit_head=True needs an observation head with a GRU "
+                       f"(obs_head 'gru+linear' or 'gru'), got obs_head={self.obs_head!r}")
     if not 0.0 <= self.dropout_rate < 1.0:
       raise ValueError(f"ModelConfig.dropout_rate={self.dropout_rate}: expected in [0, 1)")
 
   @property
   def head_dim(self) -> int:
     return self.d_model // self.num_heads
-
-  @property
-  def full_sequence_switches(self) -> tuple[str, ...]:
-    """The switches that are on and need token t-1 inside token t's embedding: the single-token
-    paths (`WorldModel.step`, `rnn_step`, the planner's tree) refuse a config with any."""
-    return tuple(name for name in ("token_shift", "transition_features") if getattr(self, name))
 
   @property
   def embed_dim(self) -> int:

@@ -18,6 +18,12 @@ The GRU input x_i is the one-hot of the (dimension, value) pair of the true
 previous dimension (teacher forcing), i.e. a row of a table indexed by global
 ids; dimension 0 gets a dedicated start row. So logits_i depend on o_{t+1}[:i]
 only. Impossible categories (padding beyond a dimension's vocabulary) get -inf.
+
+With `copy_edit_head` (`CopyEditInputs`, not in the paper) the GRU input of dimension i
+also gets rows indexed by the current value o_t[i], by whether dimension i belongs to the
+stone / the potion that a_t selects, and (with `outcome_memory`) by the recorded outcome of
+that dip for the stone's features: the head sees what o_{t+1} starts from and where it can
+change, instead of rebuilding all 39 dimensions from e_t.
 """
 
 from __future__ import annotations
@@ -25,11 +31,15 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import flax.linen as nn
+import numpy as np
 
 from mbalchemy import prng
 from mbalchemy.model import encoding as enc
 from mbalchemy.model.config import ModelConfig
 from mbalchemy.model.gru import gru_cell, gru_scan, split_gates
+from mbalchemy.env import constants as C
+from mbalchemy.model import memory as memory_lib
+from mbalchemy.model import selection
 
 START_ID = enc.OBS_VOCAB_TOTAL  # Global id of the GRU's start input (row 165).
 _LOGIT_MASK = jnp.asarray(enc.OBS_VOCAB_MASK)  # [39, V]
@@ -50,6 +60,56 @@ class RewardHead(nn.Module):
     dtype = jnp.dtype(self.config.dtype)
     h = nn.relu(nn.Dense(self.config.head_mlp_dim, dtype=dtype, name="hidden")(e))
     return nn.Dense(enc.NUM_REWARDS, dtype=dtype, name="logits")(h).astype(jnp.float32)
+
+
+def _dim_tables():
+  """Which observation dims belong to each stone slot [3, 39] and potion slot [12, 39], and
+  where feature j of stone s lives [3, 3, 39]."""
+  stone = np.zeros((C.NUM_STONES, enc.OBS_DIM), np.float32)
+  feature = np.zeros((C.NUM_STONES, 3, enc.OBS_DIM), np.float32)
+  potion = np.zeros((C.NUM_POTIONS, enc.OBS_DIM), np.float32)
+  for s in range(C.NUM_STONES):
+    stone[s, C.STONE_FEATURES * s:C.STONE_FEATURES * (s + 1)] = 1
+    for j in range(3):
+      feature[s, j, C.STONE_FEATURES * s + j] = 1
+  base = C.NUM_STONES * C.STONE_FEATURES
+  for p in range(C.NUM_POTIONS):
+    potion[p, base + C.POTION_FEATURES * p:base + C.POTION_FEATURES * (p + 1)] = 1
+  return stone, feature, potion
+
+
+_STONE_DIMS, _FEATURE_DIMS, _POTION_DIMS = _dim_tables()
+_INDICATOR_DIMS = np.eye(enc.OBS_DIM, dtype=np.float32)[
+    [C.STONE_FEATURES * s + 3 for s in range(C.NUM_STONES)]]  # [3, 39]
+
+
+class CopyEditInputs(nn.Module):
+  """Per-dimension GRU inputs of the copy-and-edit head: float32[..., 39, 3 G].
+
+  Row sums of learned tables indexed by o_t[i] (per dimension), by the two flags "dim i is in
+  the stone / the potion a_t selects", and by the recorded outcome of a_t's dip for the
+  stone's feature dims (`memory.token_features`' `exact`, zeros when unknown).
+  """
+
+  config: ModelConfig
+
+  @nn.compact
+  def __call__(self, obs_onehot, actions, exact=None):
+    g3 = 3 * self.config.gru_hidden
+    init = nn.initializers.normal(0.1)
+    current = self.param("current", init, (enc.OBS_DIM, enc.MAX_VOCAB, g3))
+    flags = self.param("flags", init, (2, enc.OBS_DIM, g3))
+    stone, potion, _ = selection.action_slots(actions, jnp.float32)
+    in_stone = stone @ jnp.asarray(_STONE_DIMS)  # [..., 39]
+    in_potion = potion @ jnp.asarray(_POTION_DIMS)
+    x = (jnp.einsum("...dv,dvg->...dg", obs_onehot.astype(jnp.float32), current)
+         + in_stone[..., None] * flags[0] + in_potion[..., None] * flags[1])
+    if exact is not None:
+      table = self.param("outcome", init, (enc.OBS_DIM, exact.shape[-1], g3))
+      per_dim = jnp.einsum("...s,...jv,sjd->...dv", stone, exact.astype(jnp.float32),
+                           jnp.asarray(_FEATURE_DIMS))  # [..., 39, 3]
+      x = x + jnp.einsum("...dv,dvg->...dg", per_dim, table)
+    return x
 
 
 class ObsHead(nn.Module):
@@ -77,6 +137,11 @@ class ObsHead(nn.Module):
                                   (enc.OBS_DIM, g, enc.MAX_VOCAB))
       self.readout_b = self.param("readout_b", nn.initializers.zeros,
                                   (enc.OBS_DIM, enc.MAX_VOCAB))
+    if c.copy_edit_head and c.outcome_memory:
+      # GRU input of stone s's indicator dim from the indicator recorded for the features
+      # just drawn for that stone (a lookup in `memory.indicator_table`).
+      self.indicator_w = self.param("indicator_w", nn.initializers.normal(0.1),
+                                    (C.NUM_STONES, memory_lib.INDICATOR_IDS, 3 * g))
 
   def _base(self, e):
     """h [..., 512], direct logits [..., 39, V] (zeros without the linear part), s_{-1}."""
@@ -86,12 +151,17 @@ class ObsHead(nn.Module):
     s0 = jnp.tanh(self.init_state(h)).astype(jnp.float32) if self.use_gru else None
     return base, s0
 
-  def __call__(self, e: jax.Array, next_obs_ids: jax.Array) -> jax.Array:
+  def __call__(self, e: jax.Array, next_obs_ids: jax.Array, extra=None,
+               indicators=None) -> jax.Array:
     """Teacher-forced logits.
 
     Args:
       e: [..., E] encodings e_t.
       next_obs_ids: int[..., 39] true ids of o_{t+1} (only dims < i reach dim i).
+      extra: optional float32[..., 39, 3 G] added to the GRU inputs (`CopyEditInputs`).
+      indicators: optional [..., 27, 4] indicator table (`memory.indicator_table`): the GRU
+        input of stone s's indicator dim then also reads the indicator recorded for the
+        features of stone s in o_{t+1} (dims before it, as teacher forcing allows).
 
     Returns:
       float32[..., 39, V] logits, -inf on padded categories. An invalid id in
@@ -113,6 +183,14 @@ class ObsHead(nn.Module):
     poison = jnp.moveaxis(poison, -1, 0)[..., None]  # [39, ..., 1]
     x_gates = tuple(jnp.einsum("...dv,dvg->d...g", onehot, t) + poison
                     for t in split_gates(self._input_table()))  # 3 x [39, ..., G]
+    if extra is not None:
+      extra = extra.astype(x_gates[0].dtype)
+      if indicators is not None:
+        seen = jnp.einsum("...sk,...ki->...si", memory_lib.stone_keys(
+            jax.nn.one_hot(next_obs_ids, enc.MAX_VOCAB, dtype=extra.dtype)), indicators)
+        extra = extra + jnp.einsum("...si,sig,sd->...dg", seen, self.indicator_w,
+                                   jnp.asarray(_INDICATOR_DIMS))
+      x_gates = tuple(x + jnp.moveaxis(xe, -2, 0) for x, xe in zip(x_gates, split_gates(extra)))
     states = gru_scan(s0, x_gates, self.gru_w_h, self.gru_b_h)  # [39, ..., G]
     gru_logits = jnp.einsum("d...g,dgv->...dv", states, self.readout_w) + self.readout_b
     return mask_logits(base + gru_logits)
@@ -130,13 +208,16 @@ class ObsHead(nn.Module):
     start_rows = jnp.where(jnp.arange(enc.MAX_VOCAB)[:, None] == 0, self.gru_input[START_ID], 0.0)
     return jnp.concatenate([start_rows[None], self.gru_input[rows]], axis=0)
 
-  def sample(self, e: jax.Array, u: jax.Array) -> jax.Array:
+  def sample(self, e: jax.Array, u: jax.Array, extra=None, indicators=None) -> jax.Array:
     """Samples o_{t+1} ids autoregressively over the dimensions, from given uniforms.
 
     Args:
       e: [E] one encoding e_t.
       u: float32 [K, 39] uniforms in [0, 1); dimension i of sample k is the
         inverse-CDF draw (`mbalchemy.prng.categorical`) of u[k, i].
+      extra: optional float32[39, 3 G] added to the GRU inputs (`CopyEditInputs`).
+      indicators: optional [27, 4] indicator table, read as in `__call__` from the features
+        drawn for the stone.
 
     Returns:
       int32[K, 39] ids, dimension i drawn from softmax(logits_i | sampled dims < i).
@@ -148,19 +229,33 @@ class ObsHead(nn.Module):
       return prng.categorical(jnp.broadcast_to(base[:, None], u.shape + base.shape[-1:]), u).T
     table, w_h, b_h = self._input_table(), self.gru_w_h, self.gru_b_h
 
+    if extra is None:
+      extra = jnp.zeros((enc.OBS_DIM, table.shape[-1]), table.dtype)
+    # Per dim: the indicator input's weights [4, 3G] (zeros except at the stones' indicator
+    # dims), read from the last three drawn ids (the stone's features).
+    ind_w = (jnp.einsum("sig,sd->dig", self.indicator_w, jnp.asarray(_INDICATOR_DIMS))
+             if indicators is not None else jnp.zeros((enc.OBS_DIM, 1, table.shape[-1])))
+
     def body(carry, xs):
-      s, prev = carry  # [K, G], int32[K] local id of the previous dimension
-      u_d, base_d, rw_d, rb_d, table_d = xs
+      s, last3 = carry  # [K, G], int32[K, 3] local ids of the previous three dimensions
+      u_d, base_d, rw_d, rb_d, table_d, extra_d, ind_w_d = xs
+      prev = last3[:, 2]
       # A one-hot product, not table_d[prev]: XLA CPU gathers are slow inside loops.
       # One [K, V] x [V, 3G] product (K rows are few; the split is cheap at this size).
-      x_proj = jax.nn.one_hot(prev, enc.MAX_VOCAB, dtype=table_d.dtype) @ table_d
+      x_proj = jax.nn.one_hot(prev, enc.MAX_VOCAB, dtype=table_d.dtype) @ table_d + extra_d
+      if indicators is not None:
+        f = jax.nn.one_hot(last3, memory_lib.FEATURE_IDS, dtype=table_d.dtype)  # [K, 3, 3]
+        key = jnp.einsum("ka,kb,kc->kabc", f[:, 0], f[:, 1], f[:, 2]).reshape(
+            (-1, memory_lib.NUM_KEYS))
+        x_proj = x_proj + (key @ indicators.astype(table_d.dtype)) @ ind_w_d
       s = gru_cell(s, split_gates(x_proj), w_h, b_h)
       ids = prng.categorical(base_d + s @ rw_d + rb_d, u_d)  # [K]
-      return (s, ids), ids
+      return (s, jnp.concatenate([last3[:, 1:], ids[:, None]], axis=1)), ids
 
     num_samples = u.shape[1]
     carry0 = (jnp.broadcast_to(s0, (num_samples,) + s0.shape),
-              jnp.zeros((num_samples,), jnp.int32))
-    xs = (u, base, self.readout_w, self.readout_b, table)
+              jnp.zeros((num_samples, 3), jnp.int32))
+    xs = (u, base, self.readout_w, self.readout_b, table, extra.astype(table.dtype),
+          ind_w.astype(table.dtype))
     _, ids = jax.lax.scan(body, carry0, xs)  # [39, K]
     return ids.T

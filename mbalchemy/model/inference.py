@@ -41,7 +41,7 @@ import chex
 from flax import struct
 
 from mbalchemy.model import encoding as enc
-from mbalchemy.model import probe as probe_lib
+from mbalchemy.model import memory as memory_lib
 from mbalchemy.model.world_model import WorldModel
 
 _DUMMY_T = 2
@@ -177,31 +177,11 @@ def sequence_nll(model: WorldModel, params, obs, rewards, actions, *,
     SequenceNLL with obs [B, T, 39], reward [B, T], total [B, T]: nats of
     (o_{t+1}, r_{t+1}) given the history up to token t.
   """
-  nll, _ = _teacher_forced(model, params, obs, rewards, actions, dropout_key, WorldModel.__call__)
-  return nll
-
-
-def sequence_nll_and_probe(model: WorldModel, params, obs, rewards, actions, chemistry, *,
-                           dropout_key: Optional[jax.Array] = None):
-  """`sequence_nll` and the chemistry probe's cross-entropy (`probe.nll`) from one forward.
-
-  Needs `ModelConfig.chemistry_probe`. `chemistry`: the B episodes' `env.Chemistry`.
-
-  Returns:
-    (SequenceNLL as in `sequence_nll`, probe NLL float32[B, T] of e_0..e_{T-1}).
-  """
-  nll, (probe_logits,) = _teacher_forced(model, params, obs, rewards, actions, dropout_key,
-                                         WorldModel.with_probe)
-  return nll, probe_lib.nll(probe_logits, chemistry)
-
-
-def _teacher_forced(model, params, obs, rewards, actions, dropout_key, method):
-  """Runs `method` (`__call__` or `with_probe`) on whole trajectories: (SequenceNLL, extra outputs)."""
   obs_ids, reward_ids, actions = _trajectory_ids(obs, rewards, actions)
-  obs_logits, reward_logits, *extra = model.apply(
+  obs_logits, reward_logits = model.apply(
       params, obs_ids[:, :-1], reward_ids[:, :-1], actions, obs_ids[:, 1:],
-      deterministic=dropout_key is None, rngs=_rngs(dropout_key), method=method)
-  return nll_from_logits(obs_logits, reward_logits, obs_ids[:, 1:], reward_ids[:, 1:]), tuple(extra)
+      deterministic=dropout_key is None, rngs=_rngs(dropout_key))
+  return nll_from_logits(obs_logits, reward_logits, obs_ids[:, 1:], reward_ids[:, 1:])
 
 
 def _trajectory_ids(obs, rewards, actions):
@@ -224,7 +204,8 @@ def encode(model: WorldModel, params, obs, rewards, actions):
                      method=WorldModel.encode)
 
 
-def step(model: WorldModel, params, obs, reward, action, context_kv, context_mask, position):
+def step(model: WorldModel, params, obs, reward, action, context_kv, context_mask, position,
+         memory=None):
   """One token against an explicit K/V context (Transformer; unbatched, vmap it).
 
   Args:
@@ -235,29 +216,52 @@ def step(model: WorldModel, params, obs, reward, action, context_kv, context_mas
     context_kv: [L, num_layers, 2, H, Dh] K/V of the tokens before t.
     context_mask: bool[L], True for real context entries.
     position: int[] t, the absolute position of this token.
+    memory: with `outcome_memory`, the table after this token ([MEMORY_SIZE] in {0, 1}, or
+      packed uint32[WORDS]; `memory.update`).
 
   Returns:
     e_t float32[E], token_kv [num_layers, 2, H, Dh].
   """
   chex.assert_rank([context_kv, context_mask], [5, 1])
   return model.apply(params, as_obs_ids(obs), as_reward_ids(reward), as_actions(action),
-                     context_kv, context_mask, position, method=WorldModel.step)
+                     context_kv, context_mask, position, as_memory(memory),
+                     method=WorldModel.step)
+
+
+def as_memory(memory):
+  """None, a {0, 1} table [..., MEMORY_SIZE] or a packed one uint32[..., WORDS] -> float32 table."""
+  if memory is None:
+    return None
+  if memory.dtype == jnp.uint32:
+    return memory_lib.unpack(memory)
+  return jnp.asarray(memory, jnp.float32)
 
 
 @struct.dataclass
 class KVCache:
-  """Keys/values of a batch of histories (Transformer backbone)."""
+  """Keys/values of a batch of histories (Transformer backbone).
+
+  With `outcome_memory` the cache also carries the memory table after the last token (packed,
+  `memory.pack`), and with it or `copy_edit_head` that token's o and a (the next token's table
+  update and the copy-and-edit head read them); they are None otherwise. `head_context(cache)` gives what `sample_next` / `log_prob` need.
+  """
 
   kv: jax.Array  # [B, max_len, num_layers, 2, H, Dh]; entries >= length are unused
   length: jax.Array  # int32[B] tokens appended so far (= next position)
+  memory: Optional[jax.Array] = None  # uint32[B, WORDS] table after the last token
+  last_obs: Optional[jax.Array] = None  # int32[B, 39] o of the last token
+  last_action: Optional[jax.Array] = None  # int32[B] a of the last token
 
 
 @struct.dataclass
 class RNNCache:
-  """Recurrent state of a batch of histories (GRU backbone)."""
+  """Recurrent state of a batch of histories (GRU backbone); memory fields as in `KVCache`."""
 
   state: jax.Array  # [B, rnn_layers, rnn_dim]
   length: jax.Array  # int32[B] tokens appended so far
+  memory: Optional[jax.Array] = None
+  last_obs: Optional[jax.Array] = None
+  last_action: Optional[jax.Array] = None
 
 
 Cache = Union[KVCache, RNNCache]
@@ -267,10 +271,41 @@ def init_cache(model: WorldModel, batch: int, max_len: int) -> Cache:
   """Empty cache for `batch` histories of up to `max_len` tokens."""
   c = model.config
   length = jnp.zeros((batch,), jnp.int32)
+  extra = {}
+  if c.outcome_memory or c.copy_edit_head:
+    extra = dict(last_obs=jnp.zeros((batch, enc.OBS_DIM), jnp.int32),
+                 last_action=jnp.zeros((batch,), jnp.int32))
+  if c.outcome_memory:
+    extra["memory"] = jnp.zeros((batch, memory_lib.WORDS), jnp.uint32)
   if c.backbone == "transformer":
     kv = jnp.zeros((batch, max_len) + c.token_kv_shape, jnp.dtype(c.dtype))
-    return KVCache(kv=kv, length=length)
-  return RNNCache(state=jnp.zeros((batch, c.rnn_layers, c.rnn_dim), jnp.float32), length=length)
+    return KVCache(kv=kv, length=length, **extra)
+  return RNNCache(state=jnp.zeros((batch, c.rnn_layers, c.rnn_dim), jnp.float32), length=length,
+                  **extra)
+
+
+def _next_memory(model: WorldModel, cache: Cache, obs_ids, action):
+  """(table after the new token [B, MEMORY_SIZE] or None, the cache's new memory fields)."""
+  c = model.config
+  if not c.outcome_memory:
+    return None, (dict(last_obs=obs_ids, last_action=action) if c.copy_edit_head else {})
+  onehot = lambda x: jax.nn.one_hot(x, enc.MAX_VOCAB)
+  table = memory_lib.update(memory_lib.unpack(cache.memory), onehot(cache.last_obs),
+                            cache.last_action, onehot(obs_ids), cache.length)
+  return table, dict(memory=memory_lib.pack(table), last_obs=obs_ids, last_action=action)
+
+
+def head_context(model: WorldModel, cache: Cache) -> dict:
+  """What the heads need besides e_t after `append`: {} unless `copy_edit_head`; then
+  obs (o_t ids [B, 39]) and action (a_t [B]), and with `outcome_memory` memory (the packed
+  table after token t). Pass it as keyword arguments to `sample_next` / `log_prob` (index the
+  batch entry for the unbatched `sample_next`)."""
+  if not model.config.copy_edit_head:
+    return {}
+  ctx = dict(obs=cache.last_obs, action=cache.last_action)
+  if model.config.outcome_memory:
+    ctx["memory"] = cache.memory
+  return ctx
 
 
 def cache_context(cache: KVCache) -> tuple[jax.Array, jax.Array]:
@@ -296,21 +331,24 @@ def append(model: WorldModel, params, cache: Cache, obs, reward, action):
   """
   obs_ids, reward_ids, action = as_obs_ids(obs), as_reward_ids(reward), as_actions(action)
   chex.assert_rank([obs_ids, reward_ids, action], [2, 1, 1])
+  table, memory_fields = _next_memory(model, cache, obs_ids, action)
   if isinstance(cache, RNNCache):
-    fn = lambda o, r, a, s: model.apply(params, o, r, a, s, method=WorldModel.rnn_step)
-    e, state = jax.vmap(fn)(obs_ids, reward_ids, action, cache.state)
-    return e, RNNCache(state=state, length=cache.length + 1)
+    fn = lambda o, r, a, s, m: model.apply(params, o, r, a, s, m, method=WorldModel.rnn_step)
+    e, state = jax.vmap(fn)(obs_ids, reward_ids, action, cache.state, table)
+    return e, RNNCache(state=state, length=cache.length + 1, **memory_fields)
   max_len = cache.kv.shape[1]
   if not _traced(cache.length) and bool(np.any(np.asarray(cache.length) >= max_len)):
     raise ValueError(f"KVCache is full: lengths {np.asarray(cache.length).tolist()} with "
                      f"max_len={max_len}; create it with a larger max_len")
   context_kv, context_mask = cache_context(cache)
-  fn = lambda o, r, a, kv, m, p: model.apply(params, o, r, a, kv, m, p, method=WorldModel.step)
-  e, token_kv = jax.vmap(fn)(obs_ids, reward_ids, action, context_kv, context_mask, cache.length)
+  fn = lambda o, r, a, kv, m, p, mem: model.apply(params, o, r, a, kv, m, p, mem,
+                                                  method=WorldModel.step)
+  e, token_kv = jax.vmap(fn)(obs_ids, reward_ids, action, context_kv, context_mask, cache.length,
+                             table)
   batch_idx = jnp.arange(cache.kv.shape[0])
   kv = cache.kv.at[batch_idx, cache.length].set(token_kv.astype(cache.kv.dtype), mode="drop")
   e = jnp.where((cache.length < max_len)[:, None], e, jnp.nan)
-  return e, KVCache(kv=kv, length=cache.length + 1)
+  return e, KVCache(kv=kv, length=cache.length + 1, **memory_fields)
 
 
 def prefill(model: WorldModel, params, obs, rewards, actions, max_len: int):
@@ -331,8 +369,14 @@ def prefill(model: WorldModel, params, obs, rewards, actions, max_len: int):
   if model.config.backbone == "transformer":
     e, kv = model.apply(params, obs_ids, reward_ids, actions, method=WorldModel.encode)
     kv = jnp.pad(kv, [(0, 0), (0, max_len - t)] + [(0, 0)] * (kv.ndim - 2))
+    memory_fields = {}
+    if model.config.outcome_memory or model.config.copy_edit_head:
+      memory_fields = dict(last_obs=obs_ids[:, -1], last_action=actions[:, -1])
+    if model.config.outcome_memory:
+      table = memory_lib.sequence_memory(jax.nn.one_hot(obs_ids, enc.MAX_VOCAB), actions)
+      memory_fields["memory"] = memory_lib.pack(table[:, -1])
     return e, KVCache(kv=kv.astype(jnp.dtype(model.config.dtype)),
-                      length=jnp.full((b,), t, jnp.int32))
+                      length=jnp.full((b,), t, jnp.int32), **memory_fields)
 
   def body(cache, xs):
     e, cache = append(model, params, cache, *xs)
@@ -343,13 +387,16 @@ def prefill(model: WorldModel, params, obs, rewards, actions, max_len: int):
   return jnp.swapaxes(e, 0, 1), cache
 
 
-def sample_next(model: WorldModel, params, key: jax.Array, e_t: jax.Array, num_samples: int):
+def sample_next(model: WorldModel, params, key: jax.Array, e_t: jax.Array, num_samples: int, *,
+                obs=None, action=None, memory=None):
   """K draws of (o_{t+1}, r_{t+1}) from one encoding (unbatched; vmap for more).
 
   Args:
     key: PRNG key.
     e_t: float32[E].
     num_samples: K (static).
+    obs, action, memory: with `copy_edit_head`, o_t's ids [39], a_t [] and (with
+      `outcome_memory`) the table after token t (`head_context`); ignored otherwise.
 
   Returns:
     next_obs ids int32[K, 39] (dimensions drawn in order, each conditioned on
@@ -357,22 +404,37 @@ def sample_next(model: WorldModel, params, key: jax.Array, e_t: jax.Array, num_s
     / `decode_reward` give the values.
   """
   chex.assert_rank(e_t, 1)
-  return model.apply(params, e_t, key, num_samples, method=WorldModel.sample)
+  obs, action = _head_ids(model, obs, action)
+  return model.apply(params, e_t, key, num_samples, obs, action, as_memory(memory),
+                     method=WorldModel.sample)
 
 
-def log_prob(model: WorldModel, params, e_t, next_obs, next_reward) -> jax.Array:
+def _head_ids(model, obs, action):
+  if not model.config.copy_edit_head:
+    return None, None
+  if obs is None or action is None:
+    raise ValueError("ModelConfig.copy_edit_head=True: the observation head needs obs= (o_t) "
+                     "and action= (a_t); see head_context")
+  return as_obs_ids(obs), as_actions(action)
+
+
+def log_prob(model: WorldModel, params, e_t, next_obs, next_reward, *, obs=None, action=None,
+             memory=None) -> jax.Array:
   """log p(o_{t+1}, r_{t+1} | e_t) in nats.
 
   Args:
     e_t: float32[..., E].
     next_obs: [..., 39] (values or ids); next_reward: [...] (values or ids),
       with the same leading shape as e_t.
+    obs, action, memory: as in `sample_next`, with e_t's leading shape.
 
   Returns:
     float32[...]: sum over the 39 dimensions and the reward.
   """
   next_ids, rew_ids = as_obs_ids(next_obs), as_reward_ids(next_reward)
   chex.assert_equal_shape_prefix([e_t, next_ids], e_t.ndim - 1)
-  obs_logits = model.apply(params, e_t, next_ids, method=WorldModel.obs_logits)
+  obs, action = _head_ids(model, obs, action)
+  obs_logits = model.apply(params, e_t, next_ids, obs, action, as_memory(memory),
+                           method=WorldModel.obs_logits)
   reward_logits = model.apply(params, e_t, method=WorldModel.reward_logits)
   return -nll_from_logits(obs_logits, reward_logits, next_ids, rew_ids).total

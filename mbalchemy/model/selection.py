@@ -1,20 +1,15 @@
-"""The items an action touches, read from the one-hot observation (two input switches).
+"""The items an action touches, read from the one-hot observation (an input switch).
 
 Symbolic Alchemy's dynamics act on the stone and the potion an action names:
 action 1 + 13 s + 1 + p dips stone s into potion p, 1 + 13 s puts stone s in
 the cauldron, 0 does nothing (`mbalchemy.env.constants`). The paper's token is
 Dense([onehot(o_t), onehot(r_t), onehot(a_t)]), a sum of per-item terms, so the
 network has to learn the product "slot named by a_t × that slot's features"
-before it can learn what a potion colour does. Two switches of `ModelConfig`
-(off in the paper's preset) add that product to the token instead:
-
-* `action_features`: the one-hot features of the stone and the potion that a_t
-  selects (zeros where it selects none) and the action's kind. A function of
-  token t alone, so every path (the KV cache, the planner's tree) supports it.
-* `transition_features`: the previous transition as one item: a_{t-1}'s
-  selection from o_{t-1} and the selected stone's features in o_t (after the
-  action). "Which colour did what" is then one attention hop away. It needs
-  token t-1, so only the full-sequence paths support it.
+before it can learn what a potion colour does. `ModelConfig.action_features`
+(off in the paper's preset) adds that product to the token instead: the one-hot
+features of the stone and the potion that a_t selects (zeros where it selects
+none) and the action's kind. A function of token t alone, so every path (the KV
+cache, the planner's tree) supports it. `memory` and `heads` use the same slots.
 
 Everything here is a one-hot contraction (no gather: XLA CPU gathers are slow
 inside loops), in the model's compute dtype.
@@ -82,21 +77,3 @@ def action_features(obs_onehot: jax.Array, actions: jax.Array) -> jax.Array:
   picked_potion = jnp.einsum("...p,...pfv->...fv", potion, potions)
   return jnp.concatenate([selected_stone(obs_onehot, stone),
                           picked_potion.reshape(picked_potion.shape[:-2] + (-1,)), kind], axis=-1)
-
-
-def transition_features(obs_onehot: jax.Array, actions: jax.Array) -> jax.Array:
-  """Token t's view of transition t-1: float[..., T, 12 V + 3] (zeros at t = 0).
-
-  [a_{t-1}'s `action_features` from o_{t-1}, the same stone's features in o_t].
-
-  Args:
-    obs_onehot: [..., T, 39, V] one-hot ids of o_0..o_{T-1}.
-    actions: int[..., T] a_0..a_{T-1}.
-  """
-  def shift(x):  # x_{t-1} at t, zeros at t = 0.
-    return jnp.pad(x[..., :-1, :], [(0, 0)] * (x.ndim - 2) + [(1, 0), (0, 0)])
-
-  before = shift(action_features(obs_onehot, actions))
-  stone, _, _ = action_slots(actions, obs_onehot.dtype)
-  after = selected_stone(obs_onehot, shift(stone))
-  return jnp.concatenate([before, after], axis=-1)

@@ -1,13 +1,12 @@
 """The world model of Pinon et al. 2022 (§2.3, Fig. 3, Table 3) as a Flax module.
 
 Token t is Dense([onehot(o_t) over the 39 padded vocabularies, onehot(r_t),
-onehot(a_t)]) (plus sinusoidal positions for the Transformer, unless
-`positions="none"`: then only the causal mask tells positions apart; plus
-Dense(token t-1) with `token_shift`; plus Dense of the items a_t selects with
-`action_features`, of transition t-1 with `transition_features`: see
-`selection`). The backbone turns tokens 0..t into e_t (plus Embed(t mod 20)
-with `trial_clock`), from which the heads predict (o_{t+1}, r_{t+1}).
-The reward and the observation are independent given e_t.
+onehot(a_t)]) plus sinusoidal positions for the Transformer; plus Dense of the
+items a_t selects with `action_features` (`selection`), and Dense of the outcome
+memory and its reads with `outcome_memory` (`memory`). The backbone turns tokens
+0..t into e_t, from which the heads predict (o_{t+1}, r_{t+1}). The reward and
+the observation are independent given e_t (with `copy_edit_head` the observation
+head also reads o_t, a_t and the memory: `heads.CopyEditInputs`).
 
 All inputs here are ids (see `encoding`); the public functions in `inference`
 also accept values. A token containing an id outside its vocabulary (e.g. -1
@@ -21,7 +20,7 @@ Methods (call with `model.apply(params, ..., method=...)`):
   step      one token against an explicit K/V context (Transformer);
   rnn_step  one token against a recurrent state (GRU backbone);
   obs_logits / reward_logits / sample   the heads on given encodings;
-  with_probe  training forward plus the chemistry probe's logits (`probe`).
+  sequence_memory / head_inputs   the outcome memory of whole sequences, the head's inputs.
 """
 
 from __future__ import annotations
@@ -31,13 +30,12 @@ import jax.numpy as jnp
 import flax.linen as nn
 
 from mbalchemy import prng
-from mbalchemy.env import constants
 from mbalchemy.model import encoding as enc
+from mbalchemy.model import memory as memory_lib
 from mbalchemy.model import selection
 from mbalchemy.model.config import ModelConfig
-from mbalchemy.model.heads import ObsHead, RewardHead
+from mbalchemy.model.heads import CopyEditInputs, ObsHead, RewardHead
 from mbalchemy.model.gru import GRULayer
-from mbalchemy.model.probe import ChemistryProbe
 from mbalchemy.model.layers import LN_EPSILON, Dropout, TransformerLayer, sinusoidal_positions
 
 
@@ -55,34 +53,34 @@ class WorldModel(nn.Module):
     dtype = jnp.dtype(c.dtype)
     self.token_embed = nn.Dense(c.embed_dim, dtype=dtype)
     self.input_drop = Dropout(c.dropout_rate)
-    if c.token_shift:
-      self.shift_embed = nn.Dense(c.embed_dim, use_bias=False, dtype=dtype)
     if c.action_features:
       self.select_embed = nn.Dense(c.embed_dim, use_bias=False, dtype=dtype)
-    if c.transition_features:
-      self.transition_embed = nn.Dense(c.embed_dim, use_bias=False, dtype=dtype)
+    if c.outcome_memory:
+      self.memory_embed = nn.Dense(c.embed_dim, use_bias=False, dtype=dtype)
+    if c.copy_edit_head:
+      self.copy_edit = CopyEditInputs(c)
     if c.backbone == "transformer":
       self.layers = [TransformerLayer(c) for _ in range(c.num_layers)]
       if c.layer_norm == "pre":
         self.final_norm = nn.LayerNorm(epsilon=LN_EPSILON, dtype=dtype)
-      if c.trial_clock:
-        self.clock_embed = nn.Embed(constants.STEPS_PER_TRIAL, c.d_model)
     else:
       self.rnn = [GRULayer(c.rnn_dim) for _ in range(c.rnn_layers)]
     self.reward_head = RewardHead(c)
     self.obs_head = ObsHead(c)
-    if c.chemistry_probe:
-      self.probe = ChemistryProbe()
 
   # -- inputs -------------------------------------------------------------------------------
 
-  def embed(self, obs_ids: jax.Array, reward_ids: jax.Array, actions: jax.Array) -> jax.Array:
+  def embed(self, obs_ids: jax.Array, reward_ids: jax.Array, actions: jax.Array,
+            memory=None) -> jax.Array:
     """Token embeddings without positions: Dense of the concatenated one-hots.
 
     Args:
-      obs_ids: int[..., 39] ids of o_t (int[..., T, 39] with `transition_features`).
+      obs_ids: int[..., 39] ids of o_t (int[..., T, 39] with `outcome_memory` and no
+        `memory`).
       reward_ids: int[...] ids of r_t.
       actions: int[...] a_t in [0, 40).
+      memory: with `outcome_memory`, the table after token t [..., MEMORY_SIZE]; None computes
+        it from whole sequences (`memory.sequence_memory`).
 
     Returns:
       [..., E] tokens (finite even for out-of-range ids; see `token_valid`).
@@ -98,9 +96,12 @@ class WorldModel(nn.Module):
     x = self.token_embed(onehot)
     if c.action_features:
       x = x + self.select_embed(selection.action_features(obs_onehot, actions))
-    if c.transition_features:
-      x = x + self.transition_embed(selection.transition_features(obs_onehot, actions))
-    return x * jnp.sqrt(float(c.d_model)).astype(x.dtype) if c.scale_embeddings else x
+    if c.outcome_memory:
+      if memory is None:
+        memory = memory_lib.sequence_memory(obs_onehot, actions)
+      features, _ = memory_lib.token_features(memory.astype(dtype), obs_onehot, actions)
+      x = x + self.memory_embed(features)
+    return x
 
   @staticmethod
   def token_valid(obs_ids: jax.Array, reward_ids: jax.Array, actions: jax.Array) -> jax.Array:
@@ -112,17 +113,8 @@ class WorldModel(nn.Module):
   # -- backbone -----------------------------------------------------------------------------
 
   def _positions(self, t):
-    """Position encodings [..., d_model] of positions t (zeros with `positions="none"`)."""
-    if self.config.positions == "none":
-      return jnp.zeros(jnp.shape(t) + (self.config.d_model,), jnp.float32)
+    """Sinusoidal position encodings [..., d_model] of positions t."""
     return sinusoidal_positions(t, self.config.d_model)
-
-  def _clock(self, x, t):
-    """float32 e_t: the backbone output plus, with `trial_clock`, Embed(t mod 20)."""
-    x = x.astype(jnp.float32)
-    if not self.config.trial_clock:
-      return x
-    return x + self.clock_embed(jnp.asarray(t) % constants.STEPS_PER_TRIAL).astype(jnp.float32)
 
   def backbone(self, x_BxTxE: jax.Array, deterministic: bool = True):
     """Causal backbone over token embeddings (positions are added here).
@@ -140,9 +132,6 @@ class WorldModel(nn.Module):
     if c.backbone == "transformer":
       t = x_BxTxE.shape[-2]
       x = x_BxTxE
-      if c.token_shift:  # x_t + Dense(x_{t-1}), x_{-1} = 0.
-        previous = jnp.pad(x[..., :-1, :], [(0, 0)] * (x.ndim - 2) + [(1, 0), (0, 0)])
-        x = x + self.shift_embed(previous)
       x = x + self._positions(jnp.arange(t)).astype(x.dtype)
       x = self.input_drop(x, deterministic=deterministic)
       kvs = []
@@ -151,7 +140,7 @@ class WorldModel(nn.Module):
         kvs.append(kv)
       if c.layer_norm == "pre":
         x = self.final_norm(x)
-      return self._clock(x, jnp.arange(t)), jnp.stack(kvs, axis=2)
+      return x.astype(jnp.float32), jnp.stack(kvs, axis=2)
     x = self.input_drop(x_BxTxE, deterministic=deterministic)
     for i, layer in enumerate(self.rnn):
       x = layer(x, jnp.zeros(x.shape[:-2] + (c.rnn_dim,), x.dtype))
@@ -159,21 +148,44 @@ class WorldModel(nn.Module):
         x = self.input_drop(x, deterministic=deterministic)
     return x.astype(jnp.float32), None
 
-  def encode(self, obs_ids, reward_ids, actions, deterministic: bool = True):
+  def sequence_memory(self, obs_ids, actions):
+    """The outcome memory after each token, [B, T, MEMORY_SIZE] (None without the switch)."""
+    if not self.config.outcome_memory:
+      return None
+    return memory_lib.sequence_memory(jax.nn.one_hot(obs_ids, enc.MAX_VOCAB), actions)
+
+  def head_inputs(self, obs_ids, actions, memory=None) -> dict:
+    """Keyword arguments of the observation head from o_t, a_t and the memory ({} without
+    `copy_edit_head`): `extra`, the per-dimension GRU inputs [..., 39, 3 G], and with
+    `outcome_memory` `indicators`, the indicator table [..., 27, 4] (`ObsHead`)."""
+    c = self.config
+    if not c.copy_edit_head:
+      return {}
+    obs_onehot = jax.nn.one_hot(obs_ids, enc.MAX_VOCAB)
+    if not c.outcome_memory:
+      return dict(extra=self.copy_edit(obs_onehot, actions))
+    if memory is None:
+      raise ValueError("ModelConfig.outcome_memory=True: the head needs the memory table")
+    memory = memory.astype(jnp.float32)
+    _, exact = memory_lib.token_features(memory, obs_onehot, actions)
+    return dict(extra=self.copy_edit(obs_onehot, actions, exact),
+                indicators=memory_lib.indicator_table(memory))
+
+  def encode(self, obs_ids, reward_ids, actions, deterministic: bool = True, memory=None):
     """ids [B, T, 39], [B, T], [B, T] -> (e [B, T, E], kv or None); see `backbone`.
 
     A token with an out-of-range id makes e and kv NaN from that token on
     (poisoning the outputs rather than the input keeps earlier, valid tokens
     finite: masked attention would otherwise multiply NaN values by 0).
     """
-    e, kv = self.backbone(self.embed(obs_ids, reward_ids, actions), deterministic)
+    e, kv = self.backbone(self.embed(obs_ids, reward_ids, actions, memory), deterministic)
     bad = jnp.cumsum(~self.token_valid(obs_ids, reward_ids, actions), axis=-1) > 0  # [B, T]
     e = jnp.where(bad[..., None], jnp.nan, e)
     if kv is not None:
       kv = jnp.where(bad.reshape(bad.shape + (1,) * (kv.ndim - 2)), jnp.nan, kv)
     return e, kv
 
-  def step(self, obs_ids, reward_id, action, context_kv, context_mask, position):
+  def step(self, obs_ids, reward_id, action, context_kv, context_mask, position, memory=None):
     """One token of the Transformer against an explicit per-layer K/V context.
 
     Args:
@@ -185,6 +197,8 @@ class WorldModel(nn.Module):
       context_mask: bool[L], True where context_kv holds a real token.
       position: int[] absolute position t of this token (= number of real
         tokens before it in its sequence).
+      memory: with `outcome_memory`, float[MEMORY_SIZE] the table after this token
+        (`memory.update`); ignored otherwise.
 
     Returns:
       e_t: float32[E].
@@ -199,20 +213,19 @@ class WorldModel(nn.Module):
           "WorldModel.step needs the Transformer backbone (explicit K/V context); "
           "the GRU backbone steps a recurrent state with rnn_step / append instead.")
     return self._step_token(obs_ids, reward_id, action, position,
-                            lambda i, layer, x: layer.step(x, context_kv[:, i], context_mask))
+                            lambda i, layer, x: layer.step(x, context_kv[:, i], context_mask),
+                            memory)
 
-  def _refuse_single_token(self, what: str) -> None:
-    names = self.config.full_sequence_switches
-    if names:
-      raise NotImplementedError(
-          f"ModelConfig {', '.join(f'{n}=True' for n in names)}: {what} would need the previous "
-          "token; use the full-sequence methods (encode, __call__).")
+  def _check_memory(self, memory):
+    if self.config.outcome_memory and memory is None:
+      raise ValueError("ModelConfig.outcome_memory=True: a single-token step needs the memory "
+                       "table after the token (mbalchemy.model.memory.update)")
 
-  def _step_token(self, obs_ids, reward_id, action, position, layer_step):
+  def _step_token(self, obs_ids, reward_id, action, position, layer_step, memory=None):
     """Shared body of `step` / `step_split`; layer_step(i, layer, x) -> (x, kv)."""
     c = self.config
-    self._refuse_single_token("single-token steps (KV cache, planner tree)")
-    x = self.embed(obs_ids, reward_id, action)
+    self._check_memory(memory)
+    x = self.embed(obs_ids, reward_id, action, memory)
     x = x + self._positions(position).astype(x.dtype)
     token_kv = []
     for i, layer in enumerate(self.layers):
@@ -220,13 +233,12 @@ class WorldModel(nn.Module):
       token_kv.append(kv)
     if c.layer_norm == "pre":
       x = self.final_norm(x)
-    x = self._clock(x, position)
     valid = self.token_valid(obs_ids, reward_id, action)
     e = jnp.where(valid, x.astype(jnp.float32), jnp.nan)
     return e, jnp.where(valid, jnp.stack(token_kv, axis=0), jnp.nan)
 
   def step_split(self, obs_ids, reward_id, action, root_keys, root_values, root_mask,
-                 ancestor_kv, ancestor_mask, position):
+                 ancestor_kv, ancestor_mask, position, memory=None):
     """`step` with a two-part context: a head-major root plus token-major ancestors.
 
     The tree search's layout (`mbalchemy.search.learned`): the real history's
@@ -238,6 +250,7 @@ class WorldModel(nn.Module):
       root_mask: bool[L], valid root entries.
       ancestor_kv: [N, num_layers, 2, H, Dh] ancestors' keys/values.
       ancestor_mask: bool[N], valid ancestors.
+      memory: as in `step`.
 
     Returns:
       e_t float32[E] and token_kv [num_layers, 2, H, Dh], as in `step`.
@@ -248,14 +261,14 @@ class WorldModel(nn.Module):
     return self._step_token(
         obs_ids, reward_id, action, position,
         lambda i, layer, x: layer.step_split(x, root_keys[i], root_values[i], root_mask,
-                                             ancestor_kv[:, i], ancestor_mask))
+                                             ancestor_kv[:, i], ancestor_mask), memory)
 
-  def rnn_step(self, obs_ids, reward_id, action, state):
+  def rnn_step(self, obs_ids, reward_id, action, state, memory=None):
     """One token of the GRU backbone: state [rnn_layers, rnn_dim] -> (e_t [E], state)."""
     if self.config.backbone != "gru":
       raise NotImplementedError("rnn_step needs the GRU backbone; use step for the Transformer")
-    self._refuse_single_token("rnn_step")
-    x = self.embed(obs_ids, reward_id, action)
+    self._check_memory(memory)
+    x = self.embed(obs_ids, reward_id, action, memory)
     x = x + jnp.where(self.token_valid(obs_ids, reward_id, action), 0.0, jnp.nan).astype(x.dtype)
     new = []
     for i, layer in enumerate(self.rnn):
@@ -265,16 +278,33 @@ class WorldModel(nn.Module):
 
   # -- heads --------------------------------------------------------------------------------
 
-  def obs_logits(self, e: jax.Array, next_obs_ids: jax.Array) -> jax.Array:
-    """e [..., E], ids of o_{t+1} [..., 39] -> teacher-forced logits float32[..., 39, V]."""
-    return self.obs_head(e, next_obs_ids)
+  def obs_logits(self, e: jax.Array, next_obs_ids: jax.Array, obs_ids=None, actions=None,
+                 memory=None) -> jax.Array:
+    """e [..., E], ids of o_{t+1} [..., 39] -> teacher-forced logits float32[..., 39, V].
+
+    With `copy_edit_head` the head also needs o_t's ids, a_t and (with `outcome_memory`) the
+    memory after token t, with e's leading shape.
+    """
+    return self.obs_head(e, next_obs_ids, **self._head_extra(obs_ids, actions, memory))
+
+  def _head_extra(self, obs_ids, actions, memory):
+    if not self.config.copy_edit_head:
+      return {}
+    if obs_ids is None or actions is None:
+      raise ValueError("ModelConfig.copy_edit_head=True: the observation head needs o_t's ids "
+                       "and a_t (obs_ids=, actions=)")
+    return self.head_inputs(obs_ids, actions, memory)
 
   def reward_logits(self, e: jax.Array) -> jax.Array:
     """e [..., E] -> logits of r_{t+1}, float32[..., 5]."""
     return self.reward_head(e)
 
-  def sample(self, e: jax.Array, key: jax.Array, num_samples: int):
+  def sample(self, e: jax.Array, key: jax.Array, num_samples: int, obs_ids=None, action=None,
+             memory=None):
     """e [E] -> K draws of (o_{t+1} ids int32[K, 39], r_{t+1} ids int32[K]).
+
+    With `copy_edit_head`: obs_ids int[39] of o_t, action int[] a_t and (with
+    `outcome_memory`) the memory after token t are needed too.
 
     Randomness: `key` seeds the counter-based hash of `mbalchemy.prng` (no
     threefry call), one uniform per drawn category.
@@ -282,7 +312,7 @@ class WorldModel(nn.Module):
     # One hashed uniform per draw (`mbalchemy.prng`): columns 0..38 the observation
     # dimensions, column 39 the reward.
     u = prng.uniforms(key, (num_samples, enc.OBS_DIM + 1))
-    obs = self.obs_head.sample(e, u[:, :enc.OBS_DIM])
+    obs = self.obs_head.sample(e, u[:, :enc.OBS_DIM], **self._head_extra(obs_ids, action, memory))
     rew = prng.categorical(jnp.broadcast_to(self.reward_head(e), (num_samples, enc.NUM_REWARDS)),
                            u[:, enc.OBS_DIM])
     return obs, rew
@@ -301,14 +331,7 @@ class WorldModel(nn.Module):
       obs_logits: float32[B, T, 39, V] (-inf on padded categories).
       reward_logits: float32[B, T, 5].
     """
-    e, _ = self.encode(obs_ids, reward_ids, actions, deterministic)
-    if self.config.chemistry_probe and self.is_initializing():
-      self.probe(e)  # Creates the probe's parameters.
-    return self.obs_head(e, next_obs_ids), self.reward_head(e)
-
-  def with_probe(self, obs_ids, reward_ids, actions, next_obs_ids, deterministic: bool = True):
-    """`__call__`'s logits plus the chemistry probe's, float32[B, T, 31], from one forward."""
-    if not self.config.chemistry_probe:
-      raise ValueError("WorldModel.with_probe needs ModelConfig.chemistry_probe=True")
-    e, _ = self.encode(obs_ids, reward_ids, actions, deterministic)
-    return self.obs_head(e, next_obs_ids), self.reward_head(e), self.probe(e)
+    memory = self.sequence_memory(obs_ids, actions)
+    e, _ = self.encode(obs_ids, reward_ids, actions, deterministic, memory)
+    head = self.head_inputs(obs_ids, actions, memory)
+    return self.obs_head(e, next_obs_ids, **head), self.reward_head(e)

@@ -36,12 +36,14 @@ import functools
 from typing import NamedTuple
 
 import chex
+import jax
 import jax.numpy as jnp
 
 from mbalchemy.env import actions as env_actions
 from mbalchemy.env import constants
 from mbalchemy.model import encoding as enc
 from mbalchemy.model import inference
+from mbalchemy.model import memory as memory_lib
 from mbalchemy.model.world_model import WorldModel
 from mbalchemy.search import protocol
 
@@ -60,9 +62,12 @@ class Token(NamedTuple):
   Attributes:
     obs: int8 `[..., 39]` per-dimension observation ids (`encoding`).
     reward: int8 `[...]` reward id.
+    memory: with `ModelConfig.outcome_memory`, the packed outcome memory after the history's
+      last observation (`mbalchemy.model.memory`, uint32 `[..., WORDS]`); None otherwise.
   """
   obs: chex.Array  # [..., 39] int8
   reward: chex.Array  # [...] int8
+  memory: chex.Array | None = None  # [..., WORDS] uint32
 
 
 class RootContext(NamedTuple):
@@ -103,7 +108,7 @@ def merge_codes(obs_ids: chex.Array, reward_ids: chex.Array) -> chex.Array:
 
 
 def tree_step(net: WorldModel, params, obs, reward, action, root: RootContext, ancestor_kv,
-              ancestor_mask, depth):
+              ancestor_mask, depth, memory=None):
   """One token against the root history and its tree ancestors (unbatched).
 
   Equal to `mbalchemy.model.step` on the concatenated context (attention does
@@ -118,6 +123,7 @@ def tree_step(net: WorldModel, params, obs, reward, action, root: RootContext, a
     ancestor_kv: `[N, num_layers, 2, H, Dh]` KVs of the node's ancestors (N >= 1).
     ancestor_mask: bool `[N]`, the real ancestors.
     depth: int `[]`, the number of real ancestors.
+    memory: with `outcome_memory`, the table after this token (packed or not).
 
   Returns:
     e float32 `[E]`, token_kv `[num_layers, 2, H, Dh]`; NaN if an id is invalid.
@@ -127,7 +133,8 @@ def tree_step(net: WorldModel, params, obs, reward, action, root: RootContext, a
   obs, reward, action = (jnp.asarray(x, jnp.int32) for x in (obs, reward, action))
   root_mask = jnp.arange(root.keys[0].shape[-2]) < root.length
   return net.apply(params, obs, reward, action, tuple(root.keys), tuple(root.values), root_mask,
-                   ancestor_kv, ancestor_mask, root.length + depth, method=WorldModel.step_split)
+                   ancestor_kv, ancestor_mask, root.length + depth, inference.as_memory(memory),
+                   method=WorldModel.step_split)
 
 
 # ---------------------------------------------------------------------------- root context
@@ -141,13 +148,15 @@ def init_root_context(net: WorldModel, max_len: int = constants.EPISODE_LENGTH) 
   return RootContext(keys=zeros(), values=zeros(), length=jnp.int32(0))
 
 
-def append_token(net: WorldModel, params, root: RootContext, obs, reward, action) -> RootContext:
+def append_token(net: WorldModel, params, root: RootContext, obs, reward, action,
+                 memory=None) -> RootContext:
   """Appends token (o, r, a) at position `root.length` (unbatched; vmap it).
 
   Args:
     net, params: the world model.
     root: unbatched `RootContext`.
     obs: int `[39]` ids; reward: int `[]` id; action: int `[]`.
+    memory: with `outcome_memory`, the table after this token (packed or not).
 
   Returns:
     The context with one more token. A full context (length == L) is left
@@ -157,7 +166,7 @@ def append_token(net: WorldModel, params, root: RootContext, obs, reward, action
   c = net.config
   no_ancestor = jnp.zeros((1,) + c.token_kv_shape, root.keys[0].dtype)
   _, token_kv = tree_step(net, params, obs, reward, action, root, no_ancestor,
-                          jnp.zeros((1,), bool), jnp.int32(0))  # [layers, 2, H, Dh]
+                          jnp.zeros((1,), bool), jnp.int32(0), memory)  # [layers, 2, H, Dh]
   put = lambda x, new: x.at[:, root.length].set(new.astype(x.dtype), mode="drop")
   return RootContext(keys=tuple(put(x, token_kv[i, 0]) for i, x in enumerate(root.keys)),
                      values=tuple(put(x, token_kv[i, 1]) for i, x in enumerate(root.values)),
@@ -191,7 +200,7 @@ def truncate_root(context: RootContext, capacity: int) -> RootContext:
                      length=jnp.minimum(context.length, capacity))
 
 
-def learned_root(context, obs, reward) -> protocol.Root:
+def learned_root(context, obs, reward, memory=None) -> protocol.Root:
   """`Root` of B real histories for `learned_model`.
 
   Args:
@@ -199,6 +208,8 @@ def learned_root(context, obs, reward) -> protocol.Root:
       `root_context`), holding tokens 0..t-1 of each history.
     obs: `[B, 39]` o_t, values (float) or ids (int).
     reward: `[B]` r_t (0 at t = 0), values (float) or ids (int).
+    memory: with `outcome_memory`, the tables after o_t, `[B, MEMORY_SIZE]` or packed
+      uint32 `[B, WORDS]` (`mbalchemy.model.memory.update` on the cache's last token).
 
   Returns:
     `Root(payload=Token, step=context.length, context=RootContext)`.
@@ -215,7 +226,9 @@ def learned_root(context, obs, reward) -> protocol.Root:
     raise ValueError(f"learned_root: context.length {jnp.shape(context.length)}, obs "
                      f"{obs_ids.shape}, reward {reward_ids.shape}; expected [B], "
                      f"[B, {enc.OBS_DIM}] and [B].")
-  payload = Token(obs=obs_ids.astype(jnp.int8), reward=reward_ids.astype(jnp.int8))
+  if memory is not None and memory.dtype != jnp.uint32:
+    memory = memory_lib.pack(memory)
+  payload = Token(obs=obs_ids.astype(jnp.int8), reward=reward_ids.astype(jnp.int8), memory=memory)
   return protocol.Root(payload=payload, step=context.length, context=context)
 
 
@@ -228,10 +241,6 @@ def _check_net(net: WorldModel) -> None:
   if net.config.backbone != "transformer":
     raise ValueError(f"learned_model: net.config.backbone={net.config.backbone!r}; the tree "
                      "KV cache needs the 'transformer' backbone.")
-  names = net.config.full_sequence_switches
-  if names:
-    raise ValueError(f"learned_model: {', '.join(f'net.config.{n}=True' for n in names)}; the "
-                     "tree's single-token expansions do not carry the previous token they need.")
 
 
 @functools.lru_cache(maxsize=None)
@@ -264,14 +273,27 @@ def learned_model(net: WorldModel, episode_length: int = constants.EPISODE_LENGT
     del params, context
     return jnp.zeros(kv_shape, kv_dtype)
 
+  use_memory = net.config.outcome_memory
+
   def expand(params, key, context: RootContext, node: protocol.NodeView, action,
              num_samples: int) -> protocol.Expansion:
+    if use_memory and node.payload.memory is None:
+      raise ValueError("learned_model: net.config.outcome_memory=True needs roots with the "
+                       "memory table (learned_root(..., memory=...))")
+    table = memory_lib.unpack(node.payload.memory) if use_memory else None
     e, token_kv = tree_step(net, params, node.payload.obs, node.payload.reward, action, context,
-                            node.ancestor_chance, node.ancestor_mask, node.depth)
-    obs_ids, reward_ids = inference.sample_next(net, params, key, e, num_samples)
+                            node.ancestor_chance, node.ancestor_mask, node.depth, table)
+    obs_ids, reward_ids = inference.sample_next(net, params, key, e, num_samples,
+                                                obs=node.payload.obs, action=action, memory=table)
+    child_memory = None
+    if use_memory:  # Each child's table: this one plus the transition to its observation.
+      onehot = lambda x: jax.nn.one_hot(x, enc.MAX_VOCAB)
+      child_memory = memory_lib.pack(memory_lib.update(
+          table, onehot(node.payload.obs), action, onehot(obs_ids), node.step + 1))
     terminal = jnp.broadcast_to(node.step + 1 >= episode_length, (num_samples,))
     return protocol.Expansion(
-        child_payloads=Token(obs=obs_ids.astype(jnp.int8), reward=reward_ids.astype(jnp.int8)),
+        child_payloads=Token(obs=obs_ids.astype(jnp.int8), reward=reward_ids.astype(jnp.int8),
+                             memory=child_memory),
         rewards=enc.decode_reward(reward_ids),
         chance_payload=token_kv.astype(kv_dtype),
         merge_keys=merge_codes(obs_ids, reward_ids),

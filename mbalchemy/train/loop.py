@@ -25,7 +25,7 @@ from mbalchemy import data
 from mbalchemy import model as wm
 from mbalchemy.train import losses
 from mbalchemy.train import run_config
-from mbalchemy.train.run_config import CONFIG_FILE, probe_weight, upgrade_saved_config
+from mbalchemy.train.run_config import CONFIG_FILE, upgrade_saved_config
 from mbalchemy.train import state as state_lib
 from mbalchemy.train.validation import evaluate
 
@@ -39,7 +39,6 @@ class NonFiniteLossError(RuntimeError):
 def build(config: ml_collections.ConfigDict):
   """(model, optimizer, dataset spec) of a training config."""
   net = wm.WorldModel(wm.ModelConfig.from_dict(config.model))
-  probe_weight(config)  # Validates the probe settings.
   tx = state_lib.make_optimizer(config.train)
   spec = data.DatasetSpec(seed=config.data.seed, level=config.data.level,
                           num_episodes=config.data.num_episodes)
@@ -51,21 +50,13 @@ def init_state(net, tx, key) -> state_lib.TrainState:
   return state_lib.TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=tx.init(params))
 
 
-def loss_parts(net, params, batch: data.Trajectories, dropout_key=None, probe_weight: float = 0.0):
-  """The training loss, and its parts in nats per predicted step (`losses.split_nll`).
-
-  The loss is the validation entropy's `total`, plus `probe_weight` times the chemistry
-  probe's cross-entropy (`parts["probe"]`, nats per encoding) when the probe is on.
-  """
-  if probe_weight == 0.0:
-    nll = wm.sequence_nll(net, params, batch.obs, batch.rewards, batch.actions,
-                          dropout_key=dropout_key)
-    parts = losses.split_nll(nll.obs, nll.reward)
-    return parts["total"], parts
-  nll, probe_nll = wm.sequence_nll_and_probe(net, params, batch.obs, batch.rewards, batch.actions,
-                                             batch.chemistry, dropout_key=dropout_key)
-  parts = dict(losses.split_nll(nll.obs, nll.reward), probe=probe_nll.mean())
-  return parts["total"] + probe_weight * parts["probe"], parts
+def loss_parts(net, params, batch: data.Trajectories, dropout_key=None):
+  """The training loss (the validation entropy's `total`) and its parts in nats per predicted
+  step (`losses.split_nll`)."""
+  nll = wm.sequence_nll(net, params, batch.obs, batch.rewards, batch.actions,
+                        dropout_key=dropout_key)
+  parts = losses.split_nll(nll.obs, nll.reward)
+  return parts["total"], parts
 
 
 # Largest micro-batch (episodes) of the automatic setting on CPU (BUILD.md: paper size, 25 x 10
@@ -97,7 +88,7 @@ def num_microbatches(train_config, num_devices: int = 1) -> int:
   return batch // size
 
 
-def make_update(net, tx, num_microbatches: int = 1, probe_weight: float = 0.0):
+def make_update(net, tx, num_microbatches: int = 1):
   """update(state, batch, key) -> (state, metrics): one Adam step on a batch.
 
   With `num_microbatches` = n > 1 the loss and its gradient are accumulated over n
@@ -109,7 +100,7 @@ def make_update(net, tx, num_microbatches: int = 1, probe_weight: float = 0.0):
 
   def grads_and_parts(params, batch, dropout_key):
     def loss_fn(params):
-      return loss_parts(net, params, batch, dropout_key, probe_weight)
+      return loss_parts(net, params, batch, dropout_key)
 
     (_, parts), grads = jax.value_and_grad(loss_fn, has_aux=True)(params)
     return grads, parts
@@ -145,11 +136,11 @@ def make_update(net, tx, num_microbatches: int = 1, probe_weight: float = 0.0):
 
 
 def make_train_step(net, tx, spec: data.DatasetSpec, batch_size: int, mesh,
-                    num_microbatches: int = 1, probe_weight: float = 0.0):
+                    num_microbatches: int = 1):
   """Jitted step(state, key) that generates its batch on the devices (see `make_update`)."""
   if batch_size % mesh.size:
     raise ValueError(f"batch_size={batch_size} must be divisible by the {mesh.size} devices")
-  update = make_update(net, tx, num_microbatches, probe_weight)
+  update = make_update(net, tx, num_microbatches)
   sharded = state_lib.batch_sharded(mesh)
 
   def step(state, key):
@@ -180,13 +171,13 @@ def _compiled_step(config_json: str, mesh):
   net, tx, spec = build(config)
   n = num_microbatches(config.train, mesh.size)
   if config.data.source == "generate":
-    return make_train_step(net, tx, spec, config.train.batch_size, mesh, n, probe_weight(config))
+    return make_train_step(net, tx, spec, config.train.batch_size, mesh, n)
   if config.data.source == "files":
     return make_file_train_step(net, tx, mesh, n)
   raise ValueError(f"config.data.source={config.data.source!r}: expected 'generate' or 'files'")
 
 
-_LOGGED = ("total", "trial_start", "chemistry", "rest", "probe", "grad_norm")
+_LOGGED = ("total", "trial_start", "chemistry", "rest", "grad_norm")
 
 
 def _append_metrics(workdir: str, record: dict) -> None:

@@ -31,16 +31,34 @@ _RESUMABLE_CHANGES = {"num_steps", "log_every", "eval_every", "checkpoint_every"
 
 # Config fields added after runs were saved, with the value that reproduces those runs.
 _ADDED_FIELDS = {
+    "model": {"action_features": False, "outcome_memory": False, "copy_edit_head": False},
+}
+
+# Experimental switches retired once their probes were recorded (BUILD.md, sessions 7-9), with
+# their neutral values, and the last commit that has them. A saved config holding one at its
+# neutral value loads as before; a run that used one needs that commit.
+_RETIRED_FIELDS = {
     "model": {"chemistry_probe": False, "positions": "sinusoidal", "scale_embeddings": False,
-              "token_shift": False, "action_features": False, "transition_features": False,
-              "trial_clock": False},
+              "token_shift": False, "transition_features": False, "trial_clock": False},
     "train": {"probe_weight": 0.0},
 }
+RETIRED_AT = "ac78755"
 
 
 def upgrade_saved_config(saved: dict) -> dict:
-  """A saved config.json dict with the fields added since filled in at their neutral values."""
+  """A saved config.json dict with the fields added since filled in at their neutral values
+  and the retired switches (at their neutral values) dropped.
+
+  Raises:
+    ValueError: the run used a retired switch (naming it and the commit that has it).
+  """
   saved = {k: dict(v) if isinstance(v, dict) else v for k, v in saved.items()}
+  for section, fields in _RETIRED_FIELDS.items():
+    for name, neutral in fields.items():
+      value = saved.get(section, {}).pop(name, neutral)
+      if value != neutral:
+        raise ValueError(f"this run used {section}.{name}={value!r}, a switch retired after its "
+                         f"probe (BUILD.md); evaluate or resume it with commit {RETIRED_AT}")
   for section, fields in _ADDED_FIELDS.items():
     for name, value in fields.items():
       saved.setdefault(section, {}).setdefault(name, value)
@@ -78,21 +96,6 @@ def check_schedule_history(saved: dict, config, done: int) -> None:
         f"train.decay_steps={config.train.get('decay_steps', 0)} changes the learning rate of "
         f"step {s} (already taken) from {float(old[s]):.3g} to {float(new[s]):.3g}; a cool-down "
         f"may only start at or after the restored step (num_steps - decay_steps >= {done})")
-
-
-def probe_weight(config: ml_collections.ConfigDict) -> float:
-  """`train.probe_weight` of a config, checked against `model.chemistry_probe` and the data."""
-  weight = float(config.train.get("probe_weight", _ADDED_FIELDS["train"]["probe_weight"]))
-  has_probe = bool(config.model.get("chemistry_probe", _ADDED_FIELDS["model"]["chemistry_probe"]))
-  if weight < 0:
-    raise ValueError(f"train.probe_weight={weight}: expected >= 0")
-  if (weight > 0) != has_probe:
-    raise ValueError(f"train.probe_weight={weight} with model.chemistry_probe={has_probe}: the "
-                     "chemistry probe needs a positive weight and a positive weight needs the probe")
-  if weight > 0 and config.data.get("source", "generate") != "generate":
-    raise ValueError(f"train.probe_weight={weight} needs the episodes' chemistries: "
-                     f"data.source='generate', not {config.data.source!r}")
-  return weight
 
 
 def write_config(workdir: str, config) -> None:
