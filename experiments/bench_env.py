@@ -19,6 +19,8 @@ import jax
 import jax.numpy as jnp
 from absl import app, flags
 
+import cli  # one-line errors for bad input (experiments/cli.py)
+
 from mbalchemy import env as aenv
 from mbalchemy.env import wrappers
 
@@ -121,4 +123,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-  app.run(main)
+  cli.run(main)

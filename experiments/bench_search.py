@@ -41,6 +41,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from absl import app, flags
+
+import cli  # one-line errors for bad input (experiments/cli.py)
 from jax.sharding import Mesh
 
 from mbalchemy import model as wm
@@ -220,9 +222,24 @@ def bench_mctx(net, params, context, obs, rew, config, num_expansions, repeats, 
 # ---------------------------------------------------------------------------- main
 
 
+MCTX_MISSING = ("mctx is not installed (benchmark-only extra: pip install -e '.[bench]'); its "
+                "columns are skipped (--nomctx leaves them out without this line)")
+
+
+def mctx_available() -> bool:
+  """Whether the optional mctx baseline can run; prints one line naming the extra if not."""
+  try:
+    import mctx  # noqa: F401  pylint: disable=import-outside-toplevel,unused-import
+  except ImportError:
+    print(f"# {MCTX_MISSING}", flush=True)
+    return False
+  return True
+
+
 def main(argv):
   if len(argv) > 1:
     raise app.UsageError(f"unexpected arguments: {argv[1:]}")
+  use_mctx = _MCTX.value and mctx_available()
   if _ROOT_LENGTH.value > _ROOT_CAPACITY.value:
     raise app.UsageError(f"--root_length={_ROOT_LENGTH.value} exceeds --root_capacity="
                          f"{_ROOT_CAPACITY.value}")
@@ -253,13 +270,13 @@ def main(argv):
             f"({row['ours_step_ms']:.2f} ms per expansion step), max depth {depth}", flush=True)
       mctx_gb = batch * (num + 1) * mctx_node_bytes(net, config) / 2**30
       mctx_budgets = [int(e) for e in _MCTX_EXPANSIONS.value]
-      if _MCTX.value and num in mctx_budgets and mctx_gb <= _MCTX_MAX_GB.value:
+      if use_mctx and num in mctx_budgets and mctx_gb <= _MCTX_MAX_GB.value:
         mwall, mbytes = bench_mctx(net, params, context, obs, rew, config, num, _REPEATS.value,
                                    mesh)
         row.update(mctx_rate=batch * num / mwall, mctx_step_ms=1e3 * mwall / num,
                    mctx_bytes=mbytes)
         print(f"mctx  B={batch} E={num}: {row['mctx_rate']:.0f} sims/s", flush=True)
-      elif _MCTX.value and num in mctx_budgets:
+      elif use_mctx and num in mctx_budgets:
         row["mctx_skip"] = f"skipped ({mctx_gb:.1f} GB tree)"
       rows.append(row)
   print(f"# load average {os.getloadavg()[0]:.1f} at end\n")
@@ -284,4 +301,4 @@ def markdown_table(rows, budgets) -> str:
 
 
 if __name__ == "__main__":
-  app.run(main)
+  cli.run(main)

@@ -19,6 +19,8 @@ import time
 import jax
 from absl import app, flags
 
+import cli  # one-line errors for bad input (experiments/cli.py)
+
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # For configs/.
 from configs.world_model import get_config  # noqa: E402
 from mbalchemy import data, train
@@ -106,4 +108,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-  app.run(main)
+  cli.run(main)

@@ -2,6 +2,8 @@
 
 from absl import app, flags
 
+import cli  # one-line errors for bad input (experiments/cli.py)
+
 from mbalchemy.env import evaluation_set
 
 _JSON = flags.DEFINE_string("json", "../shared/fixtures/evaluation_set.json", "Fixture JSON path.")
@@ -15,4 +17,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-  app.run(main)
+  cli.run(main)

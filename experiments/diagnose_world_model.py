@@ -24,6 +24,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from absl import app, flags
+
+import cli  # one-line errors for bad input (experiments/cli.py)
 from ml_collections import config_flags
 from tqdm import tqdm
 
@@ -125,4 +127,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-  app.run(main)
+  cli.run(main)

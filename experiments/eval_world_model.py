@@ -27,6 +27,8 @@ import ml_collections
 import numpy as np
 from absl import app, flags
 
+import cli  # one-line errors for bad input (experiments/cli.py)
+
 from mbalchemy import data, train
 from mbalchemy.model import bayes
 
@@ -63,7 +65,11 @@ def main(argv):
     source, step = "bayes", 0
     result = train.evaluate_bayes(spec, _EPISODES.value, _BATCH.value)
   else:
-    with open(os.path.join(_WORKDIR.value, train.loop.CONFIG_FILE)) as f:
+    config_path = os.path.join(_WORKDIR.value, train.loop.CONFIG_FILE)
+    if not os.path.isfile(config_path):
+      raise app.UsageError(f"--workdir={_WORKDIR.value}: no {train.loop.CONFIG_FILE} there; "
+                           "expected a training run directory (config.json, checkpoints/)")
+    with open(config_path) as f:
       config = ml_collections.ConfigDict(json.load(f))
     net, params, step = train.restore_params(_WORKDIR.value, config, _STEP.value)
     spec = train.build(config)[2]
@@ -129,4 +135,4 @@ def _plot(results, path):
 
 
 if __name__ == "__main__":
-  app.run(main)
+  cli.run(main)

@@ -17,6 +17,8 @@ import time
 import jax
 from absl import app, flags, logging
 
+import cli  # one-line errors for bad input (experiments/cli.py)
+
 from mbalchemy import agents
 from mbalchemy import env as aenv
 from mbalchemy.env import evaluation_set
@@ -96,4 +98,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-  app.run(main)
+  cli.run(main)

@@ -13,6 +13,8 @@ import cpu_devices  # noqa: F401  (first: one XLA CPU device per core)
 
 from absl import app, flags
 
+import cli  # one-line errors for bad input (experiments/cli.py)
+
 from mbalchemy import env as aenv
 from mbalchemy import search, train
 from mbalchemy.agents import evaluation
@@ -82,4 +84,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-  app.run(main)
+  cli.run(main)

@@ -17,6 +17,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 from absl import app, flags
 
+import cli  # one-line errors for bad input (experiments/cli.py)
+
 from mbalchemy import model as wm
 from mbalchemy import train
 
@@ -95,4 +97,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-  app.run(main)
+  cli.run(main)

@@ -16,6 +16,8 @@ import time
 
 import jax
 from absl import app, flags, logging
+
+import cli  # one-line errors for bad input (experiments/cli.py)
 from ml_collections import config_flags
 
 from mbalchemy import data, search, train
@@ -77,4 +79,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-  app.run(main)
+  cli.run(main)

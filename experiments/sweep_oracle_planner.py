@@ -22,6 +22,8 @@ import time
 import jax
 from absl import app, flags
 
+import cli  # one-line errors for bad input (experiments/cli.py)
+
 from mbalchemy import agents
 from mbalchemy import env as aenv
 from mbalchemy.agents import planner
@@ -128,4 +130,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-  app.run(main)
+  cli.run(main)

@@ -14,6 +14,8 @@ import sys
 
 import jax
 from absl import app, flags, logging
+
+import cli  # one-line errors for bad input (experiments/cli.py)
 from ml_collections import config_flags
 
 from mbalchemy import train
@@ -38,4 +40,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-  app.run(main)
+  cli.run(main)

@@ -262,3 +262,23 @@ def test_saved_configs_with_retired_switches_load_or_name_the_commit():
   old["model"]["trial_clock"] = True
   with pytest.raises(ValueError, match=f"model.trial_clock=True.*{run_config.RETIRED_AT}"):
     train.upgrade_saved_config(old)
+
+
+def test_committed_icl_artifact_is_the_cpu_icl_run_and_infers_the_chemistry():
+  """artifacts/cpu_world_model_icl is the `cpu_icl` preset's run to its last step, its evaluation
+  JSON is the documented one, and on 25 held-out episodes (other than the 200 it was evaluated
+  on) its chemistry part falls over the trials: trial 10 below a third of trial 1."""
+  from mbalchemy import model as wm  # pylint: disable=import-outside-toplevel
+  workdir = os.path.join(ROOT, "artifacts", "cpu_world_model_icl")
+  preset = get_config("cpu_icl")
+  with open(os.path.join(workdir, "config.json")) as f:
+    assert train.upgrade_saved_config(json.load(f)) == json.loads(preset.to_json_best_effort())
+  net, params, step = train.restore_params(workdir)
+  assert step == preset.train.num_steps and net.config.outcome_memory
+  with open(os.path.join(workdir, f"eval_{step}.json")) as f:
+    result = json.load(f)
+  assert result["step"] == step and result["total"] < 1.60
+  batch = data.validation_batch(data.DatasetSpec(), 200, 25)
+  nll = jax.jit(lambda p, b: wm.sequence_nll(net, p, b.obs, b.rewards, b.actions))(params, batch)
+  profile = np.asarray(train.split_by_trial(nll.obs, nll.reward)["chemistry"])
+  assert profile[-1] < profile[0] / 3, profile

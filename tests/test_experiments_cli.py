@@ -1,0 +1,40 @@
+"""Experiment binaries: a missing optional extra is one line naming it, not a traceback."""
+
+import os
+import subprocess
+import sys
+
+import pytest
+
+from tests.conftest import ROOT
+
+
+def test_bench_search_names_the_missing_mctx_extra(monkeypatch, capsys):
+  monkeypatch.syspath_prepend(os.path.join(ROOT, "experiments"))
+  import bench_search  # pylint: disable=import-outside-toplevel
+  monkeypatch.setitem(sys.modules, "mctx", None)  # `import mctx` now raises ImportError
+  assert not bench_search.mctx_available()
+  out = capsys.readouterr().out.strip().splitlines()
+  assert len(out) == 1 and "mctx is not installed" in out[0] and ".[bench]" in out[0], out
+
+
+@pytest.mark.parametrize("args,expected", [
+    (["eval_world_model.py", "--workdir=/nonexistent/run"], "--workdir=/nonexistent/run: no config.json"),
+    (["eval_world_model.py", "--episodes=abc"], "flag --episodes=abc"),
+    (["train_world_model.py", "--config=configs/world_model.py:nosuch", "--workdir=/tmp/never"],
+     "unknown preset 'nosuch'"),
+    (["train_world_model.py", "--config=configs/world_model.py:smoke",
+      "--config.model.obs_head=bad", "--workdir=/tmp/never"], "ModelConfig.obs_head='bad'"),
+    (["evaluate_planner.py", "--checkpoint=/nonexistent/run", "--expansions=2", "--first=1",
+      "--output_dir=/tmp/never"], "no checkpoints under /nonexistent/run"),
+    (["evaluate_planner.py", "--expansions=0", "--output_dir=/tmp/never"], "--expansions must be"),
+])
+def test_binaries_report_bad_input_in_one_line_with_status_2(args, expected):
+  """A bad argument gives `<binary>: error: <message naming the value>` on stderr, no
+  traceback, exit status 2 (experiments/cli.py)."""
+  proc = subprocess.run([sys.executable, os.path.join(ROOT, "experiments", args[0]), *args[1:]],
+                        capture_output=True, text=True, cwd=ROOT, timeout=300)
+  errors = [l for l in proc.stderr.splitlines() if ": error: " in l]
+  assert proc.returncode == 2, proc.stderr[-2000:]
+  assert len(errors) == 1 and expected in errors[0], proc.stderr[-2000:]
+  assert "Traceback" not in proc.stderr
