@@ -5,6 +5,10 @@
 
 Writes <output_dir>/results.json, results.md (the paper's Table 1 layout, quoted rows labelled)
 and results.png. Rerunning with the same --output_dir resumes; other settings are refused.
+
+Over machines (a job array on a shared file system): `--task_index=$SLURM_ARRAY_TASK_ID
+--num_tasks=N` makes each task compute its share of the chunks into the same --output_dir; the
+task that finds every chunk present writes the table (or rerun once with the defaults).
 """
 
 from __future__ import annotations
@@ -42,6 +46,9 @@ _K = flags.DEFINE_integer("num_samples", 3, "Samples per chance node K.", lower_
 _GAMMA = flags.DEFINE_float("discount", 0.99, "Discount.")
 _Q_TRANSFORM = flags.DEFINE_enum("q_transform", "minmax", list(search.SearchConfig.Q_TRANSFORMS),
                                  "Q in the selection score: minmax (MuZero) or none (raw).")
+_TASK_INDEX = flags.DEFINE_integer("task_index", 0, "This task's index in a job array "
+                                   "(e.g. $SLURM_ARRAY_TASK_ID).", lower_bound=0)
+_NUM_TASKS = flags.DEFINE_integer("num_tasks", 1, "Tasks sharing the sweep's chunks.", lower_bound=1)
 _DISTINCT = flags.DEFINE_bool("distinct_actions", True, "Search only distinct actions (no certain "
                               "no-ops, one potion per colour); --nodistinct_actions: all 40.")
 
@@ -77,7 +84,14 @@ def main(argv):
     rows += evaluation.baseline_rows()
   if not rows:
     raise app.UsageError("nothing to evaluate: give --checkpoint, --oracle_planner or --baselines")
-  evaluation.run(_OUTPUT_DIR.value, settings, rows)
+  if _TASK_INDEX.value >= _NUM_TASKS.value:
+    raise app.UsageError(f"--task_index={_TASK_INDEX.value} must be < --num_tasks={_NUM_TASKS.value}")
+  done = evaluation.run(_OUTPUT_DIR.value, settings, rows, task_index=_TASK_INDEX.value,
+                        num_tasks=_NUM_TASKS.value)
+  if len(done) < len(rows):
+    print(f"task {_TASK_INDEX.value} of {_NUM_TASKS.value}: its chunks are done; the table is "
+          "written by the task that finds every chunk (or rerun without --task_index).")
+    return
   with open(f"{_OUTPUT_DIR.value}/results.md") as f:
     print(f.read())
   print(f"wrote {_OUTPUT_DIR.value}/results.json, results.md, results.png")

@@ -6,6 +6,13 @@
 
 Writes <workdir>/config.json, metrics.jsonl (train and validation entropy, split) and orbax
 checkpoints; a rerun with the same workdir continues exactly where it stopped.
+
+Across hosts (e.g. a SLURM job of N nodes, one process per node, the workdir on a shared file
+system): `srun python experiments/train_world_model.py --distributed ...` calls
+`jax.distributed.initialize()` first (it reads the coordinator, process count and index from
+the cluster's environment), so the data mesh spans every host's devices; the batch is
+generated on the devices by episode index, so no host feeds data. Not tested on a multi-host
+cluster here (this repository's machines are single-host).
 """
 
 from __future__ import annotations
@@ -24,11 +31,16 @@ _CONFIG = config_flags.DEFINE_config_file("config", "configs/world_model.py:smok
                                           "Training config file[:preset].", lock_config=True)
 _WORKDIR = flags.DEFINE_string("workdir", None, "Run directory (created; resumed if it exists).",
                                required=True)
+_DISTRIBUTED = flags.DEFINE_bool("distributed", False, "Call jax.distributed.initialize() first "
+                                 "(multi-host training; the cluster's environment gives the rest).")
 
 
 def main(argv):
   if len(argv) > 1:
     raise app.UsageError(f"unexpected arguments: {argv[1:]}")
+  if _DISTRIBUTED.value:
+    jax.distributed.initialize()
+    logging.info("process %d of %d", jax.process_index(), jax.process_count())
   train.quiet_checkpoint_logs()
   logging.info("devices: %s", jax.devices())
   try:

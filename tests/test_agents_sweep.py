@@ -82,3 +82,42 @@ def test_sweep_on_four_devices_equals_one_device(tmp_path):
   for name in ("learned", "oracle"):
     np.testing.assert_array_equal(out["1"][name], out["4"][name])
   assert np.asarray(out["1"]["oracle"]).sum() != 0  # the planner collected something
+
+
+def test_two_processes_of_a_job_array_equal_one_process(tmp_path):
+  """`evaluate_planner.py --task_index=i --num_tasks=2` run as two concurrent processes into one
+  directory computes each chunk once (task i: chunks i, i + 2, ...) and the table equals one
+  process's; a task that still misses the other's chunks writes no table."""
+  import subprocess
+  import sys
+  from tests.conftest import ROOT
+  binary = os.path.join(ROOT, "experiments", "evaluate_planner.py")
+  common = ["--nooracle_planner", "--evaluation_set", "--first=6", "--batch=2", "--seed=3"]
+
+  def launch(out, *extra):
+    return subprocess.Popen([sys.executable, binary, *common, f"--output_dir={out}", *extra],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
+
+  one = launch(tmp_path / "one")
+  tasks = [launch(tmp_path / "split", f"--task_index={i}", "--num_tasks=2") for i in range(2)]
+  for proc in [one, *tasks]:
+    _, err = proc.communicate(timeout=600)
+    assert proc.returncode == 0, err[-3000:]
+  if not (tmp_path / "split" / "results.json").exists():  # both finished before the other
+    final = launch(tmp_path / "split")
+    assert final.wait(timeout=600) == 0
+  rows = lambda d: json.loads((tmp_path / d / "results.json").read_text())["rows"]
+  a, b = rows("one"), rows("split")
+  assert set(a) == set(b) == {"random_heuristic", "oracle"}
+  for name in a:
+    np.testing.assert_array_equal(a[name]["trial_returns"], b[name]["trial_returns"])
+  # In-process: task 1 of 2 alone computes its chunks only and returns no complete row.
+  part = sweep.run_rows(str(tmp_path / "alone"), _settings(), evaluation.baseline_rows(),
+                        progress=False, task_index=1, num_tasks=2)
+  assert part == {}
+  assert sorted(os.listdir(tmp_path / "alone" / "chunks" / "random_heuristic")) == ["000004.json"]
+  assert sorted(os.listdir(tmp_path / "alone" / "chunks" / "oracle")) == ["000000.json",
+                                                                          "000008.json"]
+  with pytest.raises(ValueError, match="task_index=2, num_tasks=2"):
+    sweep.run_rows(str(tmp_path / "alone"), _settings(), [], progress=False, task_index=2,
+                   num_tasks=2)

@@ -49,6 +49,10 @@ def _setup():
   table = M.sequence_memory(jax.nn.one_hot(obs[:, :HIST + 1], wm.MAX_VOCAB), act[:, :HIST + 1])
   b = np.arange(2)
   root = learned.learned_root(cache, obs[b, lengths], rew[b, lengths], table[b, lengths])
+  # A root made from a full cache computes the table itself (from the cache's last token).
+  _, cache_0 = wm.prefill(NET, params, obs[:1, :HIST], rew[:1, :HIST], act[:1, :HIST], MAX_LEN)
+  auto = learned.learned_root(cache_0, obs[:1, HIST], rew[:1, HIST])
+  np.testing.assert_array_equal(auto.payload.memory, M.pack(table[:1, HIST]))
   out = _search(params, jax.random.key(0), root, learned.learned_model(NET), CONFIG,
                 NUM_EXPANSIONS)
   return params, (obs, rew, act, lengths), jax.tree.map(np.asarray, out.tree)

@@ -9,7 +9,12 @@ resumes. The settings are pinned in `<output_dir>/settings.json`: a rerun
 with other settings is an error, never a silent mix.
 
 Every chunk's randomness is `fold_in(seed, row, chunk start)`: results do not
-depend on where a sweep was interrupted.
+depend on where a sweep was interrupted, nor on which process computed a chunk.
+
+Across machines (a job array, e.g. SLURM's `--array=0-7`): task i of n computes the
+chunks whose index in the (row, chunk) enumeration is i mod n, into the same
+directory on a shared file system, and reads the chunks others finished; the task
+that finds every chunk present (or a final run with n = 1) returns all rows.
 """
 
 from __future__ import annotations
@@ -64,9 +69,11 @@ def check_settings(output_dir: str, settings: dict) -> None:
               if saved.get(k) != settings.get(k)}
       raise ValueError(f"{output_dir} holds a sweep with other settings (saved, requested): {diff}; "
                        "use another --output_dir or the same settings")
-  else:
-    with open(path, "w") as f:
+  else:  # Atomic: the tasks of a job array may start at once (they write the same file).
+    tmp = f"{path}.{os.getpid()}.tmp"
+    with open(tmp, "w") as f:
       json.dump(settings, f, indent=1, sort_keys=True)
+    os.replace(tmp, path)
 
 
 def _chunk_path(output_dir, row_name, start):
@@ -74,7 +81,8 @@ def _chunk_path(output_dir, row_name, start):
 
 
 def run_rows(output_dir: str, settings: dict, rows: list[Row], *, progress: bool = True,
-             mesh: Mesh | None = None, stop_after_chunks: int | None = None) -> dict[str, dict]:
+             mesh: Mesh | None = None, stop_after_chunks: int | None = None,
+             task_index: int = 0, num_tasks: int = 1) -> dict[str, dict]:
   """Runs (or resumes) every row on the sweep's episodes.
 
   Args:
@@ -84,10 +92,16 @@ def run_rows(output_dir: str, settings: dict, rows: list[Row], *, progress: bool
     rows: the rows to evaluate.
     mesh: devices to shard episodes over (default: all local devices).
     stop_after_chunks: stop after computing this many new chunks (tests of resumption).
+    task_index, num_tasks: this process computes only the missing chunks whose index in the
+      (row, chunk) enumeration is task_index mod num_tasks (a job array over machines).
 
   Returns:
-    {row name: {"trial_returns" [N, 10], "wall_s", **summary}}.
+    {row name: {"trial_returns" [N, 10], "wall_s", **summary}} for the rows whose chunks are
+    all present (all rows unless stopped early or other tasks still have chunks to do).
   """
+  if not (isinstance(num_tasks, int) and num_tasks >= 1 and 0 <= task_index < num_tasks):
+    raise ValueError(f"task_index={task_index}, num_tasks={num_tasks}: expected num_tasks >= 1 "
+                     "and 0 <= task_index < num_tasks")
   check_settings(output_dir, settings)
   env_params, chemistry, items = episodes_from_settings(settings)
   n, batch = int(items.stones.shape[0]), settings["batch"]
@@ -98,15 +112,20 @@ def run_rows(output_dir: str, settings: dict, rows: list[Row], *, progress: bool
   sharding = NamedSharding(mesh, P(mesh.axis_names))
   replicated = NamedSharding(mesh, P())
   reset = jax.jit(jax.vmap(aenv.reset_fixed, in_axes=(0, 0, None)), static_argnums=2)
-  computed, results = 0, {}
+  computed, results, index = 0, {}, -1
   for row in rows:
     # Replicated on the mesh once per row (restored parameters are committed to one device,
     # which jit refuses to mix with the sharded states).
     policy_params = jax.device_put(row.policy_params, replicated)
     trial_returns, wall = [], 0.0
     starts = list(range(0, n, batch))
+    complete = True
     for start in tqdm.tqdm(starts, desc=row.name, unit="chunk", disable=not progress):
+      index += 1
       path = _chunk_path(output_dir, row.name, start)
+      if not os.path.exists(path) and index % num_tasks != task_index:
+        complete = False  # Another task's chunk, not finished yet.
+        continue
       if os.path.exists(path):
         with open(path) as f:
           chunk = json.load(f)
@@ -136,6 +155,8 @@ def run_rows(output_dir: str, settings: dict, rows: list[Row], *, progress: bool
         computed += 1
       trial_returns.extend(chunk["trial_returns"])
       wall += chunk["wall_s"]
+    if not complete:
+      continue
     tr = np.asarray(trial_returns, np.float64)
     results[row.name] = {"trial_returns": tr, "wall_s": wall, **row.meta,
                          **summarize(tr.sum(1), tr)}

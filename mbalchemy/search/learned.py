@@ -209,12 +209,19 @@ def learned_root(context, obs, reward, memory=None) -> protocol.Root:
     obs: `[B, 39]` o_t, values (float) or ids (int).
     reward: `[B]` r_t (0 at t = 0), values (float) or ids (int).
     memory: with `outcome_memory`, the tables after o_t, `[B, MEMORY_SIZE]` or packed
-      uint32 `[B, WORDS]` (`mbalchemy.model.memory.update` on the cache's last token).
+      uint32 `[B, WORDS]` (`mbalchemy.model.memory.update` on the cache's last token). When
+      `context` is a `KVCache` that carries a memory (a model with `outcome_memory`), None
+      computes it from the cache and o_t.
 
   Returns:
     `Root(payload=Token, step=context.length, context=RootContext)`.
   """
   if isinstance(context, inference.KVCache):
+    if memory is None and context.memory is not None:
+      onehot = lambda x: jax.nn.one_hot(x, enc.MAX_VOCAB)
+      memory = memory_lib.update(memory_lib.unpack(context.memory), onehot(context.last_obs),
+                                 context.last_action, onehot(inference.as_obs_ids(obs)),
+                                 context.length)
     context = root_context(context)
   if not isinstance(context, RootContext):
     raise TypeError(f"learned_root: context is a {type(context).__name__}; expected a "

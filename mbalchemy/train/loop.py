@@ -181,6 +181,8 @@ _LOGGED = ("total", "trial_start", "chemistry", "rest", "grad_norm")
 
 
 def _append_metrics(workdir: str, record: dict) -> None:
+  if jax.process_index():  # Multi-host: one writer (every process computes the same record).
+    return
   with open(os.path.join(workdir, METRICS_FILE), "a") as f:
     f.write(json.dumps(record) + "\n")
 
@@ -188,7 +190,7 @@ def _append_metrics(workdir: str, record: dict) -> None:
 def _truncate_metrics(workdir: str, last_step: int) -> None:
   """Drops records past the restored step (they will be recomputed identically)."""
   path = os.path.join(workdir, METRICS_FILE)
-  if not os.path.exists(path):
+  if jax.process_index() or not os.path.exists(path):
     return
   with open(path) as f:
     records = [json.loads(line) for line in f if line.strip()]

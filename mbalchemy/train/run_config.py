@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import os
 
+import jax
 import jax.numpy as jnp
 import ml_collections
 import numpy as np
@@ -99,6 +100,9 @@ def check_schedule_history(saved: dict, config, done: int) -> None:
 
 
 def write_config(workdir: str, config) -> None:
-  """Writes `config` as `<workdir>/config.json` (what `check_resumable` reads back)."""
+  """Writes `config` as `<workdir>/config.json` (what `check_resumable` reads back); on
+  multi-host runs process 0 writes it."""
+  if jax.process_index():
+    return
   with open(os.path.join(workdir, CONFIG_FILE), "w") as f:
     json.dump(json.loads(config.to_json_best_effort()), f, indent=1)
