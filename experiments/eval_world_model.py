@@ -70,7 +70,7 @@ def main(argv):
       raise app.UsageError(f"--workdir={_WORKDIR.value}: no {train.loop.CONFIG_FILE} there; "
                            "expected a training run directory (config.json, checkpoints/)")
     with open(config_path) as f:
-      config = ml_collections.ConfigDict(json.load(f))
+      config = ml_collections.ConfigDict(train.upgrade_saved_config(json.load(f)))
     net, params, step = train.restore_params(_WORKDIR.value, config, _STEP.value)
     spec = train.build(config)[2]
     source = _WORKDIR.value

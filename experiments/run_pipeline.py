@@ -1,12 +1,20 @@
 """The main job: data -> world model -> planner evaluation -> Table 1 and plot.
 
-  python experiments/run_pipeline.py                      # smoke preset, minutes on a CPU
-  python experiments/run_pipeline.py --config=configs/world_model.py:cpu --workdir=runs/cpu_pipeline
+  python experiments/run_pipeline.py                      # the default: ~8 min on 2 CPU cores
+  python experiments/run_pipeline.py --config=configs/world_model.py:cpu_icl --workdir=runs/icl \
+      --expansions=100,500 --model=                        # train cpu_icl (~1 h), plan with it
   python experiments/run_pipeline.py --config=configs/world_model.py:paper --expansions=100,500,1250 \
-      --first=250 --batch=250 --workdir=runs/paper                     # on an accelerator
+      --first=250 --batch=250 --workdir=runs/paper --model=   # on an accelerator
 
-Every stage resumes: rerunning with the same --workdir continues training from its last
-checkpoint and the evaluation from its last finished chunk.
+Stages: [1/4] training data generated on the device by episode index; [2/4] a world model
+trained from scratch with --config (the `smoke` preset by default: 60 steps, a demonstration of
+the chain, whose planner is far below the baselines); [3/4] the learned-model planner with that
+model at --expansions; [4/4] the learned-model planner with the committed trained model --model
+(default `artifacts/cpu_world_model_icl`, the `cpu_icl` preset's run) at --model_expansions, the
+oracle-model planner at the same budgets, the random heuristic and the exact oracle, all on the
+first --first evaluation-set episodes. The table (`<workdir>/evaluation/results.md`) labels each
+planner row with its model. Every stage resumes: rerunning with the same --workdir continues
+training from its last checkpoint and each evaluation from its last finished chunk.
 """
 
 from __future__ import annotations
@@ -27,20 +35,48 @@ from mbalchemy.agents import evaluation
 _CONFIG = config_flags.DEFINE_config_file("config", "configs/world_model.py:smoke",
                                           "World-model training config[:preset].", lock_config=True)
 _WORKDIR = flags.DEFINE_string("workdir", "runs/pipeline", "Pipeline directory.")
-_EXPANSIONS = flags.DEFINE_list("expansions", ["25", "100"], "Planner budgets (expansions per step).")
-_FIRST = flags.DEFINE_integer("first", 10, "Evaluation-set episodes to play.", lower_bound=1,
+_EXPANSIONS = flags.DEFINE_list("expansions", ["25"], "Planner budgets with the model trained "
+                                "here (expansions per step).")
+_MODEL = flags.DEFINE_string("model", "artifacts/cpu_world_model_icl", "A committed trained model "
+                             "(training run directory) to plan with too; empty: none.")
+_MODEL_EXPANSIONS = flags.DEFINE_list("model_expansions", ["100"], "Planner budgets with --model "
+                                      "(and the oracle-model planner).")
+_FIRST = flags.DEFINE_integer("first", 50, "Evaluation-set episodes to play.", lower_bound=1,
                               upper_bound=1000)
-_BATCH = flags.DEFINE_integer("batch", 10, "Episodes per lockstep batch.", lower_bound=1)
+_BATCH = flags.DEFINE_integer("batch", 50, "Episodes per lockstep batch.", lower_bound=1)
 _SEED = flags.DEFINE_integer("seed", 0, "Evaluation seed.")
+
+
+def _budgets(flag, values) -> list[int]:
+  try:
+    out = [int(v) for v in values]
+  except ValueError:
+    raise app.UsageError(f"--{flag} must be integers, got {values}") from None
+  if any(e < 1 for e in out):
+    raise app.UsageError(f"--{flag} must be >= 1, got {out}")
+  return out
+
+
+def _evaluate(out_dir, checkpoint, step, expansions, rows):
+  settings = evaluation.settings_for(
+      evaluation_set=True, first=_FIRST.value, episodes=None, level=aenv.DEFAULT_LEVEL,
+      seed=_SEED.value, batch=_BATCH.value, expansions=expansions, checkpoint=checkpoint,
+      checkpoint_step=step, search_config=search.SearchConfig())
+  evaluation.run(out_dir, settings, rows)
 
 
 def main(argv):
   if len(argv) > 1:
     raise app.UsageError(f"unexpected arguments: {argv[1:]}")
+  expansions = _budgets("expansions", _EXPANSIONS.value)
+  model_expansions = _budgets("model_expansions", _MODEL_EXPANSIONS.value)
+  if _MODEL.value and not os.path.isdir(os.path.join(_MODEL.value, "checkpoints")):
+    raise app.UsageError(f"--model={_MODEL.value}: no checkpoints/ there; expected a training run "
+                         "directory (e.g. artifacts/cpu_world_model_icl), or --model= for none")
   train.quiet_checkpoint_logs()
   config, workdir = _CONFIG.value, _WORKDIR.value
   t0 = time.perf_counter()
-  print(f"[1/3] data: {config.data.num_episodes or 'infinite'} uniform-random episodes of "
+  print(f"[1/4] data: {config.data.num_episodes or 'infinite'} uniform-random episodes of "
         f"{config.data.level}, generated on the device by index (seed {config.data.seed})")
   spec = data.DatasetSpec(seed=config.data.seed, level=config.data.level,
                           num_episodes=config.data.num_episodes)
@@ -51,30 +87,47 @@ def main(argv):
   print(f"      one batch of {config.train.batch_size} episodes: {time.perf_counter() - start:.3f} s")
 
   model_dir = os.path.join(workdir, "model")
-  print(f"[2/3] training the world model ({config.preset} preset, {config.train.num_steps} steps) "
-        f"in {model_dir}")
+  print(f"[2/4] training a world model from scratch ({config.preset} preset, "
+        f"{config.train.num_steps} steps) in {model_dir}")
   train.train(config, model_dir)
   net, params, step = train.restore_params(model_dir)
   val = train.evaluate(net, params, spec, config.train.eval_episodes, config.train.eval_batch_size)
   print("      validation entropy (nats/step): " + ", ".join(f"{k} {val[k]:.3f}" for k in train.losses.PARTS)
         + "  (paper: total 1.31, chemistry 0.066)")
 
-  expansions = [int(e) for e in _EXPANSIONS.value]
-  search_config = search.SearchConfig()
   eval_dir = os.path.join(workdir, "evaluation")
-  print(f"[3/3] planner evaluation on the first {_FIRST.value} evaluation-set episodes at "
-        f"{expansions} expansions, in {eval_dir}")
-  settings = evaluation.settings_for(
-      evaluation_set=True, first=_FIRST.value, episodes=None, level=aenv.DEFAULT_LEVEL,
-      seed=_SEED.value, batch=_BATCH.value, expansions=expansions, checkpoint=model_dir,
-      checkpoint_step=step, search_config=search_config)
-  rows = evaluation.planner_rows(expansions, search_config, checkpoint=model_dir,
-                                 checkpoint_step=step, env_params=aenv.make_params())
-  evaluation.run(eval_dir, settings, rows + evaluation.baseline_rows())
+  trained_name = f"Model trained here ({config.preset}, {step} steps)"
+  print(f"[3/4] the planner with that model at {expansions} expansions on the first "
+        f"{_FIRST.value} evaluation-set episodes")
+  _evaluate(os.path.join(eval_dir, "trained_here"), model_dir, step, expansions,
+            evaluation.planner_rows(expansions, search.SearchConfig(), checkpoint=model_dir,
+                                    checkpoint_step=step, oracle_planner=False,
+                                    model_name=trained_name))
+  parts = {"trained_here/": os.path.join(eval_dir, "trained_here")}
+  model_name = "–"
+  if _MODEL.value:
+    _, _, model_step = train.restore_params(_MODEL.value)
+    model_name = f"Committed model {os.path.basename(os.path.normpath(_MODEL.value))} (step {model_step})"
+    print(f"[4/4] the planner with {_MODEL.value} and the oracle-model planner at "
+          f"{model_expansions} expansions, the random heuristic and the exact oracle, same episodes")
+    rows = evaluation.planner_rows(model_expansions, search.SearchConfig(), checkpoint=_MODEL.value,
+                                   checkpoint_step=model_step, env_params=aenv.make_params(),
+                                   model_name=model_name)
+    _evaluate(os.path.join(eval_dir, "committed"), _MODEL.value, model_step, model_expansions,
+              rows + evaluation.baseline_rows())
+  else:
+    print("[4/4] baselines on the same episodes (no --model)")
+    _evaluate(os.path.join(eval_dir, "committed"), None, None, [], evaluation.baseline_rows())
+  parts[""] = os.path.join(eval_dir, "committed")
+  caption = (f"Mean episode return ± s.e. on the first {_FIRST.value} evaluation-set episodes, seed "
+             f"{_SEED.value}; default search settings (min-max Q, distinct actions). Planner rows "
+             f"are labelled with their model: '{trained_name}' is this run's demonstration model, "
+             f"'{model_name}' the committed trained one.")
+  evaluation.write_combined(eval_dir, parts, caption)
   with open(os.path.join(eval_dir, "results.md")) as f:
     print(f.read())
   print(f"done in {time.perf_counter() - t0:.0f} s. Results: {eval_dir}/results.md, results.json, "
-        f"results.png; model: {model_dir} (step {step}).")
+        f"results.png; model trained here: {model_dir} (step {step}).")
   logging.info("pipeline finished")
 
 

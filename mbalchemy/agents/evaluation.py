@@ -17,10 +17,12 @@ from mbalchemy.agents import sweep
 
 
 def planner_rows(expansions, search_config, *, checkpoint: str | None, checkpoint_step=None,
-                 oracle_planner: bool = True, env_params=None, distinct_only: bool = True):
+                 oracle_planner: bool = True, env_params=None, distinct_only: bool = True,
+                 model_name: str = "Ours, learned model"):
   """Rows of the learned-model planner (if a checkpoint is given) and the oracle-model planner.
 
   `distinct_only`: the planners search only `mbalchemy.env.actions.distinct_actions`.
+  `model_name`: how the learned-model rows are labelled (e.g. which model it is).
   """
   from mbalchemy.agents import planner  # Imported lazily: pulls in the model and the search.
   rows = []
@@ -33,8 +35,8 @@ def planner_rows(expansions, search_config, *, checkpoint: str | None, checkpoin
     for e in expansions:
       rows.append(sweep.Row(f"planner_{e}", planner.learned_planner(net, learned_config, e, distinct_only),
                             params,
-                            {"label": f"Ours, learned model (# expansions {e:,})", "expansions": e,
-                             "paper_row": True, "kind": "planner",
+                            {"label": f"{model_name} (# expansions {e:,})", "expansions": e,
+                             "paper_row": True, "kind": "planner", "series": model_name,
                              "checkpoint": f"{os.path.abspath(checkpoint)}@{step}",
                              "max_depth": learned_config.max_depth}))
   if oracle_planner:
@@ -42,7 +44,8 @@ def planner_rows(expansions, search_config, *, checkpoint: str | None, checkpoin
       rows.append(sweep.Row(f"oracle_planner_{e}", planner.oracle_planner(env_params, search_config, e,
                                                                       distinct_only),
                             None, {"label": f"Oracle-model planner (# expansions {e:,})",
-                                   "expansions": e, "kind": "oracle_planner"}))
+                                   "expansions": e, "kind": "oracle_planner",
+                                   "series": "oracle-model planner"}))
   return rows
 
 
@@ -86,7 +89,8 @@ def run(output_dir: str, settings: dict, rows, *, progress=True, stop_after_chun
   series = {}
   for r in results.values():
     if r.get("expansions"):
-      label = "ours, learned model" if r["kind"] == "planner" else "oracle-model planner"
+      label = r.get("series") or ("ours, learned model" if r["kind"] == "planner"
+                                  else "oracle-model planner")
       series.setdefault(label, []).append(r)
   base = [{"label": r["label"], "mean": r["mean"], "se": r["se"]} for r in results.values()
           if r["kind"] == "baseline"]
@@ -94,6 +98,39 @@ def run(output_dir: str, settings: dict, rows, *, progress=True, stop_after_chun
            + "".join(f", model {os.path.basename(c)}" for c in ckpts))
   report.plot_sweep(os.path.join(output_dir, "results.png"), series, base, title)
   return results
+
+
+def write_combined(output_dir: str, parts: dict[str, str], caption: str) -> dict:
+  """One results.{json,md,png} in output_dir from several finished sweeps.
+
+  Args:
+    parts: {key prefix: sweep directory}; each sweep's row `name` becomes `prefix + name`
+      (rows of several models side by side, each labelled by its sweep).
+    caption: the table's caption (episodes, seed, which model is which).
+
+  Returns:
+    {row key: row} as written to results.json.
+  """
+  rows, settings = {}, {}
+  for prefix, path in parts.items():
+    with open(os.path.join(path, "results.json")) as f:
+      part = json.load(f)
+    settings[prefix or "main"] = part["settings"]
+    for name, row in part["rows"].items():
+      rows[prefix + name] = row
+  os.makedirs(output_dir, exist_ok=True)
+  with open(os.path.join(output_dir, "results.json"), "w") as f:
+    json.dump({"settings": settings, "rows": rows}, f, indent=1)
+  with open(os.path.join(output_dir, "results.md"), "w") as f:
+    f.write(report.table1_markdown(list(rows.values()), caption) + "\n")
+  series = {}
+  for r in rows.values():
+    if r.get("expansions"):
+      series.setdefault(r.get("series") or r["kind"], []).append(r)
+  base = [{"label": r["label"], "mean": r["mean"], "se": r["se"]} for r in rows.values()
+          if r["kind"] == "baseline"]
+  report.plot_sweep(os.path.join(output_dir, "results.png"), series, base, caption[:110])
+  return rows
 
 
 def settings_for(*, evaluation_set: bool, first, episodes, level, seed, batch, expansions, checkpoint,
