@@ -131,10 +131,8 @@ def learned_planner(net: WorldModel, search_config: SearchConfig = SearchConfig(
     reward_id = enc.encode_reward(reward)[0].astype(jnp.int8)
     memory = None
     if net.config.outcome_memory:  # The table after o_t (at t = 0: o_0's indicators only).
-      onehot = lambda x: jax.nn.one_hot(x, enc.MAX_VOCAB)
-      memory = memory_lib.pack(memory_lib.update(
-          memory_lib.unpack(state.memory), onehot(state.prev_obs), state.prev_action,
-          onehot(obs_ids), t))
+      memory = memory_lib.pack(memory_lib.update_ids(state.memory, state.prev_obs,
+                                                     state.prev_action, obs_ids, t))
 
     def plan(capacity, history):
       context = learned.truncate_root(jax.tree.map(lambda x: x[None], history), capacity)

@@ -289,9 +289,8 @@ def _next_memory(model: WorldModel, cache: Cache, obs_ids, action):
   c = model.config
   if not c.outcome_memory:
     return None, (dict(last_obs=obs_ids, last_action=action) if c.copy_edit_head else {})
-  onehot = lambda x: jax.nn.one_hot(x, enc.MAX_VOCAB)
-  table = memory_lib.update(memory_lib.unpack(cache.memory), onehot(cache.last_obs),
-                            cache.last_action, onehot(obs_ids), cache.length)
+  table = memory_lib.update_ids(cache.memory, cache.last_obs, cache.last_action, obs_ids,
+                               cache.length)
   return table, dict(memory=memory_lib.pack(table), last_obs=obs_ids, last_action=action)
 
 

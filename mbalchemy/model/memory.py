@@ -34,6 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mbalchemy.env import constants as C
+from mbalchemy.model import encoding as enc
 from mbalchemy.model import selection
 
 NUM_COLOURS = C.NUM_POTION_TYPES  # 6
@@ -131,6 +132,24 @@ def update(memory: jax.Array, prev_onehot, prev_action, obs_onehot, position) ->
   return jnp.minimum(jnp.maximum(memory.astype(events.dtype), events), 1.0)
 
 
+def update_ids(packed: jax.Array, prev_obs_ids, prev_action, obs_ids, position) -> jax.Array:
+  """`update` on a packed table and per-dimension ids: the table after token t, [..., MEMORY_SIZE]
+  (what the KV cache, the planner and the tree's expansions carry forward; `pack` it to store)."""
+  onehot = lambda ids: jax.nn.one_hot(ids, enc.MAX_VOCAB)
+  return update(unpack(packed), onehot(prev_obs_ids), prev_action, onehot(obs_ids), position)
+
+
+def _outcome_table(memory):
+  return memory[..., :OUTCOME_SIZE].reshape(memory.shape[:-1] + (NUM_COLOURS, NUM_KEYS, 9))
+
+
+def exact_outcome(memory: jax.Array, obs_onehot: jax.Array, actions: jax.Array) -> jax.Array:
+  """The recorded outcome of the dip a_t makes, one-hot features [..., 3, 3] (zeros if unseen)."""
+  colour, key, _ = _selection(obs_onehot, actions)
+  exact = jnp.einsum("...c,...k,...ckf->...f", colour, key, _outcome_table(memory))
+  return exact.reshape(exact.shape[:-1] + (3, FEATURE_IDS))
+
+
 def token_features(memory: jax.Array, obs_onehot: jax.Array, actions: jax.Array):
   """What token t gets: the tables and their reads keyed on a_t.
 
@@ -144,7 +163,7 @@ def token_features(memory: jax.Array, obs_onehot: jax.Array, actions: jax.Array)
     of the dip a_t makes, zeros if that colour has never been used on such a stone.
   """
   colour, key, _ = _selection(obs_onehot, actions)
-  table = memory[..., :OUTCOME_SIZE].reshape(memory.shape[:-1] + (NUM_COLOURS, NUM_KEYS, 9))
+  table = _outcome_table(memory)
   row = jnp.einsum("...c,...ckf->...kf", colour, table)
   pair = jnp.einsum("...c,...ckf->...kf", colour @ jnp.asarray(_PAIR, colour.dtype), table)
   exact = jnp.einsum("...k,...kf->...f", key, row)

@@ -167,7 +167,7 @@ class WorldModel(nn.Module):
     if memory is None:
       raise ValueError("ModelConfig.outcome_memory=True: the head needs the memory table")
     memory = memory.astype(jnp.float32)
-    _, exact = memory_lib.token_features(memory, obs_onehot, actions)
+    exact = memory_lib.exact_outcome(memory, obs_onehot, actions)
     return dict(extra=self.copy_edit(obs_onehot, actions, exact),
                 indicators=memory_lib.indicator_table(memory))
 

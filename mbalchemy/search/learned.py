@@ -218,10 +218,8 @@ def learned_root(context, obs, reward, memory=None) -> protocol.Root:
   """
   if isinstance(context, inference.KVCache):
     if memory is None and context.memory is not None:
-      onehot = lambda x: jax.nn.one_hot(x, enc.MAX_VOCAB)
-      memory = memory_lib.update(memory_lib.unpack(context.memory), onehot(context.last_obs),
-                                 context.last_action, onehot(inference.as_obs_ids(obs)),
-                                 context.length)
+      memory = memory_lib.update_ids(context.memory, context.last_obs, context.last_action,
+                                     inference.as_obs_ids(obs), context.length)
     context = root_context(context)
   if not isinstance(context, RootContext):
     raise TypeError(f"learned_root: context is a {type(context).__name__}; expected a "
@@ -294,9 +292,8 @@ def learned_model(net: WorldModel, episode_length: int = constants.EPISODE_LENGT
                                                 obs=node.payload.obs, action=action, memory=table)
     child_memory = None
     if use_memory:  # Each child's table: this one plus the transition to its observation.
-      onehot = lambda x: jax.nn.one_hot(x, enc.MAX_VOCAB)
-      child_memory = memory_lib.pack(memory_lib.update(
-          table, onehot(node.payload.obs), action, onehot(obs_ids), node.step + 1))
+      child_memory = memory_lib.pack(memory_lib.update_ids(
+          node.payload.memory, node.payload.obs, action, obs_ids, node.step + 1))
     terminal = jnp.broadcast_to(node.step + 1 >= episode_length, (num_samples,))
     return protocol.Expansion(
         child_payloads=Token(obs=obs_ids.astype(jnp.int8), reward=reward_ids.astype(jnp.int8),
