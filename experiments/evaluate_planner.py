@@ -1,4 +1,4 @@
-"""Evaluates the planner (learned model and oracle model) and the baselines on the same episodes.
+"""Evaluates the planner (learned, Bayes and oracle models) and the baselines on the same episodes.
 
   python experiments/evaluate_planner.py --checkpoint=runs/cpu --expansions=100,500,1250 \
       --evaluation_set --first=100 --batch=50 --output_dir=results/cpu
@@ -38,6 +38,10 @@ _SEED = flags.DEFINE_integer("seed", 0, "PRNG seed.")
 _OUTPUT_DIR = flags.DEFINE_string("output_dir", None, "Sweep directory (resumed if it exists).",
                                   required=True)
 _ORACLE = flags.DEFINE_bool("oracle_planner", True, "Also run the oracle-model planner.")
+_BAYES = flags.DEFINE_bool("bayes_planner", False, "Also run the planner with the exact Bayesian "
+                           "model (posterior predictive; mbalchemy.search.bayes).")
+_CAPACITY = flags.DEFINE_integer("bayes_capacity", 2048, "Particles per search of the Bayes "
+                                 "model (a multiple of 32).", lower_bound=32)
 _BASELINES = flags.DEFINE_bool("baselines", True, "Also run the random heuristic and exact oracle.")
 _TEMPERATURE = flags.DEFINE_float("temperature", 0.55, "Root temperature T.")
 _C1 = flags.DEFINE_float("c1", 0.57, "Exploration C1.")
@@ -46,6 +50,9 @@ _K = flags.DEFINE_integer("num_samples", 3, "Samples per chance node K.", lower_
 _GAMMA = flags.DEFINE_float("discount", 0.99, "Discount.")
 _Q_TRANSFORM = flags.DEFINE_enum("q_transform", "minmax", list(search.SearchConfig.Q_TRANSFORMS),
                                  "Q in the selection score: minmax (MuZero) or none (raw).")
+_HORIZON = flags.DEFINE_enum("horizon", "episode", list(search.SearchConfig.HORIZONS),
+                             "Where the lookahead ends: the episode's end (Algorithm 1) or the "
+                             "root's trial's end.")
 _TASK_INDEX = flags.DEFINE_integer("task_index", 0, "This task's index in a job array "
                                    "(e.g. $SLURM_ARRAY_TASK_ID).", lower_bound=0)
 _NUM_TASKS = flags.DEFINE_integer("num_tasks", 1, "Tasks sharing the sweep's chunks.", lower_bound=1)
@@ -69,21 +76,26 @@ def main(argv):
   train.quiet_checkpoint_logs()
   expansions = parse_expansions(_EXPANSIONS.value)
   config = search.SearchConfig(num_samples=_K.value, discount=_GAMMA.value, c1=_C1.value, c2=_C2.value,
-                               temperature=_TEMPERATURE.value, q_transform=_Q_TRANSFORM.value)
+                               temperature=_TEMPERATURE.value, q_transform=_Q_TRANSFORM.value,
+                               horizon=_HORIZON.value)
   settings = evaluation.settings_for(
       evaluation_set=_EVAL_SET.value, first=_FIRST.value, episodes=_EPISODES.value, level=_LEVEL.value,
       seed=_SEED.value, batch=_BATCH.value, expansions=expansions, checkpoint=_CHECKPOINT.value,
       checkpoint_step=_CHECKPOINT_STEP.value, search_config=config,
-      distinct_only=_DISTINCT.value)
+      distinct_only=_DISTINCT.value, bayes_capacity=_CAPACITY.value if _BAYES.value else None)
+  if _CAPACITY.value % 32:
+    raise app.UsageError(f"--bayes_capacity={_CAPACITY.value} must be a multiple of 32")
   env_params = aenv.make_params(_LEVEL.value)
   rows = evaluation.planner_rows(expansions, config, checkpoint=_CHECKPOINT.value,
                                  checkpoint_step=_CHECKPOINT_STEP.value,
                                  oracle_planner=_ORACLE.value, env_params=env_params,
-                                 distinct_only=_DISTINCT.value)
+                                 distinct_only=_DISTINCT.value, bayes_planner=_BAYES.value,
+                                 bayes_capacity=_CAPACITY.value)
   if _BASELINES.value:
     rows += evaluation.baseline_rows()
   if not rows:
-    raise app.UsageError("nothing to evaluate: give --checkpoint, --oracle_planner or --baselines")
+    raise app.UsageError("nothing to evaluate: give --checkpoint, --bayes_planner, --oracle_planner or "
+                         "--baselines")
   if _TASK_INDEX.value >= _NUM_TASKS.value:
     raise app.UsageError(f"--task_index={_TASK_INDEX.value} must be < --num_tasks={_NUM_TASKS.value}")
   done = evaluation.run(_OUTPUT_DIR.value, settings, rows, task_index=_TASK_INDEX.value,

@@ -11,7 +11,8 @@ trained from scratch with --config (the `smoke` preset by default: 60 steps, a d
 the chain, whose planner is far below the baselines); [3/4] the learned-model planner with that
 model at --expansions; [4/4] the learned-model planner with the committed trained model --model
 (default `artifacts/cpu_world_model_icl`, the `cpu_icl` preset's run) at --model_expansions, the
-oracle-model planner at the same budgets, the random heuristic and the exact oracle, all on the
+Bayes-model planner (the exact posterior predictive, `mbalchemy.search.bayes`; --nobayes_planner
+to skip) and the oracle-model planner at the same budgets, the random heuristic and the exact oracle, all on the
 first --first evaluation-set episodes. The table (`<workdir>/evaluation/results.md`) labels each
 planner row with its model. Every stage resumes: rerunning with the same --workdir continues
 training from its last checkpoint and each evaluation from its last finished chunk.
@@ -41,6 +42,8 @@ _MODEL = flags.DEFINE_string("model", "artifacts/cpu_world_model_icl", "A commit
                              "(training run directory) to plan with too; empty: none.")
 _MODEL_EXPANSIONS = flags.DEFINE_list("model_expansions", ["100"], "Planner budgets with --model "
                                       "(and the oracle-model planner).")
+_BAYES = flags.DEFINE_bool("bayes_planner", True, "Also plan with the exact Bayesian model at "
+                           "--model_expansions.")
 _FIRST = flags.DEFINE_integer("first", 50, "Evaluation-set episodes to play.", lower_bound=1,
                               upper_bound=1000)
 _BATCH = flags.DEFINE_integer("batch", 50, "Episodes per lockstep batch.", lower_bound=1)
@@ -58,10 +61,12 @@ def _budgets(flag, values) -> list[int]:
 
 
 def _evaluate(out_dir, checkpoint, step, expansions, rows):
+  bayes = [r.meta["capacity"] for r in rows if r.meta.get("kind") == "bayes_planner"]
   settings = evaluation.settings_for(
       evaluation_set=True, first=_FIRST.value, episodes=None, level=aenv.DEFAULT_LEVEL,
       seed=_SEED.value, batch=_BATCH.value, expansions=expansions, checkpoint=checkpoint,
-      checkpoint_step=step, search_config=search.SearchConfig())
+      checkpoint_step=step, search_config=search.SearchConfig(),
+      bayes_capacity=bayes[0] if bayes else None)
   evaluation.run(out_dir, settings, rows)
 
 
@@ -108,21 +113,29 @@ def main(argv):
   if _MODEL.value:
     _, _, model_step = train.restore_params(_MODEL.value)
     model_name = f"Committed model {os.path.basename(os.path.normpath(_MODEL.value))} (step {model_step})"
-    print(f"[4/4] the planner with {_MODEL.value} and the oracle-model planner at "
-          f"{model_expansions} expansions, the random heuristic and the exact oracle, same episodes")
+    print(f"[4/4] the planner with {_MODEL.value}"
+          + (", the Bayes-model planner" if _BAYES.value else "")
+          + f" and the oracle-model planner at {model_expansions} expansions, the random "
+          "heuristic and the exact oracle, same episodes")
     rows = evaluation.planner_rows(model_expansions, search.SearchConfig(), checkpoint=_MODEL.value,
                                    checkpoint_step=model_step, env_params=aenv.make_params(),
-                                   model_name=model_name)
+                                   model_name=model_name, bayes_planner=_BAYES.value)
     _evaluate(os.path.join(eval_dir, "committed"), _MODEL.value, model_step, model_expansions,
               rows + evaluation.baseline_rows())
   else:
-    print("[4/4] baselines on the same episodes (no --model)")
-    _evaluate(os.path.join(eval_dir, "committed"), None, None, [], evaluation.baseline_rows())
+    print("[4/4] " + ("the Bayes-model planner and " if _BAYES.value else "")
+          + "baselines on the same episodes (no --model)")
+    rows = evaluation.planner_rows(model_expansions, search.SearchConfig(), checkpoint=None,
+                                   oracle_planner=False, env_params=aenv.make_params(),
+                                   bayes_planner=_BAYES.value)
+    _evaluate(os.path.join(eval_dir, "committed"), None, None,
+              model_expansions if _BAYES.value else [], rows + evaluation.baseline_rows())
   parts[""] = os.path.join(eval_dir, "committed")
   caption = (f"Mean episode return ± s.e. on the first {_FIRST.value} evaluation-set episodes, seed "
              f"{_SEED.value}; default search settings (min-max Q, distinct actions). Planner rows "
              f"are labelled with their model: '{trained_name}' is this run's demonstration model, "
-             f"'{model_name}' the committed trained one.")
+             f"'{model_name}' the committed trained one, the Bayes model the exact posterior "
+             "predictive (no learning), the oracle model the true chemistry (privileged).")
   evaluation.write_combined(eval_dir, parts, caption)
   with open(os.path.join(eval_dir, "results.md")) as f:
     print(f.read())

@@ -11,7 +11,7 @@ from tests.conftest import ROOT
 
 def test_tiny_pipeline_end_to_end(tmp_path):
   """data -> 2 training steps -> the planner with that model and with the committed cpu_icl
-  model, the oracle-model planner and the baselines on 2 episodes; one labelled table; a rerun
+  model, the Bayes- and oracle-model planners and the baselines on 2 episodes; one labelled table; a rerun
   resumes and gives the same table."""
   workdir = tmp_path / "pipe"
   cmd = [sys.executable, os.path.join(ROOT, "experiments", "run_pipeline.py"),
@@ -23,8 +23,8 @@ def test_tiny_pipeline_end_to_end(tmp_path):
   assert "| method | paper / quoted | ours |" in proc.stdout
   results = json.loads((workdir / "evaluation" / "results.json").read_text())
   rows = results["rows"]
-  assert set(rows) == {"trained_here/planner_4", "planner_3", "oracle_planner_3",
-                       "random_heuristic", "oracle"}
+  assert set(rows) == {"trained_here/planner_4", "planner_3", "bayes_planner_3",
+                       "oracle_planner_3", "random_heuristic", "oracle"}
   for row in rows.values():
     assert row["n"] == 2 and len(row["per_trial"]) == 10
   assert rows["trained_here/planner_4"]["checkpoint"].endswith("@2")
@@ -32,6 +32,8 @@ def test_tiny_pipeline_end_to_end(tmp_path):
   md = (workdir / "evaluation" / "results.md").read_text()
   assert "Model trained here (smoke, 2 steps) (# expansions 4)" in md
   assert "Committed model cpu_world_model_icl (step 6000) (# expansions 3)" in md
+  assert "Bayes-model planner (# expansions 3)" in md
+  assert rows["bayes_planner_3"]["capacity"] == 2048
   assert (workdir / "evaluation" / "results.png").exists()
   # Rerunning resumes (nothing recomputed) and gives the same table.
   again = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)

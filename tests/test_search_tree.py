@@ -198,6 +198,28 @@ def test_horizon_respected(b):
     assert cha.sum() < RANDOM_E  # Some expansions hit the horizon.
 
 
+def test_trial_horizon_ends_the_lookahead_at_the_root_trial():
+  """horizon="trial" (trials of 20 steps): from steps 15, 198 and 190 nothing is expanded at
+  or beyond steps 20, 200 and 200, and the first tree reaches that cut (depth 5)."""
+  import dataclasses
+  config = dataclasses.replace(RANDOM_CONFIG, horizon="trial", trial_length=20)
+  roots = [15, 198, 190]
+  out = _search(_random_mdp(), jax.random.split(jax.random.key(0), 3),
+                _random_root(ROOT_STATES, roots), S.toy_model(NUM_ACTIONS), config, RANDOM_E)
+  for b, (root_step, end) in enumerate(zip(roots, [20, 200, 200])):
+    t = _row(out.tree, b)
+    dec, cha = _valid_nodes(t)
+    steps = root_step + t.decision_depth
+    assert steps[dec].max() <= end
+    assert steps[t.chance_parent[cha]].max() <= end - 1
+  first = _row(out.tree, 0)
+  dec, _ = _valid_nodes(first)
+  assert first.decision_depth[dec].max() == 5  # Reached: the cut binds, not the budget.
+  assert config.horizon_end(45) == 60 and config.horizon_end(199) == 200
+  with pytest.raises(ValueError, match="horizon='year'"):
+    dataclasses.replace(config, horizon="year")
+
+
 def test_tree_structure_invariants():
   out = _random_search(0)
   np.testing.assert_array_equal(out.root_visits.sum(-1), RANDOM_E)

@@ -18,11 +18,14 @@ from mbalchemy.agents import sweep
 
 def planner_rows(expansions, search_config, *, checkpoint: str | None, checkpoint_step=None,
                  oracle_planner: bool = True, env_params=None, distinct_only: bool = True,
-                 model_name: str = "Ours, learned model"):
-  """Rows of the learned-model planner (if a checkpoint is given) and the oracle-model planner.
+                 model_name: str = "Ours, learned model", bayes_planner: bool = False,
+                 bayes_capacity: int | None = None):
+  """Rows of the learned-model planner (if a checkpoint is given), the Bayes-model planner and
+  the oracle-model planner.
 
   `distinct_only`: the planners search only `mbalchemy.env.actions.distinct_actions`.
   `model_name`: how the learned-model rows are labelled (e.g. which model it is).
+  `bayes_capacity`: particles per search of the Bayes model (None: its default).
   """
   from mbalchemy.agents import planner  # Imported lazily: pulls in the model and the search.
   rows = []
@@ -39,6 +42,17 @@ def planner_rows(expansions, search_config, *, checkpoint: str | None, checkpoin
                              "paper_row": True, "kind": "planner", "series": model_name,
                              "checkpoint": f"{os.path.abspath(checkpoint)}@{step}",
                              "max_depth": learned_config.max_depth}))
+  if bayes_planner:
+    from mbalchemy.search import bayes as bayes_search
+    capacity = bayes_capacity or bayes_search.DEFAULT_CAPACITY
+    tables = bayes_search.bayes_params(env_params)
+    for e in expansions:
+      rows.append(sweep.Row(f"bayes_planner_{e}",
+                            planner.bayes_planner(env_params, search_config, e, distinct_only,
+                                                  capacity),
+                            tables, {"label": f"Bayes-model planner (# expansions {e:,})",
+                                     "expansions": e, "kind": "bayes_planner", "paper_row": True,
+                                     "series": "Bayes-model planner", "capacity": capacity}))
   if oracle_planner:
     for e in expansions:
       rows.append(sweep.Row(f"oracle_planner_{e}", planner.oracle_planner(env_params, search_config, e,
@@ -134,8 +148,12 @@ def write_combined(output_dir: str, parts: dict[str, str], caption: str) -> dict
 
 
 def settings_for(*, evaluation_set: bool, first, episodes, level, seed, batch, expansions, checkpoint,
-                 checkpoint_step, search_config, distinct_only: bool = True) -> dict:
-  """The settings that define a sweep's results (pinned in settings.json)."""
+                 checkpoint_step, search_config, distinct_only: bool = True,
+                 bayes_capacity: int | None = None) -> dict:
+  """The settings that define a sweep's results (pinned in settings.json).
+
+  `bayes_capacity`: the Bayes model's particles, pinned when its rows are part of the sweep.
+  """
   if evaluation_set and level != aenv.DEFAULT_LEVEL:
     raise ValueError(f"the evaluation set is of level {aenv.DEFAULT_LEVEL!r}, got --level={level!r}")
   return {"evaluation_set": bool(evaluation_set), "first": first if evaluation_set else None,
@@ -145,4 +163,5 @@ def settings_for(*, evaluation_set: bool, first, episodes, level, seed, batch, e
           "checkpoint_step": checkpoint_step, "search": dataclasses.asdict(search_config),
           "distinct_actions": bool(distinct_only),
           # How the learned model draws its samples: results of another sampler differ.
-          "model_sampler": prng.SAMPLER if checkpoint else None}
+          "model_sampler": prng.SAMPLER if checkpoint else None,
+          **({"bayes_capacity": bayes_capacity} if bayes_capacity else {})}

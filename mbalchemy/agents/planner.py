@@ -8,6 +8,10 @@
   appends token t-1 = (o_{t-1}, r_{t-1}, a_{t-1}) (nothing at t = 0), then
   searches from the root (o_t, r_t) with the history's cache as root context:
   the cache grows by one token per real step and the search never recomputes it.
+* `bayes_planner`: searches with the exact Bayesian model
+  (`mbalchemy.search.bayes`). Its `params` are the level's hypothesis tables
+  (`search.bayes_params(env_params)`); the agent state holds the exact posterior of the real
+  history, a mask over the level's hypotheses, cut by every real step.
 * `oracle_planner`: privileged; searches with the oracle model
   (`mbalchemy.search.oracle_model`) from the true simulator state.
 
@@ -37,6 +41,7 @@ from mbalchemy.env.levels import EnvParams
 from mbalchemy.model import encoding as enc
 from mbalchemy.model import memory as memory_lib
 from mbalchemy.model.world_model import WorldModel
+from mbalchemy.search import bayes as bayes_search
 from mbalchemy.search import learned
 from mbalchemy.search import oracle
 from mbalchemy.search.search import search as run_search
@@ -149,6 +154,64 @@ def learned_planner(net: WorldModel, search_config: SearchConfig = SearchConfig(
                                 prev_action=action, memory=memory)
 
   return Policy(name=f"learned_planner_{num_expansions}", init=init, act=act)
+
+
+@struct.dataclass
+class BayesPlannerState:
+  """Agent state of `bayes_planner` (one episode; the rollout adds [B]).
+
+  Attributes:
+    posterior: bool[H], the hypotheses that explain the real history up to o_{t-1}.
+    prev_obs: o_{t-1} (zeros before the first step).
+    prev_action: a_{t-1}.
+  """
+  posterior: chex.Array  # [H] bool
+  prev_obs: chex.Array  # [39] float32
+  prev_action: chex.Array  # [] int32
+
+
+@functools.lru_cache(maxsize=None)
+def bayes_planner(env_params: EnvParams, search_config: SearchConfig = SearchConfig(),
+                  num_expansions: int = 100, distinct_only: bool = True,
+                  capacity: int = bayes_search.DEFAULT_CAPACITY) -> Policy:
+  """The tree-search agent with the exact Bayesian model (posterior predictive).
+
+  Not privileged: it sees only the observations and its own actions. Cached: equal arguments
+  give the same `Policy`.
+
+  Args:
+    env_params: the level's static `EnvParams` (must equal the rollout's).
+    search_config: `SearchConfig` (static).
+    num_expansions: expansions per real step (static).
+    distinct_only: search only `mbalchemy.env.actions.distinct_actions`.
+    capacity: N, the particles of each search (`mbalchemy.search.bayes`).
+
+  Returns:
+    A `Policy` named "bayes_planner_{num_expansions}" whose params are
+    `search.bayes_params(env_params)`.
+  """
+  _check(search_config, num_expansions, "bayes_planner")
+  model = bayes_search.bayes_model(env_params, distinct_only)
+
+  def init(params, key, env_params_):
+    del key, env_params_
+    return BayesPlannerState(posterior=jnp.ones(params.hypotheses.log_prior.shape, bool),
+                             prev_obs=jnp.zeros((C.OBS_DIM,), jnp.float32),
+                             prev_action=jnp.int32(0))
+
+  def act(params, key, state: BayesPlannerState, obs, reward, t, env_state, env_params_):
+    del reward, env_state, env_params_
+    first = bayes_search.prior_mask(params, obs)
+    later = bayes_search.update_mask(params, state.posterior, state.prev_obs, state.prev_action,
+                                    obs, t)
+    posterior = jnp.where(t > 0, later, state.posterior & first)
+    k_root, k_search = jax.random.split(key)
+    root = bayes_search.bayes_root(params, k_root, posterior[None], obs[None], jnp.reshape(t, (1,)),
+                                  capacity)
+    action = run_search(params, k_search, root, model, search_config, num_expansions).action[0]
+    return action, BayesPlannerState(posterior=posterior, prev_obs=obs, prev_action=action)
+
+  return Policy(name=f"bayes_planner_{num_expansions}", init=init, act=act)
 
 
 def _no_state(params, key, env_params):

@@ -64,6 +64,9 @@ def check_settings(output_dir: str, settings: dict) -> None:
   if os.path.exists(path):
     with open(path) as f:
       saved = json.load(f)
+    if isinstance(saved.get("search"), dict) and isinstance(settings.get("search"), dict):
+      # A search field added after the sweep was saved ran at its default value then.
+      saved["search"] = {**_search_defaults(), **saved["search"]}
     if saved != settings:
       diff = {k: (saved.get(k), settings.get(k)) for k in set(saved) | set(settings)
               if saved.get(k) != settings.get(k)}
@@ -74,6 +77,12 @@ def check_settings(output_dir: str, settings: dict) -> None:
     with open(tmp, "w") as f:
       json.dump(settings, f, indent=1, sort_keys=True)
     os.replace(tmp, path)
+
+
+def _search_defaults() -> dict:
+  import dataclasses
+  from mbalchemy.search.config import SearchConfig
+  return json.loads(json.dumps(dataclasses.asdict(SearchConfig())))
 
 
 def _chunk_path(output_dir, row_name, start):

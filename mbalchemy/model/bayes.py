@@ -108,19 +108,69 @@ def hypotheses(params: EnvParams) -> Hypotheses:
                     chemistry=jax.tree.map(jnp.asarray, chem))
 
 
-def _stones_match(hyp: Hypotheses, obs) -> jax.Array:
-  """bool[H]: every present stone of `obs` (float[39]) is (features, indicator) of some vertex."""
+def indicator_index(indicator, xp=jnp):
+  """int32[...]: index 0..3 of a reward indicator in {-1, -1/3, 1/3, 1} (sum of latent coords / 3)."""
+  return xp.round((xp.asarray(indicator, xp.float32) + 1.0) * 1.5).astype(xp.int32)
+
+
+def stone_code(features, indicator, xp=jnp):
+  """int32[...]: observable code of a stone, feature code + 27 * indicator index (-1: no such)."""
+  code = feature_code(features, xp)
+  return xp.where(code >= 0, code + _NUM_CODES * indicator_index(indicator, xp), -1)
+
+
+NUM_DIPS = C.NUM_POTION_TYPES * _NUM_CODES  # (perceived colour, perceived stone) pairs.
+
+
+def dip_table(hyp: Hypotheses) -> jax.Array:
+  """int8[6 * 27, H]: `stone_code` of the stone after each dip, by hypothesis.
+
+  Row `27 * colour + code` is the dip of potion colour c into the stone of perceived features
+  `code`; -1 where the hypothesis has no stone with those features. Inside a trial a dip is
+  deterministic given the chemistry, so a hypothesis explains a dip iff its entry equals the
+  `stone_code` seen after it.
+  """
+  colour, code = np.divmod(np.arange(NUM_DIPS), _NUM_CODES)
+  z = hyp.latent_of_code[:, code]                                            # [H, R]
+  latent = hyp.latent_of_colour[:, colour]                                   # [H, R]
+  k, bit = latent // 2, latent % 2
+  zc = jnp.maximum(z, 0)
+  edge = hyp.edges[jnp.arange(hyp.size)[:, None], zc, k]                     # [H, R]
+  moves = (((zc >> k) & 1) != bit) & edge
+  new_z = jnp.where(moves, zc ^ (1 << k), zc)
+  after = (jnp.take_along_axis(hyp.code_of_latent, new_z, 1)
+           + _NUM_CODES * jnp.asarray(_INDICATOR_INDEX)[new_z])
+  return jnp.where(z >= 0, after, -1).T.astype(jnp.int8)
+
+
+def indicator_table(hyp: Hypotheses) -> jax.Array:
+  """int8[27, H]: indicator index of the stone with perceived features `code` (-1: none)."""
+  z = hyp.latent_of_code                                                     # [H, 27]
+  return jnp.where(z >= 0, jnp.asarray(_INDICATOR_INDEX)[jnp.maximum(z, 0)], -1).T.astype(jnp.int8)
+
+
+_INDICATOR_INDEX = np.round((np.asarray(C.INDICATOR_BY_VERTEX) + 1.0) * 1.5).astype(np.int32)
+
+
+def stones_consistent(indicators, obs) -> jax.Array:
+  """bool[H]: every present stone of `obs` (float[39]) is (features, indicator) of a vertex.
+
+  `indicators` is `indicator_table(hyp)` (or its columns for a subset of hypotheses).
+  """
   stones = obs[:C.NUM_STONES * C.STONE_FEATURES].reshape(C.NUM_STONES, C.STONE_FEATURES)
   present = stones[:, 4] == 0
-  code = feature_code(stones[:, :3])                                    # [3]
-  z = hyp.latent_of_code[:, jnp.maximum(code, 0)]                        # [H, 3]
-  indicator = jnp.asarray(C.INDICATOR_BY_VERTEX)[jnp.maximum(z, 0)]
-  ok = (code >= 0) & (z >= 0) & (jnp.abs(indicator - stones[:, 3]) < 1e-4)
-  return jnp.all(ok | ~present, axis=-1)
+  code = feature_code(stones[:, :3])                                        # [3]
+  seen = indicator_index(stones[:, 3])
+  ok = (code[:, None] >= 0) & (indicators[jnp.maximum(code, 0)] == seen[:, None])  # [3, H]
+  return jnp.all(ok | ~present[:, None], axis=0)
 
 
-def _dip_match(hyp: Hypotheses, obs, action, next_obs) -> tuple[jax.Array, jax.Array]:
-  """(is a dip, bool[H] the hypothesis predicts next_obs's stone) for one step inside a trial."""
+def dip_of(obs, action) -> tuple[jax.Array, jax.Array, jax.Array]:
+  """(is a dip, dip row of `dip_table`, stone slot) of `action` at observation `obs`.
+
+  A dip is a potion action on a present stone and a present potion (else a no-op or a
+  cauldron, which tell nothing about the chemistry).
+  """
   a = action - 1
   s = jnp.clip(a // C.ACTIONS_PER_STONE, 0, C.NUM_STONES - 1)
   q = jnp.where(a >= 0, a % C.ACTIONS_PER_STONE, 0)
@@ -129,19 +179,23 @@ def _dip_match(hyp: Hypotheses, obs, action, next_obs) -> tuple[jax.Array, jax.A
   potion = C.NUM_STONES * C.STONE_FEATURES + C.POTION_FEATURES * p
   is_dip = (a >= 0) & (q > 0) & (obs[base + 4] == 0) & (obs[potion + 1] == 0)
   colour = jnp.clip(jnp.round((obs[potion] + 1.0) * 3.0).astype(jnp.int32), 0, 5)
-  z = hyp.latent_of_code[:, jnp.maximum(feature_code(jax.lax.dynamic_slice(obs, (base,), (3,))), 0)]
-  latent = hyp.latent_of_colour[:, colour]                                # [H]
-  k, bit = latent // 2, latent % 2
-  zc = jnp.maximum(z, 0)
-  edge = jnp.take_along_axis(jnp.take_along_axis(hyp.edges, zc[:, None, None], 1)[:, 0],
-                             k[:, None], 1)[:, 0]
-  moves = (((zc >> k) & 1) != bit) & edge
-  new_z = jnp.where(moves, zc ^ (1 << k), zc)
-  predicted = jnp.take_along_axis(hyp.code_of_latent, new_z[:, None], 1)[:, 0]
-  seen = feature_code(jax.lax.dynamic_slice(next_obs, (base,), (3,)))
-  indicator = jnp.asarray(C.INDICATOR_BY_VERTEX)[new_z]
-  match = (z >= 0) & (predicted == seen) & (jnp.abs(indicator - next_obs[base + 3]) < 1e-4)
-  return is_dip, match
+  code = feature_code(jax.lax.dynamic_slice(obs, (base,), (3,)))
+  return is_dip, _NUM_CODES * colour + jnp.maximum(code, 0), s
+
+
+def consistent(dips, indicators, obs, action, next_obs, start) -> jax.Array:
+  """bool[H]: which hypotheses explain the step (obs, action) -> next_obs.
+
+  Args:
+    dips, indicators: `dip_table(hyp)` and `indicator_table(hyp)` (or the same columns of
+      both, for a subset of hypotheses).
+    obs, next_obs: float[39]; action: int; start: next_obs shows a new trial's fresh items.
+  """
+  is_dip, row, s = dip_of(obs, action)
+  base = C.STONE_FEATURES * s
+  seen = stone_code(jax.lax.dynamic_slice(next_obs, (base,), (3,)), next_obs[base + 3])
+  dip_ok = dips[row].astype(jnp.int32) == seen
+  return jnp.where(start, stones_consistent(indicators, next_obs), ~is_dip | dip_ok)
 
 
 def _log_normalise(log_w):
@@ -161,14 +215,15 @@ def episode_nll(hyp: Hypotheses, obs, actions) -> tuple[jax.Array, jax.Array]:
     log_posterior: float32[H] after o_T (normalised; -inf for ruled-out chemistries).
   """
   neg_inf = jnp.float32(-jnp.inf)
-  log_w, _ = _log_normalise(jnp.where(_stones_match(hyp, obs[0]), hyp.log_prior, neg_inf))
+  dips, indicators = dip_table(hyp), indicator_table(hyp)
+  log_w, _ = _log_normalise(jnp.where(stones_consistent(indicators, obs[0]), hyp.log_prior,
+                                      neg_inf))
   t_next = jnp.arange(1, actions.shape[0] + 1)
   starts = (t_next % C.STEPS_PER_TRIAL == 0) & (t_next < C.EPISODE_LENGTH)
 
   def body(log_w, x):
     o, a, o_next, start = x
-    is_dip, dip_ok = _dip_match(hyp, o, a, o_next)
-    ok = jnp.where(start, _stones_match(hyp, o_next), jnp.where(is_dip, dip_ok, True))
+    ok = consistent(dips, indicators, o, a, o_next, start)
     log_w, log_evidence = _log_normalise(jnp.where(ok, log_w, neg_inf))
     nll = -log_evidence + jnp.where(start, FRESH_ITEMS_NATS, 0.0)
     return log_w, nll

@@ -5,6 +5,8 @@ Public API:
   SearchConfig, Root, NodeView, Expansion, SearchModel  (the model protocol)
   Tree                                                  (fixed-capacity tree)
   oracle_model, oracle_root                             (true-chemistry model)
+  bayes_model, bayes_root, bayes_params, BayesParams,   (exact Bayesian model:
+    BayesNode, Particles                                 posterior predictive)
   learned_model, learned_root, RootContext, Token       (learned world model,
     init_root_context, append_token, root_context,       tree KV cache)
     tree_step, merge_codes, DEFAULT_MAX_DEPTH
@@ -15,6 +17,12 @@ from mbalchemy.search.action_selection import merge_weights
 from mbalchemy.search.action_selection import root_action_probs
 from mbalchemy.search.action_selection import select_action
 from mbalchemy.search.action_selection import selection_scores
+from mbalchemy.search.bayes import BayesNode
+from mbalchemy.search.bayes import BayesParams
+from mbalchemy.search.bayes import Particles
+from mbalchemy.search.bayes import bayes_model
+from mbalchemy.search.bayes import bayes_params
+from mbalchemy.search.bayes import bayes_root
 from mbalchemy.search.config import SearchConfig
 from mbalchemy.search.learned import DEFAULT_MAX_DEPTH
 from mbalchemy.search.learned import RootContext
@@ -44,6 +52,12 @@ from mbalchemy.search.tree import Tree
 from mbalchemy.search.tree import bytes_per_expansion
 
 __all__ = (
+    "BayesNode",
+    "BayesParams",
+    "Particles",
+    "bayes_model",
+    "bayes_params",
+    "bayes_root",
     "DEFAULT_MAX_DEPTH",
     "Expansion",
     "NodeView",

@@ -5,6 +5,8 @@ from __future__ import annotations
 import dataclasses
 from typing import Any, Mapping
 
+import jax.numpy as jnp
+
 from mbalchemy.env import constants
 
 
@@ -28,6 +30,12 @@ class SearchConfig:
     max_depth: static length D of the path buffer: the most chance nodes on a
       root-to-leaf path. A decision node at depth D is treated like a terminal
       one (value 0). None means `episode_length`, so only the horizon binds.
+    horizon: where the search's lookahead ends: "episode" (Algorithm 1: at
+      step `episode_length`) or "trial" (at the end of the root's trial, step
+      `trial_length * (root_step // trial_length + 1)`; a decision node there
+      is terminal, so no expansion is spent among the next trial's unknown
+      items).
+    trial_length: steps per trial (for `horizon="trial"`).
   """
   num_samples: int = 3
   discount: float = 0.99
@@ -37,8 +45,11 @@ class SearchConfig:
   episode_length: int = constants.EPISODE_LENGTH
   max_depth: int | None = None
   q_transform: str = "minmax"
+  horizon: str = "episode"
+  trial_length: int = constants.STEPS_PER_TRIAL
 
   Q_TRANSFORMS = ("none", "minmax")
+  HORIZONS = ("episode", "trial")
 
   def __post_init__(self):
     def _check(ok, name, expected):
@@ -57,11 +68,21 @@ class SearchConfig:
            "max_depth", "None or an int >= 1")
     _check(self.q_transform in self.Q_TRANSFORMS, "q_transform",
            f"one of {self.Q_TRANSFORMS}")
+    _check(self.horizon in self.HORIZONS, "horizon", f"one of {self.HORIZONS}")
+    _check(isinstance(self.trial_length, int) and self.trial_length >= 1, "trial_length",
+           "an int >= 1")
 
   @property
   def path_length(self) -> int:
     """D, the static length of path buffers."""
     return self.episode_length if self.max_depth is None else self.max_depth
+
+  def horizon_end(self, root_step):
+    """The step at which the lookahead of a search from `root_step` ends (terminal nodes)."""
+    if self.horizon == "episode":
+      return self.episode_length
+    trial_end = (root_step // self.trial_length + 1) * self.trial_length
+    return jnp.minimum(trial_end, self.episode_length)
 
   @classmethod
   def from_mapping(cls, config: Mapping[str, Any]) -> "SearchConfig":

@@ -14,7 +14,8 @@ tree and `jax.vmap`ped once, in `search`, so B searches advance in lockstep:
 * every tree write is an O(1) or O(K) slice/scatter, and the backup is one
   O(D) scatter, so the cost of an expansion does not depend on the tree size.
 
-Terminal nodes. A decision node at step `episode_length`, at depth
+Terminal nodes. A decision node at the horizon (step `episode_length`, or the
+end of the root's trial with `SearchConfig.horizon="trial"`), at depth
 `max_depth`, or marked terminal by the model (`Expansion.terminal`) is
 terminal: value 0, never expanded. When selection reaches one, nothing is
 created and the path above it is backed up as in Algorithm 1 with G = 0 at the
@@ -88,7 +89,7 @@ def _select(seed: chex.Array, tree: Tree, config: config_lib.SearchConfig) -> _P
     return ~p.done
 
   def body(p: _Path) -> _Path:
-    terminal = ((tree.root_step + p.depth >= config.episode_length)
+    terminal = ((tree.root_step + p.depth >= config.horizon_end(tree.root_step))
                 | (p.depth >= path_len) | tree.decision_terminal[p.node])
     bits = prng.hash_bits(seed, (num_actions + 1) * p.depth + action_ids)
     visits, values = tree.action_stats(p.node)
