@@ -53,6 +53,9 @@ _Q_TRANSFORM = flags.DEFINE_enum("q_transform", "minmax", list(search.SearchConf
 _HORIZON = flags.DEFINE_enum("horizon", "episode", list(search.SearchConfig.HORIZONS),
                              "Where the lookahead ends: the episode's end (Algorithm 1) or the "
                              "root's trial's end.")
+_LEAF = flags.DEFINE_enum("leaf_value", "zero", list(search.SearchConfig.LEAF_VALUES),
+                          "Value of a new leaf: zero (Algorithm 1) or cash_in (the return of "
+                          "putting its positive stones into the cauldron now).")
 _TASK_INDEX = flags.DEFINE_integer("task_index", 0, "This task's index in a job array "
                                    "(e.g. $SLURM_ARRAY_TASK_ID).", lower_bound=0)
 _NUM_TASKS = flags.DEFINE_integer("num_tasks", 1, "Tasks sharing the sweep's chunks.", lower_bound=1)
@@ -77,7 +80,7 @@ def main(argv):
   expansions = parse_expansions(_EXPANSIONS.value)
   config = search.SearchConfig(num_samples=_K.value, discount=_GAMMA.value, c1=_C1.value, c2=_C2.value,
                                temperature=_TEMPERATURE.value, q_transform=_Q_TRANSFORM.value,
-                               horizon=_HORIZON.value)
+                               horizon=_HORIZON.value, leaf_value=_LEAF.value)
   settings = evaluation.settings_for(
       evaluation_set=_EVAL_SET.value, first=_FIRST.value, episodes=_EPISODES.value, level=_LEVEL.value,
       seed=_SEED.value, batch=_BATCH.value, expansions=expansions, checkpoint=_CHECKPOINT.value,

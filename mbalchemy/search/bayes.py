@@ -203,4 +203,5 @@ def bayes_model(env_params: aenv.EnvParams, distinct_only: bool = True) -> proto
 
   return protocol.SearchModel(num_actions=env_params.num_actions, expand=expand,
                               init_chance_payload=protocol.no_chance_payload,
-                              legal_actions=legal_actions if distinct_only else None)
+                              legal_actions=legal_actions if distinct_only else None,
+                              observation=lambda node: node.obs)

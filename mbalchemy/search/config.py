@@ -35,7 +35,11 @@ class SearchConfig:
       `trial_length * (root_step // trial_length + 1)`; a decision node there
       is terminal, so no expansion is spent among the next trial's unknown
       items).
-    trial_length: steps per trial (for `horizon="trial"`).
+    trial_length: steps per trial (for `horizon="trial"` and the leaf values).
+    leaf_value: the value of a new leaf: "zero" (Algorithm 1) or "cash_in"
+      (`mbalchemy.search.values.cash_in_value`: the return of putting the
+      positive stones into the cauldron now; needs a model with `leaf_value`).
+      A leaf at or beyond the horizon is worth 0 either way.
   """
   num_samples: int = 3
   discount: float = 0.99
@@ -49,7 +53,10 @@ class SearchConfig:
   trial_length: int = constants.STEPS_PER_TRIAL
 
   Q_TRANSFORMS = ("none", "minmax")
+  leaf_value: str = "zero"
+
   HORIZONS = ("episode", "trial")
+  LEAF_VALUES = ("zero", "cash_in")
 
   def __post_init__(self):
     def _check(ok, name, expected):
@@ -69,6 +76,7 @@ class SearchConfig:
     _check(self.q_transform in self.Q_TRANSFORMS, "q_transform",
            f"one of {self.Q_TRANSFORMS}")
     _check(self.horizon in self.HORIZONS, "horizon", f"one of {self.HORIZONS}")
+    _check(self.leaf_value in self.LEAF_VALUES, "leaf_value", f"one of {self.LEAF_VALUES}")
     _check(isinstance(self.trial_length, int) and self.trial_length >= 1, "trial_length",
            "an int >= 1")
 

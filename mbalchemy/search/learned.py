@@ -308,4 +308,5 @@ def learned_model(net: WorldModel, episode_length: int = constants.EPISODE_LENGT
 
   return protocol.SearchModel(num_actions=constants.NUM_ACTIONS, expand=expand,
                               init_chance_payload=init_chance_payload,
-                              legal_actions=legal_actions if distinct_only else None)
+                              legal_actions=legal_actions if distinct_only else None,
+                              observation=lambda payload: enc.decode_obs(payload.obs))

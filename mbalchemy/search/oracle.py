@@ -62,7 +62,8 @@ def oracle_model(env_params: aenv.EnvParams, distinct_only: bool = False
 
   return protocol.SearchModel(num_actions=env_params.num_actions, expand=expand,
                               init_chance_payload=protocol.no_chance_payload,
-                              legal_actions=legal_actions if distinct_only else None)
+                              legal_actions=legal_actions if distinct_only else None,
+                              observation=lambda state: aenv.observation(state, env_params))
 
 
 def oracle_root(states: aenv.EnvState) -> protocol.Root:

@@ -143,6 +143,11 @@ InitChanceFn = Callable[[Any, Any], Payload]
 #   observation). Pure, unbatched; if no action is legal, all are.
 LegalActionsFn = Callable[[Payload], chex.Array]
 
+# observation(decision_payload) -> float32 [39]: the symbolic observation the payload shows
+#   (pure, unbatched). Lets the search compute observation-based leaf values
+#   (`SearchConfig.leaf_value`, `mbalchemy.search.values`).
+ObservationFn = Callable[[Payload], chex.Array]
+
 
 class SearchModel(NamedTuple):
   """A world model as the search sees it: static sizes and pure functions.
@@ -153,11 +158,14 @@ class SearchModel(NamedTuple):
     init_chance_payload: `InitChanceFn`, a template chance payload.
     legal_actions: optional `LegalActionsFn`; None means every action is
       legal (Algorithm 1 as printed).
+    observation: optional `ObservationFn`, needed by `SearchConfig.leaf_value`
+      other than "zero".
   """
   num_actions: int
   expand: ExpandFn
   init_chance_payload: InitChanceFn
   legal_actions: LegalActionsFn | None = None
+  observation: ObservationFn | None = None
 
 
 def no_chance_payload(params: Any, root_context: Any) -> Payload:

@@ -41,6 +41,7 @@ from mbalchemy.search import action_selection
 from mbalchemy.search import config as config_lib
 from mbalchemy.search import protocol
 from mbalchemy.search import tree as tree_lib
+from mbalchemy.search import values as values_lib
 
 Tree = tree_lib.Tree
 
@@ -181,10 +182,28 @@ def _legal(model: protocol.SearchModel, payload: Any) -> chex.Array | None:
   return legal | ~jnp.any(legal)  # Nothing legal: everything is.
 
 
+def _leaf_values(tree: Tree, path: _Path, out: protocol.Expansion, terminal: chex.Array,
+                 model: protocol.SearchModel, config: config_lib.SearchConfig) -> chex.Array:
+  """float32 [K]: `config.leaf_value` of the K new children (0 at or beyond the horizon)."""
+  if config.leaf_value == "zero":
+    return jnp.zeros(terminal.shape, jnp.float32)
+  if model.observation is None:
+    raise ValueError(f"SearchConfig.leaf_value={config.leaf_value!r} needs a SearchModel with "
+                     "an `observation` function; this model has none.")
+  step = tree.root_step + path.depth + 1
+  obs = jax.vmap(model.observation)(out.child_payloads)
+  values = jax.vmap(lambda o: values_lib.cash_in_value(o, step, config.discount,
+                                                       config.trial_length))(obs)
+  beyond = ((step >= config.horizon_end(tree.root_step)) | (path.depth + 1 >= config.path_length)
+            | terminal)
+  return jnp.where(beyond, 0.0, values)
+
+
 def _write_expansion(tree: Tree, index: chex.Array, path: _Path,
-                     out: protocol.Expansion, model: protocol.SearchModel
-                     ) -> tuple[Tree, chex.Array]:
-  """Stores chance node `index` and its K children; returns (tree, r)."""
+                     out: protocol.Expansion, model: protocol.SearchModel,
+                     config: config_lib.SearchConfig) -> tuple[Tree, chex.Array]:
+  """Stores chance node `index` and its K children; returns (tree, G), G the new chance
+  node's first return: its mean reward plus gamma times its children's mean leaf value."""
   _check_expansion(tree, out)
   num_samples = tree.num_samples
   live = ~path.terminal
@@ -197,6 +216,9 @@ def _write_expansion(tree: Tree, index: chex.Array, path: _Path,
     terminal = jnp.zeros((num_samples,), bool)
   else:
     terminal = jnp.asarray(out.terminal, bool)
+  leaf = _leaf_values(tree, path, out, terminal, model, config)
+  first_return = mean_reward + config.discount * (
+      jnp.sum(weights * leaf) / jnp.maximum(jnp.sum(weights), 1))
 
   def put_block(dst, src):  # K contiguous decision slots.
     return jax.lax.dynamic_update_slice_in_dim(dst, src.astype(dst.dtype), first, 0)
@@ -227,17 +249,18 @@ def _write_expansion(tree: Tree, index: chex.Array, path: _Path,
       chance_payload=jax.tree.map(lambda d, s: d.at[index].set(s.astype(d.dtype)),
                                   tree.chance_payload, out.chance_payload),
   )
-  return tree, mean_reward
+  return tree, first_return
 
 
-def _backup(tree: Tree, index: chex.Array, path: _Path, mean_reward: chex.Array,
+def _backup(tree: Tree, index: chex.Array, path: _Path, first_return: chex.Array,
             config: config_lib.SearchConfig) -> Tree:
   """Algorithm 1's backup along the path, as one O(D) scatter.
 
   Level j < L (L = path.depth) is the chance node path.chance[j] and gets
   G_j = reward(decision node at depth j+1) + gamma * G_{j+1}; level L is the new
-  chance node with G_L = r (mean reward), or, at a terminal leaf, no update and
-  G_L = 0.
+  chance node with G_L = its first return (the mean reward r, plus gamma times the
+  mean leaf value of its children with `SearchConfig.leaf_value`), or, at a terminal
+  leaf, no update and G_L = 0.
   """
   path_len = config.path_length
   levels = jnp.arange(path_len)
@@ -247,7 +270,7 @@ def _backup(tree: Tree, index: chex.Array, path: _Path, mean_reward: chex.Array,
   chance = jnp.where(levels <= path.depth, chance, Tree.NO_PARENT)
   # u_j: reward of level j's transition; G_j = u_j + gamma * G_{j+1}.
   u = jnp.where(levels < path.depth, path.reward, 0.0)
-  u = jnp.where((levels == path.depth) & live, mean_reward, u)
+  u = jnp.where((levels == path.depth) & live, first_return, u)
 
   # Levels L, L-1, ..., 0 only (a while_loop over a small carry, not over D).
   def cond(carry):
@@ -293,8 +316,8 @@ def _search_one(params: Any, key: chex.PRNGKey, root: protocol.Root,
     node = _node_view(tree, path, config)
     out = model.expand(params, expand_keys[i], root.context, node, path.action,
                        config.num_samples)
-    tree, mean_reward = _write_expansion(tree, i, path, out, model)
-    return _backup(tree, i, path, mean_reward, config)
+    tree, first_return = _write_expansion(tree, i, path, out, model, config)
+    return _backup(tree, i, path, first_return, config)
 
   tree = jax.lax.fori_loop(0, num_expansions, body, tree)
   visits, values = tree.action_stats(Tree.ROOT_INDEX)
