@@ -56,6 +56,11 @@ _HORIZON = flags.DEFINE_enum("horizon", "episode", list(search.SearchConfig.HORI
 _LEAF = flags.DEFINE_enum("leaf_value", "zero", list(search.SearchConfig.LEAF_VALUES),
                           "Value of a new leaf: zero (Algorithm 1) or cash_in (the return of "
                           "putting its positive stones into the cauldron now).")
+_ROOT = flags.DEFINE_enum("root_selection", "uct", list(search.SearchConfig.ROOT_SELECTIONS),
+                          "Root: uct (Algorithm 1, action drawn from N^(1/T)) or gumbel "
+                          "(Gumbel-top-k and sequential halving).")
+_GUMBEL_M = flags.DEFINE_integer("gumbel_actions", 16, "Root actions considered by the Gumbel "
+                                 "root.", lower_bound=1)
 _TASK_INDEX = flags.DEFINE_integer("task_index", 0, "This task's index in a job array "
                                    "(e.g. $SLURM_ARRAY_TASK_ID).", lower_bound=0)
 _NUM_TASKS = flags.DEFINE_integer("num_tasks", 1, "Tasks sharing the sweep's chunks.", lower_bound=1)
@@ -80,7 +85,8 @@ def main(argv):
   expansions = parse_expansions(_EXPANSIONS.value)
   config = search.SearchConfig(num_samples=_K.value, discount=_GAMMA.value, c1=_C1.value, c2=_C2.value,
                                temperature=_TEMPERATURE.value, q_transform=_Q_TRANSFORM.value,
-                               horizon=_HORIZON.value, leaf_value=_LEAF.value)
+                               horizon=_HORIZON.value, leaf_value=_LEAF.value,
+                               root_selection=_ROOT.value, gumbel_actions=_GUMBEL_M.value)
   settings = evaluation.settings_for(
       evaluation_set=_EVAL_SET.value, first=_FIRST.value, episodes=_EPISODES.value, level=_LEVEL.value,
       seed=_SEED.value, batch=_BATCH.value, expansions=expansions, checkpoint=_CHECKPOINT.value,

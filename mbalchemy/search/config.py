@@ -40,6 +40,13 @@ class SearchConfig:
       (`mbalchemy.search.values.cash_in_value`: the return of putting the
       positive stones into the cauldron now; needs a model with `leaf_value`).
       A leaf at or beyond the horizon is worth 0 either way.
+    root_selection: "uct" (Algorithm 1: the selection score at the root too,
+      and the played action drawn from N^(1/T)) or "gumbel" (Gumbel-top-k and
+      sequential halving over the root actions, `mbalchemy.search.gumbel`;
+      the temperature is then unused).
+    gumbel_actions: m, the root actions considered by the Gumbel root.
+    gumbel_c_visit, gumbel_c_scale: the constants of sigma(q) (Danihelka et
+      al. 2022: 50 and 0.1).
   """
   num_samples: int = 3
   discount: float = 0.99
@@ -54,7 +61,12 @@ class SearchConfig:
 
   Q_TRANSFORMS = ("none", "minmax")
   leaf_value: str = "zero"
+  root_selection: str = "uct"
+  gumbel_actions: int = 16
+  gumbel_c_visit: float = 50.0
+  gumbel_c_scale: float = 0.1
 
+  ROOT_SELECTIONS = ("uct", "gumbel")
   HORIZONS = ("episode", "trial")
   LEAF_VALUES = ("zero", "cash_in")
 
@@ -76,6 +88,12 @@ class SearchConfig:
     _check(self.q_transform in self.Q_TRANSFORMS, "q_transform",
            f"one of {self.Q_TRANSFORMS}")
     _check(self.horizon in self.HORIZONS, "horizon", f"one of {self.HORIZONS}")
+    _check(self.root_selection in self.ROOT_SELECTIONS, "root_selection",
+           f"one of {self.ROOT_SELECTIONS}")
+    _check(isinstance(self.gumbel_actions, int) and self.gumbel_actions >= 1, "gumbel_actions",
+           "an int >= 1")
+    _check(self.gumbel_c_visit >= 0 and self.gumbel_c_scale > 0, "gumbel_c_scale",
+           "c_visit >= 0 and c_scale > 0")
     _check(self.leaf_value in self.LEAF_VALUES, "leaf_value", f"one of {self.LEAF_VALUES}")
     _check(isinstance(self.trial_length, int) and self.trial_length >= 1, "trial_length",
            "an int >= 1")

@@ -39,6 +39,7 @@ import numpy as np
 from mbalchemy import prng
 from mbalchemy.search import action_selection
 from mbalchemy.search import config as config_lib
+from mbalchemy.search import gumbel as gumbel_lib
 from mbalchemy.search import protocol
 from mbalchemy.search import tree as tree_lib
 from mbalchemy.search import values as values_lib
@@ -74,11 +75,13 @@ class _Path(NamedTuple):
   done: chex.Array  # [] bool
 
 
-def _select(seed: chex.Array, tree: Tree, config: config_lib.SearchConfig) -> _Path:
+def _select(seed: chex.Array, tree: Tree, config: config_lib.SearchConfig,
+            root_action: chex.Array | None = None) -> _Path:
   """Descends from the root to a leaf (unexpanded action) or a terminal node.
 
   `seed` (uint32 [2]) feeds `hash_bits`: A tie-break words and one child
-  uniform per level, counters (A + 1) * depth + [0, A].
+  uniform per level, counters (A + 1) * depth + [0, A]. `root_action`, if given,
+  is the action taken at the root (the Gumbel root's schedule).
   """
   path_len = config.path_length
   num_samples = tree.num_samples
@@ -100,6 +103,8 @@ def _select(seed: chex.Array, tree: Tree, config: config_lib.SearchConfig) -> _P
     action = action_selection.select_action(visits, values, bits[:num_actions],
                                             config.c1, config.c2,
                                             tree.decision_legal[p.node])
+    if root_action is not None:
+      action = jnp.where(p.depth == 0, root_action, action)
     chance = tree.decision_children[p.node, action]
     expanded = chance != Tree.UNVISITED
     safe_chance = jnp.where(expanded, chance, 0)
@@ -311,8 +316,26 @@ def _search_one(params: Any, key: chex.PRNGKey, root: protocol.Root,
                             model.num_actions, config.num_samples, num_expansions,
                             _legal(model, root.payload))
 
+  gumbel_root = config.root_selection == "gumbel"
+  if gumbel_root:
+    noise = gumbel_lib.draw(jax.random.fold_in(key, 0x6762), model.num_actions)
+    chosen, num_chosen = gumbel_lib.considered(
+        noise, tree.decision_legal[Tree.ROOT_INDEX], config.gumbel_actions)
+    schedule = jnp.asarray(gumbel_lib.visit_table(min(config.gumbel_actions, model.num_actions),
+                                                  num_expansions))[num_chosen]  # [E]
+
+  def root_q(tree):
+    visits, values = tree.action_stats(Tree.ROOT_INDEX)
+    return visits, action_selection.normalize_values(visits, values, tree.value_min,
+                                                     tree.value_max)
+
   def body(i, tree):
-    path = _select(seeds[i], tree, config)
+    root_action = None
+    if gumbel_root:
+      visits, q = root_q(tree)
+      root_action = gumbel_lib.root_action(noise, chosen, visits, q, schedule[i],
+                                           config.gumbel_c_visit, config.gumbel_c_scale)
+    path = _select(seeds[i], tree, config, root_action)
     node = _node_view(tree, path, config)
     out = model.expand(params, expand_keys[i], root.context, node, path.action,
                        config.num_samples)
@@ -321,10 +344,15 @@ def _search_one(params: Any, key: chex.PRNGKey, root: protocol.Root,
 
   tree = jax.lax.fori_loop(0, num_expansions, body, tree)
   visits, values = tree.action_stats(Tree.ROOT_INDEX)
-  probs = action_selection.root_action_probs(visits, config.temperature,
-                                             tree.decision_legal[Tree.ROOT_INDEX])
-  u = prng.bits_to_uniform(seeds[num_expansions, 0])
-  action = action_selection.sample_weighted(probs, u)
+  if gumbel_root:  # Deterministic given the noise: the played action's probability is 1.
+    action = gumbel_lib.final_action(noise, chosen, visits, root_q(tree)[1],
+                                     config.gumbel_c_visit, config.gumbel_c_scale)
+    probs = jax.nn.one_hot(action, model.num_actions, dtype=jnp.float32)
+  else:
+    probs = action_selection.root_action_probs(visits, config.temperature,
+                                               tree.decision_legal[Tree.ROOT_INDEX])
+    u = prng.bits_to_uniform(seeds[num_expansions, 0])
+    action = action_selection.sample_weighted(probs, u)
   return SearchOutput(action=action, action_probs=probs, root_visits=visits,
                       root_values=values, tree=tree)
 
