@@ -1,4 +1,5 @@
-"""Benchmark of the tree search with the learned world model (tree KV cache) vs mctx.
+"""Benchmark of the tree search with the learned world model (tree KV cache) vs mctx, and of the
+same search with the exact Bayesian model and the oracle model.
 
   python experiments/bench_search.py                       # B = 1, 16, 64; E = 100, 1250
   python experiments/bench_search.py --batch_sizes=1,16,64,250 --expansions=100,1250
@@ -18,6 +19,10 @@ searches are split over the local devices (`--devices`; on CPU,
   must carry the KVs of the whole path (D tokens) and every node stores it (twice:
   state and afterstate embeddings). Each mctx simulation runs the model once
   (its wrapper evaluates both recurrent functions at every simulation).
+
+* bayes / oracle (`--models`): `search.bayes_model` (2,048 particles, `--bayes_capacity`) and
+  `search.oracle_model` on B fresh episodes of the default level (t = 0: the Bayes model's
+  largest posterior), reported as a second table with their speed relative to ours.
 
 Reports expansions (mctx: simulations) per second = B * E / wall, the time of one
 expansion step of the batch (wall / E), the ratio of that time at the largest
@@ -66,6 +71,10 @@ _MCTX_EXPANSIONS = flags.DEFINE_list(
     "mctx_expansions", ["100"], "Budgets at which mctx runs too (its time per simulation "
     "grows with the tree: E = 1250 takes minutes even at B = 1).")
 _MCTX_MAX_GB = flags.DEFINE_float("mctx_max_gb", 3.0, "Skip mctx cells whose tree is larger.")
+_MODELS = flags.DEFINE_multi_enum("models", ["learned", "bayes", "oracle"],
+                                  ["learned", "bayes", "oracle"], "Search models to time.")
+_CAPACITY = flags.DEFINE_integer("bayes_capacity", 2048, "Particles of the Bayes model.",
+                                 lower_bound=32)
 _REPEATS = flags.DEFINE_integer("repeats", 1, "Timed runs per cell (best kept).", lower_bound=1)
 _DTYPE = flags.DEFINE_enum("dtype", "float32", ["float32", "bfloat16"], "Model dtype.")
 _DEVICES = flags.DEFINE_integer("devices", None, "Split the B searches over at most this many "
@@ -120,6 +129,30 @@ def bench_ours(net, params, context, obs, rew, config, num_expansions, repeats, 
   sizes = S.bytes_per_expansion(out.tree)
   depth = int(np.asarray(out.tree.decision_depth).max())
   return wall, sizes, depth
+
+
+def bench_simulator_models(name, batch, num_expansions, repeats, mesh, capacity):
+  """Times `sharded_search` with the Bayes or the oracle model from B fresh episodes."""
+  from mbalchemy import env as aenv  # pylint: disable=import-outside-toplevel
+  env_params = aenv.make_params()
+  obs, states = jax.vmap(aenv.reset, in_axes=(0, None))(
+      jax.random.split(jax.random.key(0), batch), env_params)
+  config = S.SearchConfig()
+  if name == "bayes":
+    params = S.bayes_params(env_params)
+    masks = jax.vmap(lambda o: S.bayes.prior_mask(params, o))(obs)
+    root = S.bayes_root(params, jax.random.key(1), masks, obs, jnp.zeros((batch,), jnp.int32),
+                        capacity)
+    model = S.bayes_model(env_params)
+  else:
+    params, root, model = (), S.oracle_root(states), S.oracle_model(env_params, True)
+  fn = jax.jit(S.sharded_search, static_argnames=("model", "config", "num_expansions", "mesh"))
+  args = (params, jax.random.key(0), root)
+  compiled = fn.lower(*args, model=model, config=config, num_expansions=num_expansions,
+                      mesh=mesh).compile()
+  jax.block_until_ready(compiled(*args))  # Untimed: the first run also allocates.
+  wall, out = _timed(lambda *a: compiled(*a), args, repeats)
+  return wall, S.bytes_per_expansion(out.tree)["per_expansion"]
 
 
 # ---------------------------------------------------------------------------- mctx
@@ -254,11 +287,20 @@ def main(argv):
         f" root length {_ROOT_LENGTH.value} (capacity {_ROOT_CAPACITY.value}), {os.cpu_count()} CPUs, "
         f"{jax.local_device_count()} {jax.default_backend()} devices, load average "
         f"{os.getloadavg()[0]:.1f} at start", flush=True)
-  rows = []
+  rows, other_rows = [], []
   for batch in batch_sizes:
+    mesh = mesh_for(batch, _DEVICES.value or jax.local_device_count())
+    for name in [m for m in ("bayes", "oracle") if m in _MODELS.value]:
+      for num in budgets:
+        wall, nbytes = bench_simulator_models(name, batch, num, _REPEATS.value, mesh,
+                                              _CAPACITY.value)
+        other_rows.append({"model": name, "B": batch, "E": num, "rate": batch * num / wall,
+                           "step_ms": 1e3 * wall / num, "bytes": nbytes})
+        print(f"{name}  B={batch} E={num}: {batch * num / wall:.0f} exp/s", flush=True)
+    if "learned" not in _MODELS.value:
+      continue
     context, obs, rew = _root(net, params, batch, _ROOT_LENGTH.value)
     context = learned.truncate_root(context, _ROOT_CAPACITY.value)  # ours and mctx alike
-    mesh = mesh_for(batch, _DEVICES.value or jax.local_device_count())
     for num in budgets:
       wall, sizes, depth = bench_ours(net, params, context, obs, rew, config, num, _REPEATS.value,
                                       mesh)
@@ -280,7 +322,23 @@ def main(argv):
         row["mctx_skip"] = f"skipped ({mctx_gb:.1f} GB tree)"
       rows.append(row)
   print(f"# load average {os.getloadavg()[0]:.1f} at end\n")
-  print(markdown_table(rows, budgets))
+  if rows:
+    print(markdown_table(rows, budgets))
+  if other_rows:
+    print("\n" + models_table(other_rows, rows))
+
+
+def models_table(other_rows, learned_rows) -> str:
+  """The Bayes and oracle rows, with their rate relative to the learned model's cell."""
+  learned_rate = {(r["B"], r["E"]): r["ours_rate"] for r in learned_rows}
+  lines = ["| model | B | E | exp/s | ms/exp step | bytes/expansion | × learned model |",
+           "|---|---:|---:|---:|---:|---:|---:|"]
+  for r in other_rows:
+    ref = learned_rate.get((r["B"], r["E"]))
+    ratio = f"{r['rate'] / ref:.1f}×" if ref else "–"
+    lines.append(f"| {r['model']} | {r['B']} | {r['E']} | {r['rate']:.0f} | {r['step_ms']:.2f} | "
+                 f"{r['bytes']} | {ratio} |")
+  return "\n".join(lines)
 
 
 def markdown_table(rows, budgets) -> str:

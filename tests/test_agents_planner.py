@@ -169,3 +169,30 @@ def test_oracle_planner_beats_uniform_random():
   assert np.isfinite(res.returns).all()
   assert res.returns.mean() > uniform.returns.mean() + 25.0
   assert (res.returns <= es.search_oracle.sum(-1)).all()  # The exact oracle is an upper bound.
+
+
+def test_bayes_planner_keeps_the_exact_posterior_of_the_real_history():
+  """Two whole episodes with the Bayes-model planner (8 expansions): after the last act its
+  posterior mask is the support of `bayes.episode_nll`'s posterior on the real o_0..o_199,
+  it holds the true chemistry, and each episode plays the same in either batch slot."""
+  from mbalchemy.model import bayes
+  tables = S.bayes_params(ENV)
+  policy = planner.bayes_planner(ENV, S.SearchConfig(), 8)
+  assert not policy.privileged and policy.name == "bayes_planner_8"
+  states = _states(2)
+  key = jax.random.key(6)
+  obs, rew, act, agent = _play_jit(policy, tables, key, states, jnp.arange(2))
+  obs, act = np.asarray(obs), np.asarray(act)
+  last = aenv.EPISODE_LENGTH - 1
+  for b in range(2):
+    _, log_post = bayes.episode_nll(tables.hypotheses, obs[b, :last + 1], act[b, :last])
+    np.testing.assert_array_equal(np.asarray(agent.posterior[b]), np.isfinite(log_post))
+    truth = bayes.chemistry_index(tables.hypotheses,
+                                  jax.tree.map(lambda x: x[b], states.chemistry))
+    assert bool(agent.posterior[b, truth])
+  np.testing.assert_array_equal(agent.prev_obs, obs[:, last])
+  trial_returns = np.asarray(rew)[:, 1:].reshape(2, aenv.NUM_TRIALS, aenv.STEPS_PER_TRIAL).sum(-1)
+  assert (trial_returns >= -9).all() and (trial_returns <= 45).all()
+  swapped = jax.tree.map(lambda x: x[::-1], states)
+  _, _, act_swapped, _ = _play_jit(policy, tables, key, swapped, jnp.arange(2)[::-1])
+  np.testing.assert_array_equal(np.asarray(act_swapped)[::-1], act)

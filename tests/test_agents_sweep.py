@@ -121,3 +121,17 @@ def test_two_processes_of_a_job_array_equal_one_process(tmp_path):
   with pytest.raises(ValueError, match="task_index=2, num_tasks=2"):
     sweep.run_rows(str(tmp_path / "alone"), _settings(), [], progress=False, task_index=2,
                    num_tasks=2)
+
+
+def test_settings_saved_before_a_search_field_existed_still_resume(tmp_path):
+  """A settings.json whose "search" lacks a field added later (here `horizon`) matches the
+  same settings with that field at its default, and no other value of it."""
+  import dataclasses
+  from mbalchemy.search import SearchConfig
+  settings = {"seed": 0, "batch": 2, "search": dataclasses.asdict(SearchConfig())}
+  old = dict(settings, search={k: v for k, v in settings["search"].items() if k != "horizon"})
+  (tmp_path / sweep.SETTINGS_FILE).write_text(json.dumps(old))
+  sweep.check_settings(str(tmp_path), settings)
+  other = dict(settings, search=dataclasses.asdict(SearchConfig(horizon="trial")))
+  with pytest.raises(ValueError, match="other settings"):
+    sweep.check_settings(str(tmp_path), other)
