@@ -1,0 +1,43 @@
+"""The hyperparameter study: tuning episodes disjoint from the evaluation set; a resumable,
+pinned optuna study whose first trial is the paper's settings."""
+
+import json
+import os
+import subprocess
+import sys
+
+from mbalchemy.agents import tuning
+from mbalchemy.env import evaluation_set
+from tests.conftest import ROOT
+
+
+def test_tuning_episodes_avoid_the_evaluation_chemistries():
+  params, chem, items = tuning.tuning_episodes(seed=3, num=300)
+  keys = tuning.chemistry_keys(chem)
+  assert len(keys) == 300 and items.stones.shape == (300, 10, 3)
+  assert not set(keys) & set(tuning.chemistry_keys(evaluation_set.load().chemistry))
+  assert len(set(keys)) > 290  # Distinct draws (41,856 chemistries).
+  again = tuning.tuning_episodes(seed=3, num=300)[1]
+  assert tuning.chemistry_keys(again) == keys  # A pure function of the seed.
+
+
+def test_study_resumes_and_pins_its_settings(tmp_path):
+  study = tmp_path / "study"
+  base = [sys.executable, os.path.join(ROOT, "experiments", "tune_search.py"),
+          f"--study_dir={study}", "--model=oracle", "--expansions=2", "--episodes=2", "--batch=2"]
+  first = subprocess.run(base + ["--trials=2"], capture_output=True, text=True, cwd=ROOT)
+  assert first.returncode == 0, first.stderr[-3000:]
+  rows = [l for l in (study / "trials.md").read_text().splitlines()[2:] if l.startswith("|")]
+  assert len(rows) == 2 and (study / "history.png").exists()
+  best = json.loads((study / "best.json").read_text())
+  assert best["settings"]["expansions"] == 2 and set(best["params"]) == {"c1", "c2", "temperature"}
+  assert "python experiments/evaluate_planner.py --oracle_planner" in first.stdout
+  # Trial 0 is the paper's settings.
+  paper = [l for l in rows if l.startswith("| 0 |")][0]
+  assert "0.57" in paper and "16.1" in paper and "0.55" in paper
+  resumed = subprocess.run(base + ["--trials=0"], capture_output=True, text=True, cwd=ROOT)
+  assert resumed.returncode == 0, resumed.stderr[-3000:]
+  assert resumed.stdout.count("\n| ") >= 2  # The two trials are still there.
+  other = subprocess.run(base[:-3] + ["--expansions=3", "--episodes=2", "--batch=2", "--trials=0"],
+                         capture_output=True, text=True, cwd=ROOT)
+  assert other.returncode == 2 and "other settings" in other.stderr
