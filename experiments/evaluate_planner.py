@@ -61,6 +61,9 @@ _ROOT = flags.DEFINE_enum("root_selection", "uct", list(search.SearchConfig.ROOT
                           "(Gumbel-top-k and sequential halving).")
 _GUMBEL_M = flags.DEFINE_integer("gumbel_actions", 16, "Root actions considered by the Gumbel "
                                  "root.", lower_bound=1)
+_REUSE = flags.DEFINE_bool("reuse_subtree", False, "The Bayes- and oracle-model planners start "
+                           "each search from the last one's subtree under the action played and "
+                           "the observation seen.")
 _TASK_INDEX = flags.DEFINE_integer("task_index", 0, "This task's index in a job array "
                                    "(e.g. $SLURM_ARRAY_TASK_ID).", lower_bound=0)
 _NUM_TASKS = flags.DEFINE_integer("num_tasks", 1, "Tasks sharing the sweep's chunks.", lower_bound=1)
@@ -91,7 +94,8 @@ def main(argv):
       evaluation_set=_EVAL_SET.value, first=_FIRST.value, episodes=_EPISODES.value, level=_LEVEL.value,
       seed=_SEED.value, batch=_BATCH.value, expansions=expansions, checkpoint=_CHECKPOINT.value,
       checkpoint_step=_CHECKPOINT_STEP.value, search_config=config,
-      distinct_only=_DISTINCT.value, bayes_capacity=_CAPACITY.value if _BAYES.value else None)
+      distinct_only=_DISTINCT.value, bayes_capacity=_CAPACITY.value if _BAYES.value else None,
+      reuse_subtree=_REUSE.value)
   if _CAPACITY.value % 32:
     raise app.UsageError(f"--bayes_capacity={_CAPACITY.value} must be a multiple of 32")
   env_params = aenv.make_params(_LEVEL.value)
@@ -99,7 +103,7 @@ def main(argv):
                                  checkpoint_step=_CHECKPOINT_STEP.value,
                                  oracle_planner=_ORACLE.value, env_params=env_params,
                                  distinct_only=_DISTINCT.value, bayes_planner=_BAYES.value,
-                                 bayes_capacity=_CAPACITY.value)
+                                 bayes_capacity=_CAPACITY.value, reuse_subtree=_REUSE.value)
   if _BASELINES.value:
     rows += evaluation.baseline_rows()
   if not rows:

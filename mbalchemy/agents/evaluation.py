@@ -19,13 +19,14 @@ from mbalchemy.agents import sweep
 def planner_rows(expansions, search_config, *, checkpoint: str | None, checkpoint_step=None,
                  oracle_planner: bool = True, env_params=None, distinct_only: bool = True,
                  model_name: str = "Ours, learned model", bayes_planner: bool = False,
-                 bayes_capacity: int | None = None):
+                 bayes_capacity: int | None = None, reuse_subtree: bool = False):
   """Rows of the learned-model planner (if a checkpoint is given), the Bayes-model planner and
   the oracle-model planner.
 
   `distinct_only`: the planners search only `mbalchemy.env.actions.distinct_actions`.
   `model_name`: how the learned-model rows are labelled (e.g. which model it is).
   `bayes_capacity`: particles per search of the Bayes model (None: its default).
+  `reuse_subtree`: the Bayes- and oracle-model planners reuse the last search's subtree.
   """
   from mbalchemy.agents import planner  # Imported lazily: pulls in the model and the search.
   rows = []
@@ -49,14 +50,14 @@ def planner_rows(expansions, search_config, *, checkpoint: str | None, checkpoin
     for e in expansions:
       rows.append(sweep.Row(f"bayes_planner_{e}",
                             planner.bayes_planner(env_params, search_config, e, distinct_only,
-                                                  capacity),
+                                                  capacity, reuse_subtree),
                             tables, {"label": f"Bayes-model planner (# expansions {e:,})",
                                      "expansions": e, "kind": "bayes_planner", "paper_row": True,
                                      "series": "Bayes-model planner", "capacity": capacity}))
   if oracle_planner:
     for e in expansions:
       rows.append(sweep.Row(f"oracle_planner_{e}", planner.oracle_planner(env_params, search_config, e,
-                                                                      distinct_only),
+                                                                      distinct_only, reuse_subtree),
                             None, {"label": f"Oracle-model planner (# expansions {e:,})",
                                    "expansions": e, "kind": "oracle_planner",
                                    "series": "oracle-model planner"}))
@@ -149,7 +150,7 @@ def write_combined(output_dir: str, parts: dict[str, str], caption: str) -> dict
 
 def settings_for(*, evaluation_set: bool, first, episodes, level, seed, batch, expansions, checkpoint,
                  checkpoint_step, search_config, distinct_only: bool = True,
-                 bayes_capacity: int | None = None) -> dict:
+                 bayes_capacity: int | None = None, reuse_subtree: bool = False) -> dict:
   """The settings that define a sweep's results (pinned in settings.json).
 
   `bayes_capacity`: the Bayes model's particles, pinned when its rows are part of the sweep.
@@ -164,4 +165,5 @@ def settings_for(*, evaluation_set: bool, first, episodes, level, seed, batch, e
           "distinct_actions": bool(distinct_only),
           # How the learned model draws its samples: results of another sampler differ.
           "model_sampler": prng.SAMPLER if checkpoint else None,
-          **({"bayes_capacity": bayes_capacity} if bayes_capacity else {})}
+          **({"bayes_capacity": bayes_capacity} if bayes_capacity else {}),
+          **({"reuse_subtree": True} if reuse_subtree else {})}

@@ -35,6 +35,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from mbalchemy import env as aenv
 from mbalchemy.agents.base import Policy
 from mbalchemy.env import constants as C
 from mbalchemy.env.levels import EnvParams
@@ -44,7 +45,10 @@ from mbalchemy.model.world_model import WorldModel
 from mbalchemy.search import bayes as bayes_search
 from mbalchemy.search import learned
 from mbalchemy.search import oracle
+from mbalchemy.search import reuse as reuse_lib
+from mbalchemy.search.search import init_trees
 from mbalchemy.search.search import search as run_search
+from mbalchemy.search.tree import Tree
 from mbalchemy.search.config import SearchConfig
 
 
@@ -168,12 +172,21 @@ class BayesPlannerState:
   posterior: chex.Array  # [H] bool
   prev_obs: chex.Array  # [39] float32
   prev_action: chex.Array  # [] int32
+  tree: Tree | None = None  # With reuse_subtree: the last search's tree (capacity 2 E).
+  particles: bayes_search.Particles | None = None  # ... and the particles it used,
+  exact: chex.Array | None = None  # ... and whether they were the whole posterior.
+
+
+def _capacity_check(reuse_subtree, search_config, who):
+  if reuse_subtree and search_config.root_selection == "gumbel":
+    raise ValueError(f"{who}: reuse_subtree and root_selection='gumbel' do not combine.")
 
 
 @functools.lru_cache(maxsize=None)
 def bayes_planner(env_params: EnvParams, search_config: SearchConfig = SearchConfig(),
                   num_expansions: int = 100, distinct_only: bool = True,
-                  capacity: int = bayes_search.DEFAULT_CAPACITY) -> Policy:
+                  capacity: int = bayes_search.DEFAULT_CAPACITY,
+                  reuse_subtree: bool = False) -> Policy:
   """The tree-search agent with the exact Bayesian model (posterior predictive).
 
   Not privileged: it sees only the observations and its own actions. Cached: equal arguments
@@ -185,19 +198,34 @@ def bayes_planner(env_params: EnvParams, search_config: SearchConfig = SearchCon
     num_expansions: expansions per real step (static).
     distinct_only: search only `mbalchemy.env.actions.distinct_actions`.
     capacity: N, the particles of each search (`mbalchemy.search.bayes`).
+    reuse_subtree: start each search from the subtree of the last one under the action
+      played and the observation seen (`mbalchemy.search.reuse`), with its particles, when
+      they were the whole posterior; the trees then hold 2 E expansions.
 
   Returns:
     A `Policy` named "bayes_planner_{num_expansions}" whose params are
     `search.bayes_params(env_params)`.
   """
   _check(search_config, num_expansions, "bayes_planner")
+  _capacity_check(reuse_subtree, search_config, "bayes_planner")
   model = bayes_search.bayes_model(env_params, distinct_only)
 
+  def fresh_root(params, key, posterior, obs, t):
+    return bayes_search.bayes_root(params, key, posterior[None], obs[None], jnp.reshape(t, (1,)),
+                                   capacity)
+
   def init(params, key, env_params_):
-    del key, env_params_
-    return BayesPlannerState(posterior=jnp.ones(params.hypotheses.log_prior.shape, bool),
-                             prev_obs=jnp.zeros((C.OBS_DIM,), jnp.float32),
-                             prev_action=jnp.int32(0))
+    del env_params_
+    posterior = jnp.ones(params.hypotheses.log_prior.shape, bool)
+    state = BayesPlannerState(posterior=posterior, prev_obs=jnp.zeros((C.OBS_DIM,), jnp.float32),
+                              prev_action=jnp.int32(0))
+    if not reuse_subtree:
+      return state
+    root = fresh_root(params, key, posterior, state.prev_obs, jnp.int32(0))
+    tree = init_trees(params, root, model, search_config, 2 * num_expansions)
+    return state.replace(tree=jax.tree.map(lambda x: x[0], tree),
+                         particles=jax.tree.map(lambda x: x[0], root.context),
+                         exact=jnp.bool_(False))
 
   def act(params, key, state: BayesPlannerState, obs, reward, t, env_state, env_params_):
     del reward, env_state, env_params_
@@ -206,22 +234,40 @@ def bayes_planner(env_params: EnvParams, search_config: SearchConfig = SearchCon
                                     obs, t)
     posterior = jnp.where(t > 0, later, state.posterior & first)
     k_root, k_search = jax.random.split(key)
-    root = bayes_search.bayes_root(params, k_root, posterior[None], obs[None], jnp.reshape(t, (1,)),
-                                  capacity)
-    action = run_search(params, k_search, root, model, search_config, num_expansions).action[0]
-    return action, BayesPlannerState(posterior=posterior, prev_obs=obs, prev_action=action)
+    root = fresh_root(params, k_root, posterior, obs, t)
+    if not reuse_subtree:
+      action = run_search(params, k_search, root, model, search_config, num_expansions).action[0]
+      return action, BayesPlannerState(posterior=posterior, prev_obs=obs, prev_action=action)
+    fresh = jax.tree.map(lambda x: x[0],
+                         init_trees(params, root, model, search_config, 2 * num_expansions))
+    tree, reused = reuse_lib.next_tree(state.tree, state.prev_action, obs, model.observation,
+                                       fresh, num_expansions, (t > 0) & state.exact)
+    particles = jax.tree.map(lambda old, new: jnp.where(reused, old, new[0]), state.particles,
+                             root.context)
+    root = root._replace(context=jax.tree.map(lambda x: x[None], particles))
+    out = run_search(params, k_search, root, model, search_config, num_expansions,
+                     tree=jax.tree.map(lambda x: x[None], tree))
+    exact = jnp.where(reused, state.exact, jnp.sum(posterior) <= capacity)
+    action = out.action[0]
+    return action, BayesPlannerState(posterior=posterior, prev_obs=obs, prev_action=action,
+                                     tree=jax.tree.map(lambda x: x[0], out.tree),
+                                     particles=particles, exact=exact)
 
-  return Policy(name=f"bayes_planner_{num_expansions}", init=init, act=act)
+  suffix = "_reuse" if reuse_subtree else ""
+  return Policy(name=f"bayes_planner_{num_expansions}{suffix}", init=init, act=act)
 
 
-def _no_state(params, key, env_params):
-  del params, key, env_params
-  return ()
+@struct.dataclass
+class OraclePlannerState:
+  """Agent state of `oracle_planner` with `reuse_subtree` (one episode)."""
+  tree: Tree  # The last search's tree (capacity 2 E).
+  prev_action: chex.Array  # [] int32
 
 
 @functools.lru_cache(maxsize=None)
 def oracle_planner(env_params: EnvParams, search_config: SearchConfig = SearchConfig(),
-                   num_expansions: int = 100, distinct_only: bool = True) -> Policy:
+                   num_expansions: int = 100, distinct_only: bool = True,
+                   reuse_subtree: bool = False) -> Policy:
   """The tree-search agent with the oracle model (true chemistry): an upper bound.
 
   Privileged: reads the true simulator state. The oracle model redraws the
@@ -234,18 +280,41 @@ def oracle_planner(env_params: EnvParams, search_config: SearchConfig = SearchCo
     num_expansions: expansions per real step (static).
     distinct_only: search only `mbalchemy.env.actions.distinct_actions` (default;
       False searches all 40 actions, as the paper's Algorithm 1 is printed).
+    reuse_subtree: start each search from the subtree of the last one under the action
+      played and the observation seen (`mbalchemy.search.reuse`); trees of 2 E expansions.
 
   Returns:
     A privileged `Policy` named "oracle_planner_{num_expansions}"; `params` unused.
   """
   _check(search_config, num_expansions, "oracle_planner")
+  _capacity_check(reuse_subtree, search_config, "oracle_planner")
   model = oracle.oracle_model(env_params, distinct_only)
 
-  def act(params, key, agent_state, obs, reward, t, env_state, env_params_):
-    del params, obs, reward, t, env_params_
-    root = oracle.oracle_root(jax.tree.map(lambda x: x[None], env_state))
-    out = run_search((), key, root, model, search_config, num_expansions)
-    return out.action[0], agent_state
+  def init(params, key, env_params_):
+    del params
+    if not reuse_subtree:
+      return ()
+    _, state = aenv.reset(key, env_params_)
+    tree = init_trees((), oracle.oracle_root(jax.tree.map(lambda x: x[None], state)), model,
+                      search_config, 2 * num_expansions)
+    return OraclePlannerState(tree=jax.tree.map(lambda x: x[0], tree), prev_action=jnp.int32(0))
 
-  return Policy(name=f"oracle_planner_{num_expansions}", init=_no_state, act=act,
+  def act(params, key, agent_state, obs, reward, t, env_state, env_params_):
+    del params, reward, env_params_
+    root = oracle.oracle_root(jax.tree.map(lambda x: x[None], env_state))
+    if not reuse_subtree:
+      out = run_search((), key, root, model, search_config, num_expansions)
+      return out.action[0], agent_state
+    fresh = jax.tree.map(lambda x: x[0], init_trees((), root, model, search_config,
+                                                     2 * num_expansions))
+    tree, _ = reuse_lib.next_tree(agent_state.tree, agent_state.prev_action, obs,
+                                  model.observation, fresh, num_expansions, t > 0)
+    out = run_search((), key, root, model, search_config, num_expansions,
+                     tree=jax.tree.map(lambda x: x[None], tree))
+    action = out.action[0]
+    return action, OraclePlannerState(tree=jax.tree.map(lambda x: x[0], out.tree),
+                                      prev_action=action)
+
+  suffix = "_reuse" if reuse_subtree else ""
+  return Policy(name=f"oracle_planner_{num_expansions}{suffix}", init=init, act=act,
                 privileged=True)

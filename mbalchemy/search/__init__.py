@@ -1,7 +1,8 @@
 """Batched, array-based, jitted stochastic tree search (paper §2.4, Algorithm 1).
 
 Public API:
-  search(params, key, root, model, config, num_expansions) -> SearchOutput
+  search(params, key, root, model, config, num_expansions[, tree]) -> SearchOutput
+  init_trees, reuse.reroot, reuse.next_tree            (subtree reuse across real steps)
   SearchConfig, Root, NodeView, Expansion, SearchModel  (the model protocol)
   Tree                                                  (fixed-capacity tree)
   oracle_model, oracle_root                             (true-chemistry model)
@@ -43,6 +44,7 @@ from mbalchemy.search.protocol import Root
 from mbalchemy.search.protocol import SearchModel
 from mbalchemy.search.protocol import no_chance_payload
 from mbalchemy.search.search import SearchOutput
+from mbalchemy.search.search import init_trees
 from mbalchemy.search.search import search
 from mbalchemy.search.search import sharded_search
 from mbalchemy.search.toy import TabularMDP
@@ -73,6 +75,7 @@ __all__ = (
     "bytes_per_expansion",
     "exact_q_values",
     "init_root_context",
+    "init_trees",
     "learned_model",
     "learned_root",
     "merge_codes",

@@ -41,6 +41,7 @@ from mbalchemy.search import action_selection
 from mbalchemy.search import config as config_lib
 from mbalchemy.search import gumbel as gumbel_lib
 from mbalchemy.search import protocol
+from mbalchemy.search import reuse as reuse_lib
 from mbalchemy.search import tree as tree_lib
 from mbalchemy.search import values as values_lib
 
@@ -304,17 +305,21 @@ def _backup(tree: Tree, index: chex.Array, path: _Path, first_return: chex.Array
 
 def _search_one(params: Any, key: chex.PRNGKey, root: protocol.Root,
                 model: protocol.SearchModel, config: config_lib.SearchConfig,
-                num_expansions: int):
+                num_expansions: int, tree: Tree | None = None):
   """One (unbatched) search; `search` vmaps this over the batch."""
   # All randomness is drawn up front with one split: O(E) once, nothing per
   # expansion except the model's own use of its key.
   keys = jax.random.split(key, 2 * num_expansions + 1)
   expand_keys = keys[:num_expansions]
   seeds = prng.key_words(keys[num_expansions:])  # [E + 1, 2] uint32
-  chance_template = model.init_chance_payload(params, root.context)
-  tree = tree_lib.init_tree(root.payload, root.step, chance_template,
-                            model.num_actions, config.num_samples, num_expansions,
-                            _legal(model, root.payload))
+  if tree is None:
+    chance_template = model.init_chance_payload(params, root.context)
+    tree = tree_lib.init_tree(root.payload, root.step, chance_template,
+                              model.num_actions, config.num_samples, num_expansions,
+                              _legal(model, root.payload))
+    offset = jnp.int32(0)
+  else:  # Continue a (re-rooted) tree: the new chance nodes go after the ones it holds.
+    offset = reuse_lib.num_chance_nodes(tree)
 
   gumbel_root = config.root_selection == "gumbel"
   if gumbel_root:
@@ -339,8 +344,9 @@ def _search_one(params: Any, key: chex.PRNGKey, root: protocol.Root,
     node = _node_view(tree, path, config)
     out = model.expand(params, expand_keys[i], root.context, node, path.action,
                        config.num_samples)
-    tree, first_return = _write_expansion(tree, i, path, out, model, config)
-    return _backup(tree, i, path, first_return, config)
+    index = offset + i
+    tree, first_return = _write_expansion(tree, index, path, out, model, config)
+    return _backup(tree, index, path, first_return, config)
 
   tree = jax.lax.fori_loop(0, num_expansions, body, tree)
   visits, values = tree.action_stats(Tree.ROOT_INDEX)
@@ -355,6 +361,17 @@ def _search_one(params: Any, key: chex.PRNGKey, root: protocol.Root,
     action = action_selection.sample_weighted(probs, u)
   return SearchOutput(action=action, action_probs=probs, root_visits=visits,
                       root_values=values, tree=tree)
+
+
+def init_trees(params: Any, root: protocol.Root, model: protocol.SearchModel,
+               config: config_lib.SearchConfig, capacity: int) -> Tree:
+  """Fresh batched trees holding only their roots, with room for `capacity` expansions
+  (what `search` allocates itself; use it for trees that continue over real steps)."""
+  def one(r):
+    return tree_lib.init_tree(r.payload, r.step, model.init_chance_payload(params, r.context),
+                              model.num_actions, config.num_samples, capacity,
+                              _legal(model, r.payload))
+  return jax.vmap(one)(root._replace(step=jnp.asarray(root.step, jnp.int32)))
 
 
 def _batch_keys(key: chex.PRNGKey, batch_size: int) -> chex.PRNGKey:
@@ -373,7 +390,7 @@ def _batch_keys(key: chex.PRNGKey, batch_size: int) -> chex.PRNGKey:
 
 def search(params: Any, key: chex.PRNGKey, root: protocol.Root,
            model: protocol.SearchModel, config: config_lib.SearchConfig,
-           num_expansions: int) -> SearchOutput:
+           num_expansions: int, tree: Tree | None = None) -> SearchOutput:
   """Runs B independent searches in lockstep and samples one action for each.
 
   Jit it with `model`, `config` and `num_expansions` static, e.g.
@@ -388,6 +405,10 @@ def search(params: Any, key: chex.PRNGKey, root: protocol.Root,
     model: the `SearchModel`.
     config: `SearchConfig` (static).
     num_expansions: static int E >= 1, expansions per search.
+    tree: optional batched `Tree` to continue instead of a fresh one (subtree
+      reuse: `mbalchemy.search.reuse.reroot`); its root is the search's root
+      (`root.context` and `root.step` are still used, `root.payload` is not),
+      its chance nodes are slots 0..n-1 and its capacity must be >= n + E.
 
   Returns:
     `SearchOutput` with leading batch axis B.
@@ -414,8 +435,11 @@ def search(params: Any, key: chex.PRNGKey, root: protocol.Root,
           f"search: a root leaf has shape {jnp.shape(leaf)}; expected a leading "
           f"batch axis of size {batch_size} (from root.step).")
   keys = _batch_keys(key, batch_size)
-  one = lambda k, r: _search_one(params, k, r, model, config, num_expansions)
-  return jax.vmap(one)(keys, root._replace(step=step.astype(jnp.int32)))
+  if tree is not None and config.root_selection == "gumbel":
+    raise ValueError("search: a continued tree (subtree reuse) and the Gumbel root do not "
+                     "combine (the halving schedule assumes a fresh root).")
+  one = lambda k, r, t: _search_one(params, k, r, model, config, num_expansions, t)
+  return jax.vmap(one)(keys, root._replace(step=step.astype(jnp.int32)), tree)
 
 
 def sharded_search(params: Any, key: chex.PRNGKey, root: protocol.Root,
