@@ -125,7 +125,8 @@ def test_two_processes_of_a_job_array_equal_one_process(tmp_path):
 
 def test_settings_saved_before_a_search_field_existed_still_resume(tmp_path):
   """A settings.json whose "search" lacks a field added later (here `horizon`) matches the
-  same settings with that field at its default, and no other value of it."""
+  same settings with that field at the value the search had before it existed ("episode"),
+  and no other value of it."""
   import dataclasses
   from mbalchemy.search import SearchConfig
   settings = {"seed": 0, "batch": 2, "search": dataclasses.asdict(SearchConfig())}

@@ -65,8 +65,8 @@ def check_settings(output_dir: str, settings: dict) -> None:
     with open(path) as f:
       saved = json.load(f)
     if isinstance(saved.get("search"), dict) and isinstance(settings.get("search"), dict):
-      # A search field added after the sweep was saved ran at its default value then.
-      saved["search"] = {**_search_defaults(), **saved["search"]}
+      # A search field added after the sweep was saved: the search ran without it then.
+      saved["search"] = {**_legacy_search_values(), **saved["search"]}
     if saved != settings:
       diff = {k: (saved.get(k), settings.get(k)) for k in set(saved) | set(settings)
               if saved.get(k) != settings.get(k)}
@@ -79,10 +79,9 @@ def check_settings(output_dir: str, settings: dict) -> None:
     os.replace(tmp, path)
 
 
-def _search_defaults() -> dict:
-  import dataclasses
-  from mbalchemy.search.config import SearchConfig
-  return json.loads(json.dumps(dataclasses.asdict(SearchConfig())))
+def _legacy_search_values() -> dict:
+  from mbalchemy.search.config import SearchConfig  # pylint: disable=import-outside-toplevel
+  return json.loads(json.dumps(SearchConfig.LEGACY_VALUES))
 
 
 def _chunk_path(output_dir, row_name, start):
