@@ -136,3 +136,28 @@ def test_settings_saved_before_a_search_field_existed_still_resume(tmp_path):
   other = dict(settings, search=dataclasses.asdict(SearchConfig(horizon="trial")))
   with pytest.raises(ValueError, match="other settings"):
     sweep.check_settings(str(tmp_path), other)
+
+
+def test_combined_table_names_each_sweeps_rows_and_keeps_one_baseline(tmp_path):
+  """Two finished sweeps of one planner under two names: the rows are prefixed with their
+  sweep's name, planners come first, and the baseline both hold appears once (the first's)."""
+  def fake(path, mean):
+    row = lambda kind, label, e=None: {"kind": kind, "label": label, "expansions": e,
+                                       "mean": mean, "se": 1.0, "n": 4, "wall_s": 1.0,
+                                       "series": "Bayes-model planner" if e else None}
+    os.makedirs(path)
+    with open(os.path.join(path, "results.json"), "w") as f:
+      json.dump({"settings": {"seed": 0}, "rows": {
+          "bayes_planner_100": row("bayes_planner", "Bayes-model planner (# expansions 100)", 100),
+          "random_heuristic": row("baseline", "Random heuristic")}}, f)
+  fake(str(tmp_path / "a"), 10.0)
+  fake(str(tmp_path / "b"), 20.0)
+  rows = evaluation.write_combined(str(tmp_path / "out"), {"a/": str(tmp_path / "a"),
+                                                            "b/": str(tmp_path / "b")},
+                                   "caption", {"a/": "as printed", "b/": "ours"})
+  assert list(rows) == ["a/bayes_planner_100", "b/bayes_planner_100", "a/random_heuristic"]
+  assert rows["b/bayes_planner_100"]["label"] == "ours: Bayes-model planner (# expansions 100)"
+  assert rows["a/random_heuristic"]["mean"] == 10.0
+  md = (tmp_path / "out" / "results.md").read_text()
+  assert "as printed: Bayes-model planner" in md and md.count("Random heuristic") == 1
+  assert (tmp_path / "out" / "results.png").exists()

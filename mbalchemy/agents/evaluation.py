@@ -115,24 +115,37 @@ def run(output_dir: str, settings: dict, rows, *, progress=True, stop_after_chun
   return results
 
 
-def write_combined(output_dir: str, parts: dict[str, str], caption: str) -> dict:
+def write_combined(output_dir: str, parts: dict[str, str], caption: str,
+                   series_names: dict[str, str] | None = None) -> dict:
   """One results.{json,md,png} in output_dir from several finished sweeps.
 
   Args:
     parts: {key prefix: sweep directory}; each sweep's row `name` becomes `prefix + name`
       (rows of several models side by side, each labelled by its sweep).
     caption: the table's caption (episodes, seed, which model is which).
+    series_names: optional {key prefix: name}: that sweep's planner rows' labels and plot
+      curves start with `name` (several sweeps of one planner, e.g. the algorithm as
+      printed and with other search settings). Planner rows come first, then one copy of
+      each baseline (the first sweep's).
 
   Returns:
     {row key: row} as written to results.json.
   """
-  rows, settings = {}, {}
+  rows, settings, baselines_seen = {}, {}, set()
   for prefix, path in parts.items():
     with open(os.path.join(path, "results.json")) as f:
       part = json.load(f)
     settings[prefix or "main"] = part["settings"]
     for name, row in part["rows"].items():
+      if row.get("kind") == "baseline":
+        if name in baselines_seen:
+          continue  # One copy of each baseline: the first sweep's.
+        baselines_seen.add(name)
+      if series_names and prefix in series_names and row.get("expansions"):
+        row = dict(row, series=f"{series_names[prefix]}: {row.get('series') or row['kind']}",
+                   label=f"{series_names[prefix]}: {row['label']}")
       rows[prefix + name] = row
+  rows = dict(sorted(rows.items(), key=lambda kv: kv[1].get("kind") == "baseline"))
   os.makedirs(output_dir, exist_ok=True)
   with open(os.path.join(output_dir, "results.json"), "w") as f:
     json.dump({"settings": settings, "rows": rows}, f, indent=1)
