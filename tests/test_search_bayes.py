@@ -183,8 +183,9 @@ def _expand(num_samples):
 
 def test_expansion_samples_the_exact_posterior_predictive():
   """At a real history whose posterior fits in the particles, a dip with several possible
-  outcomes: the sample frequencies of 20,000 draws match the exact predictive (|error| < 5
-  s.e.), and each child's particle mask is the exact posterior after the sampled step."""
+  outcomes: the particles' predictive equals the exact one (to 1e-5), the sample frequencies
+  of 20,000 draws match it (|error| < 5 s.e.), and each child's particle mask is the exact
+  posterior after the sampled step."""
   bp = _bp()
   obs, actions, _ = _episodes()
   masks = np.asarray(_posteriors(bp, obs[0], actions[0]))
@@ -203,6 +204,18 @@ def test_expansion_samples_the_exact_posterior_predictive():
       break
   assert len(exact) >= 2, "no uncertain dip found"
   _, root = _root_at(0, t)
+  # Exactly: the particles' probabilities, summed by the observation each one predicts.
+  probs = np.asarray(B.particle_probs(root.context, root.payload.mask))
+  step = _fast(jax.vmap(lambda h: aenv.step(
+      None, B.state_under(bp, h, jax.random.key(0), o, t), action, PARAMS)[0]))
+  predicted = np.asarray(step(root.context.index))
+  by_particles = {}
+  for row, p in zip(predicted, probs):
+    by_particles[row.tobytes()] = by_particles.get(row.tobytes(), 0.0) + p
+  by_particles = {k: v for k, v in by_particles.items() if v > 0}
+  assert by_particles.keys() == exact.keys()
+  for row, p in exact.items():
+    assert by_particles[row] == pytest.approx(p, abs=1e-5)
   out = _expand(20000)(bp, jax.random.key(3), root.context, root.payload, jnp.int32(t), action)
   nxt = np.asarray(out.child_payloads.obs)
   for row, p in exact.items():
@@ -304,3 +317,23 @@ def test_batched_search_equals_single_searches():
     np.testing.assert_array_equal(alone.root_visits[0], batched.root_visits[b])
     np.testing.assert_array_equal(alone.tree.decision_payload.mask[0],
                                   batched.tree.decision_payload.mask[b])
+
+
+def test_resampled_particles_approximate_the_predictive_at_the_first_step():
+  """At t = 0 the posterior (thousands of chemistries) exceeds the 2,048 particles: their
+  predictive of every dip of stone 0 is within 0.02 of the exact one on each outcome."""
+  bp = _bp()
+  obs, actions, _ = _episodes()
+  masks = np.asarray(_posteriors(bp, obs[3], actions[3]))
+  assert masks[0].sum() > B.DEFAULT_CAPACITY
+  _, root = _root_at(3, 0)
+  o = obs[3, 0]
+  probs = np.asarray(B.particle_probs(root.context, root.payload.mask))
+  for action in (2, 5, 9):
+    exact = _exact_predictive(masks[0], o, 0, action)
+    step = _fast(jax.vmap(lambda h, a=action: aenv.step(
+        None, B.state_under(bp, h, jax.random.key(0), o, 0), a, PARAMS)[0]))
+    predicted = np.asarray(step(root.context.index))
+    for row, p in exact.items():
+      approx = probs[(predicted == np.frombuffer(row, np.float32)).all(-1)].sum()
+      assert abs(approx - p) < 0.02, (action, approx, p)
