@@ -28,6 +28,10 @@ def test_bench_search_names_the_missing_mctx_extra(monkeypatch, capsys):
     (["evaluate_planner.py", "--checkpoint=/nonexistent/run", "--expansions=2", "--first=1",
       "--output_dir=/tmp/never"], "no checkpoints under /nonexistent/run"),
     (["evaluate_planner.py", "--expansions=0", "--output_dir=/tmp/never"], "--expansions must be"),
+    (["evaluate_planner.py", "--bayes_capacity=100", "--output_dir=/tmp/never"],
+     "--bayes_capacity=100 must be a multiple of 32"),
+    (["combine_sweeps.py", "--part=nodir", "--output_dir=/tmp/never"], "expected NAME=SWEEP_DIR"),
+    (["compare_sweeps.py", "--baseline=a=/nonexistent"], "/nonexistent/results.json not found"),
 ])
 def test_binaries_report_bad_input_in_one_line_with_status_2(args, expected):
   """A bad argument gives `<binary>: error: <message naming the value>` on stderr, no
@@ -38,3 +42,11 @@ def test_binaries_report_bad_input_in_one_line_with_status_2(args, expected):
   assert proc.returncode == 2, proc.stderr[-2000:]
   assert len(errors) == 1 and expected in errors[0], proc.stderr[-2000:]
   assert "Traceback" not in proc.stderr
+
+
+def test_compare_sweeps_pairs_the_episodes(monkeypatch):
+  """The paired difference by hand: returns (1, 2, 3) -> (2, 4, 3) differ by (1, 2, 0)."""
+  monkeypatch.syspath_prepend(os.path.join(ROOT, "experiments"))
+  import compare_sweeps  # pylint: disable=import-outside-toplevel
+  mean, se = compare_sweeps.paired([1, 2, 3], [2, 4, 3])
+  assert mean == pytest.approx(1.0) and se == pytest.approx(1.0 / 3 ** 0.5)
