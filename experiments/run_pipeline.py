@@ -44,6 +44,11 @@ _MODEL_EXPANSIONS = flags.DEFINE_list("model_expansions", ["100"], "Planner budg
                                       "(and the oracle-model planner).")
 _BAYES = flags.DEFINE_bool("bayes_planner", True, "Also plan with the exact Bayesian model at "
                            "--model_expansions.")
+_HORIZON = flags.DEFINE_enum("horizon", "trial", list(search.SearchConfig.HORIZONS),
+                             "Search horizon of every planner row (BUILD.md: the trial's end "
+                             "scores higher; `episode` is Algorithm 1).")
+_LEAF = flags.DEFINE_enum("leaf_value", "cash_in", list(search.SearchConfig.LEAF_VALUES),
+                          "Leaf values of every planner row (`zero` is Algorithm 1).")
 _FIRST = flags.DEFINE_integer("first", 50, "Evaluation-set episodes to play.", lower_bound=1,
                               upper_bound=1000)
 _BATCH = flags.DEFINE_integer("batch", 50, "Episodes per lockstep batch.", lower_bound=1)
@@ -60,12 +65,16 @@ def _budgets(flag, values) -> list[int]:
   return out
 
 
+def _search_config():
+  return search.SearchConfig(horizon=_HORIZON.value, leaf_value=_LEAF.value)
+
+
 def _evaluate(out_dir, checkpoint, step, expansions, rows):
   bayes = [r.meta["capacity"] for r in rows if r.meta.get("kind") == "bayes_planner"]
   settings = evaluation.settings_for(
       evaluation_set=True, first=_FIRST.value, episodes=None, level=aenv.DEFAULT_LEVEL,
       seed=_SEED.value, batch=_BATCH.value, expansions=expansions, checkpoint=checkpoint,
-      checkpoint_step=step, search_config=search.SearchConfig(),
+      checkpoint_step=step, search_config=_search_config(),
       bayes_capacity=bayes[0] if bayes else None)
   evaluation.run(out_dir, settings, rows)
 
@@ -105,7 +114,7 @@ def main(argv):
   print(f"[3/4] the planner with that model at {expansions} expansions on the first "
         f"{_FIRST.value} evaluation-set episodes")
   _evaluate(os.path.join(eval_dir, "trained_here"), model_dir, step, expansions,
-            evaluation.planner_rows(expansions, search.SearchConfig(), checkpoint=model_dir,
+            evaluation.planner_rows(expansions, _search_config(), checkpoint=model_dir,
                                     checkpoint_step=step, oracle_planner=False,
                                     model_name=trained_name))
   parts = {"trained_here/": os.path.join(eval_dir, "trained_here")}
@@ -117,7 +126,7 @@ def main(argv):
           + (", the Bayes-model planner" if _BAYES.value else "")
           + f" and the oracle-model planner at {model_expansions} expansions, the random "
           "heuristic and the exact oracle, same episodes")
-    rows = evaluation.planner_rows(model_expansions, search.SearchConfig(), checkpoint=_MODEL.value,
+    rows = evaluation.planner_rows(model_expansions, _search_config(), checkpoint=_MODEL.value,
                                    checkpoint_step=model_step, env_params=aenv.make_params(),
                                    model_name=model_name, bayes_planner=_BAYES.value)
     _evaluate(os.path.join(eval_dir, "committed"), _MODEL.value, model_step, model_expansions,
@@ -125,14 +134,15 @@ def main(argv):
   else:
     print("[4/4] " + ("the Bayes-model planner and " if _BAYES.value else "")
           + "baselines on the same episodes (no --model)")
-    rows = evaluation.planner_rows(model_expansions, search.SearchConfig(), checkpoint=None,
+    rows = evaluation.planner_rows(model_expansions, _search_config(), checkpoint=None,
                                    oracle_planner=False, env_params=aenv.make_params(),
                                    bayes_planner=_BAYES.value)
     _evaluate(os.path.join(eval_dir, "committed"), None, None,
               model_expansions if _BAYES.value else [], rows + evaluation.baseline_rows())
   parts[""] = os.path.join(eval_dir, "committed")
   caption = (f"Mean episode return ± s.e. on the first {_FIRST.value} evaluation-set episodes, seed "
-             f"{_SEED.value}; default search settings (min-max Q, distinct actions). Planner rows "
+             f"{_SEED.value}; search: min-max Q, distinct actions, horizon {_HORIZON.value}, "
+             f"leaf value {_LEAF.value}. Planner rows "
              f"are labelled with their model: '{trained_name}' is this run's demonstration model, "
              f"'{model_name}' the committed trained one, the Bayes model the exact posterior "
              "predictive (no learning), the oracle model the true chemistry (privileged).")
