@@ -46,7 +46,7 @@ from mbalchemy.search.protocol import no_chance_payload
 from mbalchemy.search.search import SearchOutput
 from mbalchemy.search.search import init_trees
 from mbalchemy.search.search import search
-from mbalchemy.search.search import sharded_search
+from mbalchemy.search.sharded import sharded_search
 from mbalchemy.search.toy import TabularMDP
 from mbalchemy.search.toy import exact_q_values
 from mbalchemy.search.toy import toy_model

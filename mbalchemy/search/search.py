@@ -188,23 +188,6 @@ def _legal(model: protocol.SearchModel, payload: Any) -> chex.Array | None:
   return legal | ~jnp.any(legal)  # Nothing legal: everything is.
 
 
-def _leaf_values(tree: Tree, path: _Path, out: protocol.Expansion, terminal: chex.Array,
-                 model: protocol.SearchModel, config: config_lib.SearchConfig) -> chex.Array:
-  """float32 [K]: `config.leaf_value` of the K new children (0 at or beyond the horizon)."""
-  if config.leaf_value == "zero":
-    return jnp.zeros(terminal.shape, jnp.float32)
-  if model.observation is None:
-    raise ValueError(f"SearchConfig.leaf_value={config.leaf_value!r} needs a SearchModel with "
-                     "an `observation` function; this model has none.")
-  step = tree.root_step + path.depth + 1
-  obs = jax.vmap(model.observation)(out.child_payloads)
-  values = jax.vmap(lambda o: values_lib.cash_in_value(o, step, config.discount,
-                                                       config.trial_length))(obs)
-  beyond = ((step >= config.horizon_end(tree.root_step)) | (path.depth + 1 >= config.path_length)
-            | terminal)
-  return jnp.where(beyond, 0.0, values)
-
-
 def _write_expansion(tree: Tree, index: chex.Array, path: _Path,
                      out: protocol.Expansion, model: protocol.SearchModel,
                      config: config_lib.SearchConfig) -> tuple[Tree, chex.Array]:
@@ -222,7 +205,8 @@ def _write_expansion(tree: Tree, index: chex.Array, path: _Path,
     terminal = jnp.zeros((num_samples,), bool)
   else:
     terminal = jnp.asarray(out.terminal, bool)
-  leaf = _leaf_values(tree, path, out, terminal, model, config)
+  leaf = values_lib.leaf_values(tree.root_step, path.depth, out.child_payloads, terminal,
+                                model, config)
   first_return = mean_reward + config.discount * (
       jnp.sum(weights * leaf) / jnp.maximum(jnp.sum(weights), 1))
 
@@ -440,28 +424,3 @@ def search(params: Any, key: chex.PRNGKey, root: protocol.Root,
                      "combine (the halving schedule assumes a fresh root).")
   one = lambda k, r, t: _search_one(params, k, r, model, config, num_expansions, t)
   return jax.vmap(one)(keys, root._replace(step=step.astype(jnp.int32)), tree)
-
-
-def sharded_search(params: Any, key: chex.PRNGKey, root: protocol.Root,
-                   model: protocol.SearchModel, config: config_lib.SearchConfig,
-                   num_expansions: int, mesh: jax.sharding.Mesh) -> SearchOutput:
-  """`search` with the B roots split over the devices of `mesh` (`jax.shard_map`).
-
-  Each device runs its share of the searches on its own, with no
-  communication (a plain jit of `search` on sharded roots would synchronise
-  the devices at every iteration of the selection loop). Equal to `search`
-  with the same key. Jit it like `search`, with `mesh` static too.
-
-  Args:
-    params, key, root, model, config, num_expansions: as in `search`.
-    mesh: the devices; B must be divisible by its size.
-  """
-  batch_size = jnp.shape(root.step)[0]
-  if batch_size % mesh.size:
-    raise ValueError(f"sharded_search: {batch_size} roots are not divisible by the "
-                     f"{mesh.size} devices of the mesh.")
-  keys = _batch_keys(key, batch_size)
-  roots = jax.sharding.PartitionSpec(mesh.axis_names)
-  one_device = lambda p, k, r: search(p, k, r, model, config, num_expansions)
-  return jax.shard_map(one_device, mesh=mesh, in_specs=(jax.sharding.PartitionSpec(), roots, roots),
-                       out_specs=roots, check_vma=False)(params, keys, root)

@@ -11,6 +11,7 @@ every model that can show the leaf's observation.
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -48,3 +49,26 @@ def cash_in_value(obs, step, discount: float, trial_length: int = C.STEPS_PER_TR
   order = jnp.arange(C.NUM_STONES)
   weights = jnp.where(order < steps_left, discount ** order.astype(jnp.float32), 0.0)
   return jnp.sum(weights * rewards).astype(jnp.float32)
+
+
+def leaf_values(root_step, depth, child_payloads, terminal, model, config):
+  """float32 [K]: `config.leaf_value` of the K children of a new chance node at `depth`
+  (0 at or beyond the horizon, at the depth limit and for terminal children).
+
+  Args:
+    root_step: int32 [] the search's root step; depth: int32 [] the expanded node's depth.
+    child_payloads: the K children's decision payloads; terminal: bool [K].
+    model: the `SearchModel` (its `observation` shows a payload's observation).
+    config: the `SearchConfig`.
+  """
+  if config.leaf_value == "zero":
+    return jnp.zeros(terminal.shape, jnp.float32)
+  if model.observation is None:
+    raise ValueError(f"SearchConfig.leaf_value={config.leaf_value!r} needs a SearchModel with "
+                     "an `observation` function; this model has none.")
+  step = root_step + depth + 1
+  obs = jax.vmap(model.observation)(child_payloads)
+  values = jax.vmap(lambda o: cash_in_value(o, step, config.discount, config.trial_length))(obs)
+  beyond = ((step >= config.horizon_end(root_step)) | (depth + 1 >= config.path_length)
+            | terminal)
+  return jnp.where(beyond, 0.0, values)
