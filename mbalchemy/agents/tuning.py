@@ -14,6 +14,7 @@ import numpy as np
 
 from mbalchemy import env as aenv
 from mbalchemy.agents import planner
+from mbalchemy.agents.report import summarize
 from mbalchemy.agents.rollout import evaluate_fixed
 from mbalchemy.env import evaluation_set
 from mbalchemy.search.config import SearchConfig
@@ -73,7 +74,6 @@ def score(model: str, config: SearchConfig, num_expansions: int, episodes, seed:
     policy, policy_params = planner.oracle_planner(env_params, config, num_expansions), None
   res = evaluate_fixed(policy, jax.random.key(seed), env_params, chemistry, items,
                                batch_size=batch_size, policy_params=policy_params)
-  returns = np.asarray(res.returns, np.float64)
-  return {"mean": float(returns.mean()),
-          "se": float(returns.std(ddof=1) / np.sqrt(returns.size)) if returns.size > 1 else 0.0,
-          "returns": returns.tolist()}
+  summary = summarize(res.returns)
+  return {"mean": summary["mean"], "se": summary["se"],
+          "returns": np.asarray(res.returns, np.float64).tolist()}
