@@ -4,7 +4,8 @@
       --evaluation_set --first=100 --batch=50 --output_dir=results/cpu
 
 Writes <output_dir>/results.json, results.md (the paper's Table 1 layout, quoted rows labelled)
-and results.png. Rerunning with the same --output_dir resumes; other settings are refused.
+and results.png. Rerunning with the same --output_dir resumes; other settings are refused, except other
+--expansions, which add rows to the sweep (the earlier rows stay in its table).
 
 Over machines (a job array on a shared file system): `--task_index=$SLURM_ARRAY_TASK_ID
 --num_tasks=N` makes each task compute its share of the chunks into the same --output_dir; the
@@ -21,7 +22,7 @@ import cli  # one-line errors for bad input (experiments/cli.py)
 
 from mbalchemy import env as aenv
 from mbalchemy import search, train
-from mbalchemy.agents import evaluation
+from mbalchemy.agents import evaluation, sweep
 
 _CHECKPOINT = flags.DEFINE_string("checkpoint", None, "Training workdir of the world model "
                                   "(omit to run only the oracle-model planner and baselines).")
@@ -54,8 +55,13 @@ _HORIZON = flags.DEFINE_enum("horizon", "episode", list(search.SearchConfig.HORI
                              "Where the lookahead ends: the episode's end (Algorithm 1) or the "
                              "root's trial's end.")
 _LEAF = flags.DEFINE_enum("leaf_value", "zero", list(search.SearchConfig.LEAF_VALUES),
-                          "Value of a new leaf: zero (Algorithm 1) or cash_in (the return of "
-                          "putting its positive stones into the cauldron now).")
+                          "Value of a new leaf: zero (Algorithm 1), cash_in (the return of "
+                          "putting its positive stones into the cauldron now) or revealed (the "
+                          "rest of the trial's optimum under the chemistry that produced it; "
+                          "Bayes and oracle models).")
+_BACKUP = flags.DEFINE_enum("backup", "mean", list(search.SearchConfig.BACKUPS),
+                            "Backup: mean (Algorithm 1: Q averages the returns) or max (Bellman: "
+                            "Q = r + gamma E[V], V = max(leaf value, Q of the expanded actions)).")
 _ROOT = flags.DEFINE_enum("root_selection", "uct", list(search.SearchConfig.ROOT_SELECTIONS),
                           "Root: uct (Algorithm 1, action drawn from N^(1/T)) or gumbel "
                           "(Gumbel-top-k and sequential halving).")
@@ -85,11 +91,14 @@ def main(argv):
   if len(argv) > 1:
     raise app.UsageError(f"unexpected arguments: {argv[1:]}")
   train.quiet_checkpoint_logs()
-  expansions = parse_expansions(_EXPANSIONS.value)
+  # A sweep continued with other budgets keeps its earlier rows in the table.
+  expansions = sorted(set(parse_expansions(_EXPANSIONS.value))
+                      | set(sweep.saved_expansions(_OUTPUT_DIR.value)))
   config = search.SearchConfig(num_samples=_K.value, discount=_GAMMA.value, c1=_C1.value, c2=_C2.value,
                                temperature=_TEMPERATURE.value, q_transform=_Q_TRANSFORM.value,
                                horizon=_HORIZON.value, leaf_value=_LEAF.value,
-                               root_selection=_ROOT.value, gumbel_actions=_GUMBEL_M.value)
+                               root_selection=_ROOT.value, gumbel_actions=_GUMBEL_M.value,
+                               backup=_BACKUP.value)
   settings = evaluation.settings_for(
       evaluation_set=_EVAL_SET.value, first=_FIRST.value, episodes=_EPISODES.value, level=_LEVEL.value,
       seed=_SEED.value, batch=_BATCH.value, expansions=expansions, checkpoint=_CHECKPOINT.value,

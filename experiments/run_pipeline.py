@@ -47,8 +47,9 @@ _BAYES = flags.DEFINE_bool("bayes_planner", True, "Also plan with the exact Baye
 _HORIZON = flags.DEFINE_enum("horizon", "trial", list(search.SearchConfig.HORIZONS),
                              "Search horizon of every planner row (BUILD.md: the trial's end "
                              "scores higher; `episode` is Algorithm 1).")
-_LEAF = flags.DEFINE_enum("leaf_value", "cash_in", list(search.SearchConfig.LEAF_VALUES),
-                          "Leaf values of every planner row (`zero` is Algorithm 1).")
+_LEAF = flags.DEFINE_enum("leaf_value", "cash_in", ["zero", "cash_in"],
+                          "Leaf values of every planner row (`zero` is Algorithm 1; the learned "
+                          "model has no `revealed` values).")
 _FIRST = flags.DEFINE_integer("first", 50, "Evaluation-set episodes to play.", lower_bound=1,
                               upper_bound=1000)
 _BATCH = flags.DEFINE_integer("batch", 50, "Episodes per lockstep batch.", lower_bound=1)

@@ -39,7 +39,7 @@ _BATCH = flags.DEFINE_integer("batch", 50, "Episodes per lockstep batch.", lower
 _TRIALS = flags.DEFINE_integer("trials", 10, "Trials to add in this run.", lower_bound=0)
 _TUNE = flags.DEFINE_multi_enum("tune", ["c1", "c2", "temperature"],
                                 ["c1", "c2", "temperature", "horizon", "leaf_value",
-                                 "root_selection"], "Hyperparameters to tune; the others stay "
+                                 "root_selection", "backup"], "Hyperparameters to tune; the others stay "
                                 "at --base values.")
 _HORIZON = flags.DEFINE_enum("horizon", "episode", list(SearchConfig.HORIZONS), "Base horizon.")
 _LEAF = flags.DEFINE_enum("leaf_value", "zero", list(SearchConfig.LEAF_VALUES), "Base leaf value.")
@@ -47,8 +47,9 @@ _LEAF = flags.DEFINE_enum("leaf_value", "zero", list(SearchConfig.LEAF_VALUES), 
 PAPER = {"c1": 0.57, "c2": 16.15, "temperature": 0.55}
 
 
-def suggest(trial, tune, base: SearchConfig) -> SearchConfig:
-  """The trial's SearchConfig: the tuned fields from optuna, the others from `base`."""
+def suggest(trial, tune, base: SearchConfig, model: str = "bayes") -> SearchConfig:
+  """The trial's SearchConfig: the tuned fields from optuna, the others from `base`
+  (`model`'s leaf values: the learned model has no "revealed" ones)."""
   values = {}
   if "c1" in tune:
     values["c1"] = trial.suggest_float("c1", 0.01, 10.0, log=True)
@@ -57,8 +58,10 @@ def suggest(trial, tune, base: SearchConfig) -> SearchConfig:
   if "temperature" in tune:
     values["temperature"] = trial.suggest_float("temperature", 0.02, 2.0, log=True)
   for name, choices in (("horizon", SearchConfig.HORIZONS),
-                        ("leaf_value", SearchConfig.LEAF_VALUES),
-                        ("root_selection", SearchConfig.ROOT_SELECTIONS)):
+                        ("leaf_value", [v for v in SearchConfig.LEAF_VALUES
+                                        if model != "learned" or v != "revealed"]),
+                        ("root_selection", SearchConfig.ROOT_SELECTIONS),
+                        ("backup", SearchConfig.BACKUPS)):
     if name in tune:
       values[name] = trial.suggest_categorical(name, list(choices))
   return dataclasses.replace(base, **values)
@@ -133,7 +136,7 @@ def main(argv):
   episodes = tuning.tuning_episodes(_EPISODE_SEED.value, _EPISODES.value)
 
   def objective(trial):
-    config = suggest(trial, _TUNE.value, base)
+    config = suggest(trial, _TUNE.value, base, _MODEL.value)
     result = tuning.score(_MODEL.value, config, _EXPANSIONS.value, episodes, _SEED.value,
                           _BATCH.value)
     trial.set_user_attr("se", result["se"])

@@ -138,6 +138,22 @@ def test_settings_saved_before_a_search_field_existed_still_resume(tmp_path):
     sweep.check_settings(str(tmp_path), other)
 
 
+def test_a_sweep_grows_by_budgets_and_nothing_else(tmp_path):
+  """More budgets on the same episodes add rows: the saved budgets must be among the requested
+  ones, which are then saved; any other difference is still refused."""
+  settings = {"seed": 0, "batch": 2, "expansions": [100, 500]}
+  assert sweep.saved_expansions(str(tmp_path)) == []
+  sweep.check_settings(str(tmp_path), settings)
+  sweep.check_settings(str(tmp_path), dict(settings, expansions=[100, 500, 2500]))
+  assert sweep.saved_expansions(str(tmp_path)) == [100, 500, 2500]
+  with pytest.raises(ValueError, match=r"'expansions': \(\[100, 500, 2500\], \[5000\]\)"):
+    sweep.check_settings(str(tmp_path), dict(settings, expansions=[5000]))
+  with pytest.raises(ValueError, match="'seed'") as error:
+    sweep.check_settings(str(tmp_path), dict(settings, seed=1, expansions=[100, 500, 2500, 5000]))
+  assert "expansions" not in str(error.value)
+  assert sweep.saved_expansions(str(tmp_path)) == [100, 500, 2500]
+
+
 def test_combined_table_names_each_sweeps_rows_and_keeps_one_baseline(tmp_path):
   """Two finished sweeps of one planner under two names: the rows are prefixed with their
   sweep's name, planners come first, and the baseline both hold appears once (the first's)."""

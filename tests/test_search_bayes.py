@@ -337,3 +337,31 @@ def test_resampled_particles_approximate_the_predictive_at_the_first_step():
     for row, p in exact.items():
       approx = probs[(predicted == np.frombuffer(row, np.float32)).all(-1)].sum()
       assert abs(approx - p) < 0.02, (action, approx, p)
+
+
+def test_bayes_model_revealed_values_equal_the_oracles_when_the_chemistry_is_known():
+  """A Bayes model whose posterior is the true chemistry alone gives, for every action, the
+  oracle model's rewards and values (mid-trial, after random steps)."""
+  obs, state = aenv.reset(jax.random.key(8), PARAMS)
+  for a in jax.random.randint(jax.random.key(9), (6,), 0, C.NUM_ACTIONS):
+    obs, state, _, _, _ = aenv.step(None, state, a, PARAMS)
+  bp = _bp()
+  truth = bayes.chemistry_index(bp.hypotheses, state.chemistry)
+  mask = np.zeros(bp.hypotheses.size, bool)
+  mask[truth] = True
+  root = jax.tree.map(lambda x: x[0], B.bayes_root(bp, jax.random.key(1), mask[None], obs[None],
+                                                   state.t[None]))
+  node = lambda payload: S.NodeView(payload=payload, step=state.t, depth=jnp.int32(0),
+                                    ancestor_chance=(), ancestor_mask=jnp.zeros((1,), bool))
+  bayes_expand = _fast(jax.vmap(
+      lambda a: B.bayes_model(PARAMS, True, 0.99).expand(bp, jax.random.key(2), root.context,
+                                                          node(root.payload), a, 2)))
+  oracle_expand = _fast(jax.vmap(
+      lambda a: S.oracle_model(PARAMS, True, 0.99).expand((), jax.random.key(2), (),
+                                                           node(state), a, 2)))
+  actions = jnp.arange(C.NUM_ACTIONS)
+  got, want = bayes_expand(actions), oracle_expand(actions)
+  np.testing.assert_array_equal(got.rewards, want.rewards)
+  np.testing.assert_allclose(got.values, want.values, rtol=1e-6)
+  np.testing.assert_array_equal(got.child_payloads.obs, want.merge_keys)
+  assert np.asarray(want.values).max() > 0

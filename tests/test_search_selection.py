@@ -146,3 +146,13 @@ def test_paper_defaults():
   assert (config.temperature, config.c1, config.c2, config.num_samples,
           config.discount) == (0.55, 0.57, 16.15, 3, 0.99)
   assert config.episode_length == 200
+
+
+def test_best_value_probs_are_uniform_over_the_best_visited_actions():
+  from mbalchemy.search import action_selection as sel
+  visits = jnp.array([3, 0, 5, 1])
+  values = jnp.array([2.0, 9.0, 2.0, 1.0])  # Action 1 is unvisited: its 9 is not a value.
+  np.testing.assert_allclose(sel.best_value_probs(visits, values), [0.5, 0, 0.5, 0])
+  legal = jnp.array([False, True, True, False])
+  np.testing.assert_allclose(sel.best_value_probs(jnp.zeros(4, jnp.int32), values, legal),
+                             [0, 0.5, 0.5, 0])

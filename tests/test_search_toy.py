@@ -65,3 +65,21 @@ def test_root_q_approaches_exact_q(q_transform, tolerance):
     w = np.zeros(3)
     np.add.at(w, t.decision_payload[1 + 4 * c + np.arange(4)], t.chance_weights[c])
     np.testing.assert_array_equal(w, 4 * p[0, a])
+
+
+@pytest.mark.parametrize("steps", [2, 3])
+def test_max_backup_gives_the_exact_q_once_the_tree_is_full(steps):
+  """backup="max" with systematic K = 4 samples (the exact expectation at every chance node):
+  once every node within the horizon is expanded, every root Q equals Q* exactly, where the
+  mean backup is still 0.05 away at 3,000 expansions (above)."""
+  config = S.SearchConfig(num_samples=4, discount=0.9, episode_length=steps, backup="max")
+  exact = S.exact_q_values(_mdp(), steps_left=steps, discount=0.9)[0]
+  root = S.Root(payload=jnp.zeros(4, jnp.int32), step=jnp.zeros(4, jnp.int32), context=())
+  out = _search(_mdp(), jax.random.key(1), root, S.toy_model(3, systematic=True), config, 400)
+  np.testing.assert_allclose(out.root_values, np.broadcast_to(exact, (4, 3)), atol=1e-5)
+  # V of the root is the best Q; of every node, max over its expanded actions (leaf value 0).
+  t = jax.tree.map(lambda x: np.asarray(x[0]), out.tree)
+  np.testing.assert_allclose(t.decision_value[0], exact.max(), atol=1e-5)
+  # The played action is the best Q's, whatever the visits say.
+  np.testing.assert_array_equal(out.action, np.argmax(exact))
+  np.testing.assert_array_equal(out.action_probs, np.eye(3)[[np.argmax(exact)] * 4])

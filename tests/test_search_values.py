@@ -1,5 +1,5 @@
-"""Leaf values (`SearchConfig.leaf_value="cash_in"`): the closed form by hand, and its place in
-the backup of a real search."""
+"""Leaf values (`SearchConfig.leaf_value`): the cash-in closed form by hand and its place in
+the backup of a real search; the models' "revealed" values and where they apply."""
 
 import jax
 import jax.numpy as jnp
@@ -77,3 +77,20 @@ def test_leaf_value_needs_a_model_that_shows_observations():
              1)
   with pytest.raises(ValueError, match="leaf_value='rollout'"):
     S.SearchConfig(leaf_value="rollout")
+
+
+def test_revealed_leaf_values_are_the_models_values_inside_the_horizon():
+  """leaf_value="revealed": a child's leaf value is the model's `Expansion.values` entry, 0 at
+  the horizon, at the depth limit and when terminal; a model without values is refused."""
+  config = S.SearchConfig(leaf_value="revealed", horizon="trial", max_depth=4)
+  assert values.model_value_discount(config) == config.discount
+  assert values.model_value_discount(S.SearchConfig(leaf_value="cash_in")) is None
+  model = S.oracle_model(PARAMS, True)
+  mine = jnp.array([3.0, 5.0, 7.0])
+  leaf = lambda root_step, depth, terminal, v=mine: values.leaf_values(
+      jnp.int32(root_step), jnp.int32(depth), None, jnp.asarray(terminal), model, config, v)
+  np.testing.assert_array_equal(leaf(4, 2, [False, True, False]), [3.0, 0.0, 7.0])
+  np.testing.assert_array_equal(leaf(17, 2, [False] * 3), [0.0] * 3)   # Step 20: the horizon.
+  np.testing.assert_array_equal(leaf(0, 3, [False] * 3), [0.0] * 3)    # Depth 4 = max_depth.
+  with pytest.raises(ValueError, match="revealed"):
+    leaf(4, 2, [False] * 3, None)

@@ -46,6 +46,7 @@ from mbalchemy.search import bayes as bayes_search
 from mbalchemy.search import learned
 from mbalchemy.search import oracle
 from mbalchemy.search import reuse as reuse_lib
+from mbalchemy.search import values as values_lib
 from mbalchemy.search.search import init_trees
 from mbalchemy.search.search import search as run_search
 from mbalchemy.search.tree import Tree
@@ -118,6 +119,10 @@ def learned_planner(net: WorldModel, search_config: SearchConfig = SearchConfig(
     A `Policy` named "learned_planner_{num_expansions}".
   """
   _check(search_config, num_expansions, "learned_planner")
+  if search_config.leaf_value == "revealed":
+    raise ValueError("learned_planner: search_config.leaf_value='revealed' needs the chemistry "
+                     "behind each sample, which the learned model does not have; use 'zero' or "
+                     "'cash_in'.")
   model = learned.learned_model(net, search_config.episode_length, distinct_only)
   capacities = root_capacities(root_buckets)
 
@@ -208,7 +213,8 @@ def bayes_planner(env_params: EnvParams, search_config: SearchConfig = SearchCon
   """
   _check(search_config, num_expansions, "bayes_planner")
   _capacity_check(reuse_subtree, search_config, "bayes_planner")
-  model = bayes_search.bayes_model(env_params, distinct_only)
+  model = bayes_search.bayes_model(env_params, distinct_only,
+                                   values_lib.model_value_discount(search_config))
 
   def fresh_root(params, key, posterior, obs, t):
     return bayes_search.bayes_root(params, key, posterior[None], obs[None], jnp.reshape(t, (1,)),
@@ -288,7 +294,7 @@ def oracle_planner(env_params: EnvParams, search_config: SearchConfig = SearchCo
   """
   _check(search_config, num_expansions, "oracle_planner")
   _capacity_check(reuse_subtree, search_config, "oracle_planner")
-  model = oracle.oracle_model(env_params, distinct_only)
+  model = oracle.oracle_model(env_params, distinct_only, values_lib.model_value_discount(search_config))
 
   def init(params, key, env_params_):
     del params

@@ -56,8 +56,26 @@ def episodes_from_settings(settings: dict):
   return params, jax.device_get(states.chemistry), jax.device_get(states.items)
 
 
+# Settings a sweep may grow: more planner budgets are more rows on the same episodes.
+GROWING = ("expansions",)
+
+
+def saved_expansions(output_dir: str) -> list[int]:
+  """The budgets of the sweep saved in output_dir ([] if none): a rerun that asks for other
+  budgets adds rows beside them (`check_settings`)."""
+  path = os.path.join(output_dir, SETTINGS_FILE)
+  if not os.path.exists(path):
+    return []
+  with open(path) as f:
+    return list(json.load(f).get("expansions") or [])
+
+
 def check_settings(output_dir: str, settings: dict) -> None:
-  """Writes settings.json, or raises ValueError if the directory holds other settings."""
+  """Writes settings.json, or raises ValueError if the directory holds other settings.
+
+  The `GROWING` lists may grow (a sweep continued with more budgets): the saved ones must be
+  part of the requested ones, which are then saved.
+  """
   os.makedirs(output_dir, exist_ok=True)
   path = os.path.join(output_dir, SETTINGS_FILE)
   settings = json.loads(json.dumps(settings))
@@ -67,16 +85,20 @@ def check_settings(output_dir: str, settings: dict) -> None:
     if isinstance(saved.get("search"), dict) and isinstance(settings.get("search"), dict):
       # A search field added after the sweep was saved: the search ran without it then.
       saved["search"] = {**_legacy_search_values(), **saved["search"]}
-    if saved != settings:
-      diff = {k: (saved.get(k), settings.get(k)) for k in set(saved) | set(settings)
-              if saved.get(k) != settings.get(k)}
+    grows = lambda k: (k in GROWING and isinstance(saved.get(k), list)
+                       and isinstance(settings.get(k), list) and set(saved[k]) <= set(settings[k]))
+    diff = {k: (saved.get(k), settings.get(k)) for k in set(saved) | set(settings)
+            if saved.get(k) != settings.get(k) and not grows(k)}
+    if diff:
       raise ValueError(f"{output_dir} holds a sweep with other settings (saved, requested): {diff}; "
                        "use another --output_dir or the same settings")
-  else:  # Atomic: the tasks of a job array may start at once (they write the same file).
-    tmp = f"{path}.{os.getpid()}.tmp"
-    with open(tmp, "w") as f:
-      json.dump(settings, f, indent=1, sort_keys=True)
-    os.replace(tmp, path)
+    if saved == settings:
+      return
+  # Atomic: the tasks of a job array may start at once (they write the same file).
+  tmp = f"{path}.{os.getpid()}.tmp"
+  with open(tmp, "w") as f:
+    json.dump(settings, f, indent=1, sort_keys=True)
+  os.replace(tmp, path)
 
 
 def _legacy_search_values() -> dict:

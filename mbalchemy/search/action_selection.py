@@ -185,3 +185,15 @@ def root_action_probs(visits: chex.Array, temperature: float,
   else:
     uniform = legal.astype(jnp.float32) / jnp.maximum(jnp.sum(legal), 1)
   return jnp.where(total > 0, weights / jnp.where(total > 0, total, 1.0), uniform)
+
+
+def best_value_probs(visits: chex.Array, values: chex.Array,
+                     legal: chex.Array | None = None) -> chex.Array:
+  """Uniform over the visited root actions of highest Q (the played action of a Bellman
+  backup, `SearchConfig.backup="max"`, whose visits do not rank the actions by value); uniform
+  over the `legal` ones if none was visited."""
+  visited = visits > 0
+  best = visited & (values == jnp.max(jnp.where(visited, values, -jnp.inf)))
+  fallback = jnp.ones_like(visited) if legal is None else legal
+  weights = jnp.where(jnp.any(visited), best, fallback).astype(jnp.float32)
+  return weights / jnp.maximum(jnp.sum(weights), 1.0)

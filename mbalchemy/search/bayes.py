@@ -38,6 +38,7 @@ import jax.numpy as jnp
 from mbalchemy import env as aenv
 from mbalchemy.env import actions as env_actions
 from mbalchemy.env import constants as C
+from mbalchemy.env import optimum
 from mbalchemy.model import bayes
 from mbalchemy.search import protocol
 
@@ -171,7 +172,8 @@ def particle_probs(context: Particles, mask: chex.Array) -> chex.Array:
 
 
 @functools.lru_cache(maxsize=None)
-def bayes_model(env_params: aenv.EnvParams, distinct_only: bool = True) -> protocol.SearchModel:
+def bayes_model(env_params: aenv.EnvParams, distinct_only: bool = True,
+                value_discount: float | None = None) -> protocol.SearchModel:
   """A `SearchModel` that samples the exact posterior predictive (particles as above).
 
   Cached: equal arguments give the same object, so jitted searches are reused. Pass
@@ -180,6 +182,10 @@ def bayes_model(env_params: aenv.EnvParams, distinct_only: bool = True) -> proto
   Args:
     env_params: the level's static `EnvParams`.
     distinct_only: restrict the search to `mbalchemy.env.actions.distinct_actions`.
+    value_discount: if given, each expansion also gives each child's value: the optimum of
+      the rest of its trial (`mbalchemy.env.optimum.trial_value`, at this discount) under the
+      particle that produced it, a one-draw estimate of the value of perfect information,
+      for `SearchConfig.leaf_value="revealed"`.
   """
 
   def expand(params: BayesParams, key, context: Particles, node: protocol.NodeView, action,
@@ -193,14 +199,18 @@ def bayes_model(env_params: aenv.EnvParams, distinct_only: bool = True) -> proto
 
     def sample(n, k):
       state = state_under(params, context.index[n], k, obs, node.step)
-      next_obs, _, reward, done, _ = aenv.step(k, state, action, env_params)
+      next_obs, next_state, reward, done, _ = aenv.step(k, state, action, env_params)
       ok = bayes.consistent(context.dips, context.indicators, obs, action, next_obs, start)
-      return next_obs, reward, done, node.payload.mask & pack_mask(ok)
+      value = (jnp.float32(0) if value_discount is None
+               else optimum.trial_value(next_state, value_discount))
+      return next_obs, reward, done, node.payload.mask & pack_mask(ok), value
 
-    next_obs, rewards, done, masks = jax.vmap(sample)(slot, jax.random.split(k_items, num_samples))
+    next_obs, rewards, done, masks, values = jax.vmap(sample)(
+        slot, jax.random.split(k_items, num_samples))
     return protocol.Expansion(child_payloads=BayesNode(obs=next_obs, mask=masks),
                               rewards=rewards.astype(jnp.float32), chance_payload=(),
-                              merge_keys=next_obs, terminal=done)
+                              merge_keys=next_obs, terminal=done,
+                              values=None if value_discount is None else values)
 
   def legal_actions(node: BayesNode):
     return env_actions.distinct_actions(node.obs, env_params.num_actions)

@@ -38,8 +38,11 @@ class SearchConfig:
     trial_length: steps per trial (for `horizon="trial"` and the leaf values).
     leaf_value: the value of a new leaf: "zero" (Algorithm 1) or "cash_in"
       (`mbalchemy.search.values.cash_in_value`: the return of putting the
-      positive stones into the cauldron now; needs a model with `leaf_value`).
-      A leaf at or beyond the horizon is worth 0 either way.
+      positive stones into the cauldron now; needs a model with `observation`)
+      or "revealed" (the model's own value of the sample, `Expansion.values`:
+      the rest of the trial's optimum under the chemistry that produced it;
+      oracle and Bayes models built with `value_discount`). A leaf at or beyond
+      the horizon is worth 0 either way.
     root_selection: "uct" (Algorithm 1: the selection score at the root too,
       and the played action drawn from N^(1/T)) or "gumbel" (Gumbel-top-k and
       sequential halving over the root actions, `mbalchemy.search.gumbel`;
@@ -47,6 +50,14 @@ class SearchConfig:
     gumbel_actions: m, the root actions considered by the Gumbel root.
     gumbel_c_visit, gumbel_c_scale: the constants of sigma(q) (Danihelka et
       al. 2022: 50 and 0.1).
+    backup: "mean" (Algorithm 1: Q is the mean of the returns through the
+      chance node) or "max" (Bellman: Q = r + gamma * the weighted mean over
+      the outcomes of V, V = max(leaf value, Q of the expanded actions); no
+      dilution of a good action's Q by the exploration below it). With "max"
+      the played action is the visited root action of highest Q (ties
+      uniform; the temperature is then unused): visits do not rank actions
+      by value there, and an action that only postpones the best plan by a
+      step can collect the most.
   """
   num_samples: int = 3
   discount: float = 0.99
@@ -65,10 +76,12 @@ class SearchConfig:
   gumbel_actions: int = 16
   gumbel_c_visit: float = 50.0
   gumbel_c_scale: float = 0.1
+  backup: str = "mean"
 
+  BACKUPS = ("mean", "max")
   ROOT_SELECTIONS = ("uct", "gumbel")
   HORIZONS = ("episode", "trial")
-  LEAF_VALUES = ("zero", "cash_in")
+  LEAF_VALUES = ("zero", "cash_in", "revealed")
 
   def __post_init__(self):
     def _check(ok, name, expected):
@@ -94,6 +107,7 @@ class SearchConfig:
            "an int >= 1")
     _check(self.gumbel_c_visit >= 0 and self.gumbel_c_scale > 0, "gumbel_c_scale",
            "c_visit >= 0 and c_scale > 0")
+    _check(self.backup in self.BACKUPS, "backup", f"one of {self.BACKUPS}")
     _check(self.leaf_value in self.LEAF_VALUES, "leaf_value", f"one of {self.LEAF_VALUES}")
     _check(isinstance(self.trial_length, int) and self.trial_length >= 1, "trial_length",
            "an int >= 1")
@@ -102,7 +116,7 @@ class SearchConfig:
   # them; `agents.sweep.check_settings` fills them in): fixed, whatever the defaults become.
   LEGACY_VALUES = {"horizon": "episode", "trial_length": constants.STEPS_PER_TRIAL,
                    "leaf_value": "zero", "root_selection": "uct", "gumbel_actions": 16,
-                   "gumbel_c_visit": 50.0, "gumbel_c_scale": 0.1}
+                   "gumbel_c_visit": 50.0, "gumbel_c_scale": 0.1, "backup": "mean"}
 
   @property
   def path_length(self) -> int:

@@ -19,12 +19,13 @@ import jax.numpy as jnp
 
 from mbalchemy import env as aenv
 from mbalchemy.env import actions as env_actions
+from mbalchemy.env import optimum
 from mbalchemy.search import protocol
 
 
 @functools.lru_cache(maxsize=None)
-def oracle_model(env_params: aenv.EnvParams, distinct_only: bool = False
-                 ) -> protocol.SearchModel:
+def oracle_model(env_params: aenv.EnvParams, distinct_only: bool = False,
+                 value_discount: float | None = None) -> protocol.SearchModel:
   """A `SearchModel` that simulates with `mbalchemy.env.step`.
 
   Cached: equal `env_params` give the same object, so jitted searches are reused.
@@ -34,6 +35,9 @@ def oracle_model(env_params: aenv.EnvParams, distinct_only: bool = False
       to `search`).
     distinct_only: restrict the search to `mbalchemy.env.actions.distinct_actions`
       (no certain no-ops, one potion per colour); False: every action.
+    value_discount: if given, each expansion also gives each child's value, the optimum
+      of the rest of its trial at this discount (`mbalchemy.env.optimum.trial_value`), for
+      `SearchConfig.leaf_value="revealed"` (`search.values.model_value_discount`).
 
   Returns:
     A `SearchModel` with |A| = `env_params.num_actions`, decision payload
@@ -52,9 +56,11 @@ def oracle_model(env_params: aenv.EnvParams, distinct_only: bool = False
       return state, reward, obs, done
 
     states, rewards, obs, done = jax.vmap(sample)(jax.random.split(key, num_samples))
+    values = (None if value_discount is None else
+              jax.vmap(lambda s: optimum.trial_value(s, value_discount))(states))
     return protocol.Expansion(child_payloads=states,
                               rewards=rewards.astype(jnp.float32),
-                              chance_payload=(), merge_keys=obs, terminal=done)
+                              chance_payload=(), merge_keys=obs, terminal=done, values=values)
 
   def legal_actions(state: aenv.EnvState):
     return env_actions.distinct_actions(aenv.observation(state, env_params),

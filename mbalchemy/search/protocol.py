@@ -118,12 +118,17 @@ class Expansion(NamedTuple):
       means no sample is terminal; the horizon (`SearchConfig.episode_length`)
       is enforced by the search either way. A merged group keeps the flag of
       its first sample.
+    values: optional float32 `[K]`: the model's own estimate of each sampled
+      child's value, used as its leaf value under `SearchConfig.leaf_value=
+      "revealed"` (e.g. `mbalchemy.env.optimum.trial_value` under the
+      chemistry that produced the sample). None: the model gives none.
   """
   child_payloads: Payload  # [K, ...]
   rewards: chex.Array  # [K]
   chance_payload: Payload  # [...]
   merge_keys: Any  # [K, ...]
   terminal: chex.Array | None = None  # [K] bool
+  values: chex.Array | None = None  # [K] float32
 
 
 # expand(params, key, root_context, node, action, num_samples) -> Expansion.

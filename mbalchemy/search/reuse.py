@@ -95,6 +95,7 @@ def reroot(tree: Tree, new_root: chex.Array, max_kept: int) -> Tree:
       decision_reward=jnp.where(live_d & ~is_root, take_d(tree.decision_reward), 0.0),
       decision_depth=jnp.where(live_d, take_d(tree.decision_depth) - root_depth, 0),
       decision_terminal=live_d & take_d(tree.decision_terminal),
+      decision_value=jnp.where(live_d, take_d(tree.decision_value), 0.0),
       decision_children=jnp.where(live_d[:, None], children, Tree.UNVISITED),
       decision_legal=jnp.where(live_d[:, None], take_d(tree.decision_legal), True),
       decision_payload=jax.tree.map(take_d, tree.decision_payload),

@@ -71,6 +71,7 @@ class _Path(NamedTuple):
   depth: chex.Array  # [] int32, its depth
   action: chex.Array  # [] int32, a* chosen at `node`
   chance: chex.Array  # [D] int32, chance node taken at each depth
+  decision: chex.Array  # [D] int32, decision node reached below it
   reward: chex.Array  # [D] float32, reward of the decision node reached below
   terminal: chex.Array  # [] bool, `node` is terminal
   done: chex.Array  # [] bool
@@ -120,6 +121,7 @@ def _select(seed: chex.Array, tree: Tree, config: config_lib.SearchConfig,
         depth=jnp.where(descend, p.depth + 1, p.depth),
         action=action,
         chance=jnp.where(write, chance, p.chance),
+        decision=jnp.where(write, child, p.decision),
         reward=jnp.where(write, tree.decision_reward[child], p.reward),
         terminal=terminal,
         done=~descend,
@@ -128,6 +130,7 @@ def _select(seed: chex.Array, tree: Tree, config: config_lib.SearchConfig,
   init = _Path(
       node=jnp.int32(Tree.ROOT_INDEX), depth=jnp.int32(0), action=jnp.int32(0),
       chance=jnp.full((path_len,), Tree.NO_PARENT, jnp.int32),
+      decision=jnp.full((path_len,), Tree.ROOT_INDEX, jnp.int32),
       reward=jnp.zeros((path_len,), jnp.float32),
       terminal=jnp.bool_(False), done=jnp.bool_(False))
   return jax.lax.while_loop(cond, body, init)
@@ -158,8 +161,10 @@ def _check_expansion(tree: Tree, out: protocol.Expansion) -> None:
                     "expected an Expansion.")
   if jnp.shape(out.rewards) != (num_samples,):
     fail("rewards", jnp.shape(out.rewards), (num_samples,))
-  if out.terminal is not None and jnp.shape(out.terminal) != (num_samples,):
-    fail("terminal", jnp.shape(out.terminal), (num_samples,))
+  for name in ("terminal", "values"):
+    got = getattr(out, name)
+    if got is not None and jnp.shape(got) != (num_samples,):
+      fail(name, jnp.shape(got), (num_samples,))
   for leaf in jax.tree.leaves(out.merge_keys):
     if jnp.shape(leaf)[:1] != (num_samples,):
       fail("a merge_keys leaf", jnp.shape(leaf), "[K, ...]")
@@ -206,7 +211,7 @@ def _write_expansion(tree: Tree, index: chex.Array, path: _Path,
   else:
     terminal = jnp.asarray(out.terminal, bool)
   leaf = values_lib.leaf_values(tree.root_step, path.depth, out.child_payloads, terminal,
-                                model, config)
+                                model, config, out.values)
   first_return = mean_reward + config.discount * (
       jnp.sum(weights * leaf) / jnp.maximum(jnp.sum(weights), 1))
 
@@ -226,6 +231,7 @@ def _write_expansion(tree: Tree, index: chex.Array, path: _Path,
       decision_depth=put_block(tree.decision_depth,
                                jnp.where(kept, path.depth + 1, 0)),
       decision_terminal=put_block(tree.decision_terminal, kept & terminal),
+      decision_value=put_block(tree.decision_value, jnp.where(kept, leaf, 0.0)),
       decision_children=tree.decision_children.at[path.node, path.action].set(
           jnp.where(live, index, old_link)),
       decision_legal=put_block(tree.decision_legal, legal),
@@ -287,6 +293,60 @@ def _backup(tree: Tree, index: chex.Array, path: _Path, first_return: chex.Array
       value_max=jnp.maximum(tree.value_max, jnp.max(jnp.where(valid, new_q, -jnp.inf))))
 
 
+def _max_backup(tree: Tree, index: chex.Array, path: _Path, first_return: chex.Array,
+                config: config_lib.SearchConfig) -> Tree:
+  """Bellman backup along the path (`SearchConfig.backup="max"`), as one O(D) pass.
+
+  Every decision node holds V = max(its leaf value, Q of its expanded actions) and every
+  chance node Q = r + gamma * sum_k w_k V_k / sum_k w_k over its children. An expansion only
+  adds a chance node, so V and Q only grow, and going up the path: the new chance node (level
+  L) gets its first return; the decision node above it V <- max(V, Q_L); the chance node above
+  that Q_j += gamma * w (V_new - V_old) / sum(w), w the changed child's weight; and so on to
+  the root. Visits count as in Algorithm 1 (they drive the selection).
+  """
+  path_len = config.path_length
+  levels = jnp.arange(path_len)
+  live = ~path.terminal
+  depth = path.depth
+  chance = jnp.where(levels == depth, jnp.where(live, index, Tree.NO_PARENT), path.chance)
+  chance = jnp.where(levels <= depth, chance, Tree.NO_PARENT)
+
+  def node_at(j):  # The decision node at depth j of the path.
+    return jnp.where(j == 0, Tree.ROOT_INDEX, path.decision[jnp.maximum(j - 1, 0)])
+
+  def cond(carry):
+    return carry[0] >= 0
+
+  def body(carry):
+    j, dv, child, qs, vs = carry
+    c = jnp.maximum(chance[j], 0)
+    w = tree.chance_weights[c].astype(jnp.float32)
+    slot = jnp.clip(child - (1 + c * tree.num_samples), 0, tree.num_samples - 1)
+    q = jnp.where(j == depth, first_return,
+                  tree.chance_value[c] + config.discount * w[slot] * dv / jnp.maximum(w.sum(), 1))
+    node = node_at(j)
+    v_old = tree.decision_value[node]
+    v = jnp.maximum(v_old, q)
+    return j - 1, v - v_old, node, jnp.where(levels == j, q, qs), jnp.where(levels == j, v, vs)
+
+  # A terminal leaf adds nothing: the climb starts above it with no change.
+  start = jnp.where(live, depth, depth - 1)
+  init = (start, jnp.float32(0.0), node_at(depth), jnp.zeros((path_len,), jnp.float32),
+          jnp.zeros((path_len,), jnp.float32))
+  _, _, _, qs, vs = jax.lax.while_loop(cond, body, init)
+  valid = chance != Tree.NO_PARENT
+  target = jnp.where(valid, chance, tree.num_expansions)  # Out of range: dropped.
+  nodes = jax.vmap(node_at)(levels)
+  node_target = jnp.where(levels <= start, nodes, tree.decision_parent.shape[0])
+  visits = tree.chance_visits[jnp.where(valid, chance, 0)]
+  return tree.replace(
+      chance_visits=tree.chance_visits.at[target].set(visits + 1, mode="drop"),
+      chance_value=tree.chance_value.at[target].set(qs, mode="drop"),
+      decision_value=tree.decision_value.at[node_target].set(vs, mode="drop"),
+      value_min=jnp.minimum(tree.value_min, jnp.min(jnp.where(valid, qs, jnp.inf))),
+      value_max=jnp.maximum(tree.value_max, jnp.max(jnp.where(valid, qs, -jnp.inf))))
+
+
 def _search_one(params: Any, key: chex.PRNGKey, root: protocol.Root,
                 model: protocol.SearchModel, config: config_lib.SearchConfig,
                 num_expansions: int, tree: Tree | None = None):
@@ -318,6 +378,8 @@ def _search_one(params: Any, key: chex.PRNGKey, root: protocol.Root,
     return visits, action_selection.normalize_values(visits, values, tree.value_min,
                                                      tree.value_max)
 
+  backup = _max_backup if config.backup == "max" else _backup
+
   def body(i, tree):
     root_action = None
     if gumbel_root:
@@ -330,7 +392,7 @@ def _search_one(params: Any, key: chex.PRNGKey, root: protocol.Root,
                        config.num_samples)
     index = offset + i
     tree, first_return = _write_expansion(tree, index, path, out, model, config)
-    return _backup(tree, index, path, first_return, config)
+    return backup(tree, index, path, first_return, config)
 
   tree = jax.lax.fori_loop(0, num_expansions, body, tree)
   visits, values = tree.action_stats(Tree.ROOT_INDEX)
@@ -339,8 +401,12 @@ def _search_one(params: Any, key: chex.PRNGKey, root: protocol.Root,
                                      config.gumbel_c_visit, config.gumbel_c_scale)
     probs = jax.nn.one_hot(action, model.num_actions, dtype=jnp.float32)
   else:
-    probs = action_selection.root_action_probs(visits, config.temperature,
-                                               tree.decision_legal[Tree.ROOT_INDEX])
+    if config.backup == "max":
+      probs = action_selection.best_value_probs(visits, values,
+                                                tree.decision_legal[Tree.ROOT_INDEX])
+    else:
+      probs = action_selection.root_action_probs(visits, config.temperature,
+                                                 tree.decision_legal[Tree.ROOT_INDEX])
     u = prng.bits_to_uniform(seeds[num_expansions, 0])
     action = action_selection.sample_weighted(probs, u)
   return SearchOutput(action=action, action_probs=probs, root_visits=visits,

@@ -19,7 +19,8 @@ So every index is known from the expansion counter alone: no free lists, no
 counters, and every write of an expansion is an O(1) (or O(K)) slice update.
 Statistics live on chance nodes: `chance_visits[c]` is N^d(a) and
 `chance_value[c]` is Q^d(a) of Algorithm 1 for the pair (d, a) that chance node
-c stands for. Fields are documented for one search; `search` returns a tree
+c stands for (with `SearchConfig.backup="max"`, the Bellman Q instead, and
+`decision_value[d]` the V it is built from). Fields are documented for one search; `search` returns a tree
 with an extra leading batch axis B on every field.
 """
 
@@ -41,6 +42,8 @@ class Tree:
     decision_reward: reward received on entering each decision node.
     decision_depth: number of chance nodes from the root (root: 0).
     decision_terminal: the model marked the node as ending the episode.
+    decision_value: the node's leaf value when it was created (`SearchConfig.
+      leaf_value`); with `backup="max"`, max(that, Q of its expanded actions).
     decision_children: chance node of each (decision node, action).
     decision_legal: which actions the search may select at each decision node
       (`SearchModel.legal_actions`; all True without one).
@@ -64,6 +67,7 @@ class Tree:
   decision_reward: chex.Array  # [Nd] float32
   decision_depth: chex.Array  # [Nd] int32
   decision_terminal: chex.Array  # [Nd] bool
+  decision_value: chex.Array  # [Nd] float32
   decision_children: chex.Array  # [Nd, A] int32, UNVISITED if not expanded
   decision_legal: chex.Array  # [Nd, A] bool
   decision_payload: Any  # [Nd, ...] pytree
@@ -156,6 +160,7 @@ def init_tree(root_payload: Any, root_step: chex.Array, chance_template: Any,
       decision_reward=jnp.zeros((num_decision,), jnp.float32),
       decision_depth=jnp.zeros((num_decision,), jnp.int32),
       decision_terminal=jnp.zeros((num_decision,), bool),
+      decision_value=jnp.zeros((num_decision,), jnp.float32),
       decision_children=jnp.full((num_decision, num_actions), Tree.UNVISITED,
                                  jnp.int32),
       decision_legal=jnp.ones((num_decision, num_actions), bool).at[Tree.ROOT_INDEX].set(
@@ -194,7 +199,7 @@ def bytes_per_expansion(tree: Tree) -> dict[str, int]:
   batch = tree.decision_parent.size // num_decision
   d_payload = per_slot(jax.tree.leaves(tree.decision_payload), num_decision * batch)
   d_book = per_slot([tree.decision_parent, tree.decision_reward,
-                     tree.decision_depth, tree.decision_terminal,
+                     tree.decision_depth, tree.decision_terminal, tree.decision_value,
                      tree.decision_children, tree.decision_legal],
                     num_decision * batch)
   c_payload = per_slot(jax.tree.leaves(tree.chance_payload), num_chance * batch)

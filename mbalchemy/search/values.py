@@ -7,6 +7,13 @@ every stone whose reward indicator says it is worth more than 0 into the cauldro
 first, one per step, while the trial lasts (left-over stones are lost at the trial's end). It is
 a lower bound on the optimal value inside the trial, cheap (no model call), and the same for
 every model that can show the leaf's observation.
+
+`"revealed"` prices a leaf by the value the model itself attaches to it (`Expansion.values`).
+The oracle and Bayes models give `mbalchemy.env.optimum.trial_value` under the chemistry that
+produced the sample: the best return of the rest of the trial if that chemistry were revealed.
+With the oracle model it is the true optimum; with the Bayes model, one draw of it from the
+posterior, whose mean is the value of perfect information (QMDP-like: it over-rates a leaf
+that still has to find the chemistry out, and the tree above the leaf is what pays for that).
 """
 
 from __future__ import annotations
@@ -51,7 +58,13 @@ def cash_in_value(obs, step, discount: float, trial_length: int = C.STEPS_PER_TR
   return jnp.sum(weights * rewards).astype(jnp.float32)
 
 
-def leaf_values(root_step, depth, child_payloads, terminal, model, config):
+def model_value_discount(config) -> float | None:
+  """The discount a model must price its samples at (`oracle_model(value_discount=)`), or
+  None when `config.leaf_value` does not use the model's values."""
+  return config.discount if config.leaf_value == "revealed" else None
+
+
+def leaf_values(root_step, depth, child_payloads, terminal, model, config, model_values=None):
   """float32 [K]: `config.leaf_value` of the K children of a new chance node at `depth`
   (0 at or beyond the horizon, at the depth limit and for terminal children).
 
@@ -60,15 +73,22 @@ def leaf_values(root_step, depth, child_payloads, terminal, model, config):
     child_payloads: the K children's decision payloads; terminal: bool [K].
     model: the `SearchModel` (its `observation` shows a payload's observation).
     config: the `SearchConfig`.
+    model_values: the expansion's `values` (float32 [K] or None).
   """
   if config.leaf_value == "zero":
     return jnp.zeros(terminal.shape, jnp.float32)
+  step = root_step + depth + 1
+  beyond = ((step >= config.horizon_end(root_step)) | (depth + 1 >= config.path_length)
+            | terminal)
+  if config.leaf_value == "revealed":
+    if model_values is None:
+      raise ValueError("SearchConfig.leaf_value='revealed' needs a model whose expansions give "
+                       "`values` (oracle_model / bayes_model built with value_discount=); this "
+                       "one gives none.")
+    return jnp.where(beyond, 0.0, jnp.asarray(model_values, jnp.float32))
   if model.observation is None:
     raise ValueError(f"SearchConfig.leaf_value={config.leaf_value!r} needs a SearchModel with "
                      "an `observation` function; this model has none.")
-  step = root_step + depth + 1
   obs = jax.vmap(model.observation)(child_payloads)
   values = jax.vmap(lambda o: cash_in_value(o, step, config.discount, config.trial_length))(obs)
-  beyond = ((step >= config.horizon_end(root_step)) | (depth + 1 >= config.path_length)
-            | terminal)
   return jnp.where(beyond, 0.0, values)
