@@ -155,23 +155,27 @@ def test_a_sweep_grows_by_budgets_and_nothing_else(tmp_path):
 
 
 def test_combined_table_names_each_sweeps_rows_and_keeps_one_baseline(tmp_path):
-  """Two finished sweeps of one planner under two names: the rows are prefixed with their
-  sweep's name, planners come first, and the baseline both hold appears once (the first's)."""
-  def fake(path, mean):
+  """Finished sweeps of one planner under two names: the rows are prefixed with their sweep's
+  name, planners come first (by curve, then budget: a curve may join two sweeps), and the
+  baseline they all hold appears once (the first's)."""
+  def fake(path, mean, e=100):
     row = lambda kind, label, e=None: {"kind": kind, "label": label, "expansions": e,
                                        "mean": mean, "se": 1.0, "n": 4, "wall_s": 1.0,
                                        "series": "Bayes-model planner" if e else None}
     os.makedirs(path)
     with open(os.path.join(path, "results.json"), "w") as f:
       json.dump({"settings": {"seed": 0}, "rows": {
-          "bayes_planner_100": row("bayes_planner", "Bayes-model planner (# expansions 100)", 100),
+          f"bayes_planner_{e}": row("bayes_planner", f"Bayes-model planner (# expansions {e})", e),
           "random_heuristic": row("baseline", "Random heuristic")}}, f)
   fake(str(tmp_path / "a"), 10.0)
   fake(str(tmp_path / "b"), 20.0)
+  fake(str(tmp_path / "c"), 30.0, e=50)
   rows = evaluation.write_combined(str(tmp_path / "out"), {"a/": str(tmp_path / "a"),
-                                                            "b/": str(tmp_path / "b")},
-                                   "caption", {"a/": "as printed", "b/": "ours"})
-  assert list(rows) == ["a/bayes_planner_100", "b/bayes_planner_100", "a/random_heuristic"]
+                                                            "b/": str(tmp_path / "b"),
+                                                            "c/": str(tmp_path / "c")},
+                                   "caption", {"a/": "as printed", "b/": "ours", "c/": "ours"})
+  assert list(rows) == ["a/bayes_planner_100", "c/bayes_planner_50", "b/bayes_planner_100",
+                        "a/random_heuristic"]
   assert rows["b/bayes_planner_100"]["label"] == "ours: Bayes-model planner (# expansions 100)"
   assert rows["a/random_heuristic"]["mean"] == 10.0
   md = (tmp_path / "out" / "results.md").read_text()

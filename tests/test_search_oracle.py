@@ -108,8 +108,9 @@ def test_bytes_per_node():
   sizes = S.bytes_per_expansion(out.tree)
   env_state = sum(x[0].size * x.dtype.itemsize for x in jax.tree.leaves(states))
   assert sizes["decision_payload"] == env_state  # 695 bytes at the time of writing.
-  # Bookkeeping: parent, reward, depth (4 each), terminal (1), children (4 * 40), legal (40).
-  assert sizes["decision_node"] == env_state + 13 + 5 * aenv.NUM_ACTIONS
+  # Bookkeeping: parent, reward, depth, value (4 each), terminal (1), children (4 * 40),
+  # legal (40).
+  assert sizes["decision_node"] == env_state + 17 + 5 * aenv.NUM_ACTIONS
   # parent, action, visits, value, reward (4 each) and K = 3 weights (4 each).
   assert sizes["chance_payload"] == 0 and sizes["chance_node"] == 32
   assert sizes["per_expansion"] == 32 + 3 * sizes["decision_node"]

@@ -125,8 +125,8 @@ def write_combined(output_dir: str, parts: dict[str, str], caption: str,
     caption: the table's caption (episodes, seed, which model is which).
     series_names: optional {key prefix: name}: that sweep's planner rows' labels and plot
       curves start with `name` (several sweeps of one planner, e.g. the algorithm as
-      printed and with other search settings). Planner rows come first, then one copy of
-      each baseline (the first sweep's).
+      printed and with other search settings). Planner rows come first, by curve and then
+      by budget, then one copy of each baseline (the first sweep's).
 
   Returns:
     {row key: row} as written to results.json.
@@ -145,7 +145,11 @@ def write_combined(output_dir: str, parts: dict[str, str], caption: str,
         row = dict(row, series=f"{series_names[prefix]}: {row.get('series') or row['kind']}",
                    label=f"{series_names[prefix]}: {row['label']}")
       rows[prefix + name] = row
-  rows = dict(sorted(rows.items(), key=lambda kv: kv[1].get("kind") == "baseline"))
+  # Planner rows by curve (in the order the curves first appear), then by budget; baselines last.
+  curves = list(dict.fromkeys(r.get("series") or r["kind"] for r in rows.values()))
+  rows = dict(sorted(rows.items(), key=lambda kv: (
+      kv[1].get("kind") == "baseline", curves.index(kv[1].get("series") or kv[1]["kind"]),
+      kv[1].get("expansions") or 0)))
   os.makedirs(output_dir, exist_ok=True)
   with open(os.path.join(output_dir, "results.json"), "w") as f:
     json.dump({"settings": settings, "rows": rows}, f, indent=1)

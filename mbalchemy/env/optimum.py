@@ -161,7 +161,7 @@ def allocate(chemistry, stones, potions, stone_exists=None, potion_exists=None,
     stones: int32[3] latent vertices; potions: int32[12] latent potion types.
     stone_exists, potion_exists: bool[3], bool[12] (None: all present, a fresh trial).
     options: None: exact (every group). k: each stone keeps only its k best groups by value,
-      then fewest potions ("stay" among them), and the k^3 triples are enumerated: ~30x
+      then fewest potions ("stay" among them), and the k^3 triples are enumerated: ~20x
       cheaper at k = 6, and the optimum whenever it uses such groups (inside a search, where
       it prices every leaf).
   """
