@@ -294,7 +294,8 @@ def oracle_planner(env_params: EnvParams, search_config: SearchConfig = SearchCo
   """
   _check(search_config, num_expansions, "oracle_planner")
   _capacity_check(reuse_subtree, search_config, "oracle_planner")
-  model = oracle.oracle_model(env_params, distinct_only, values_lib.model_value_discount(search_config))
+  model = oracle.oracle_model(env_params, distinct_only,
+                              values_lib.model_value_discount(search_config))
 
   def init(params, key, env_params_):
     del params
