@@ -3,6 +3,10 @@
   pip install -e '.[tune]'
   python experiments/tune_search.py --study_dir=results/tune_bayes_1250 --model=bayes \
       --expansions=1250 --episodes=50 --trials=20
+  # C1 and C2 only, with T = 0, the trial horizon and revealed leaf values held fixed:
+  python experiments/tune_search.py --study_dir=results/tune_bayes_500 --model=bayes \
+      --expansions=500 --tune=c1 --tune=c2 --temperature=0 --horizon=trial \
+      --leaf_value=revealed --trials=20
 
 The objective is the mean return of the planner on --episodes episodes drawn from the level's
 prior with --episode_seed, none of whose chemistries is in the evaluation set
@@ -43,6 +47,10 @@ _TUNE = flags.DEFINE_multi_enum("tune", ["c1", "c2", "temperature"],
                                 "at --base values.")
 _HORIZON = flags.DEFINE_enum("horizon", "episode", list(SearchConfig.HORIZONS), "Base horizon.")
 _LEAF = flags.DEFINE_enum("leaf_value", "zero", list(SearchConfig.LEAF_VALUES), "Base leaf value.")
+_TEMPERATURE = flags.DEFINE_float("temperature", SearchConfig.temperature,
+                                  "Base temperature (0: play the most visited action).",
+                                  lower_bound=0.0)
+_BACKUP = flags.DEFINE_enum("backup", SearchConfig.backup, list(SearchConfig.BACKUPS), "Base backup.")
 
 PAPER = {"c1": 0.57, "c2": 16.15, "temperature": 0.55}
 
@@ -70,7 +78,8 @@ def suggest(trial, tune, base: SearchConfig, model: str = "bayes") -> SearchConf
 def pinned_settings() -> dict:
   return {"model": _MODEL.value, "expansions": _EXPANSIONS.value, "episodes": _EPISODES.value,
           "episode_seed": _EPISODE_SEED.value, "seed": _SEED.value, "tune": sorted(_TUNE.value),
-          "horizon": _HORIZON.value, "leaf_value": _LEAF.value}
+          "horizon": _HORIZON.value, "leaf_value": _LEAF.value,
+          "temperature": _TEMPERATURE.value, "backup": _BACKUP.value}
 
 
 def write_reports(study, study_dir: str) -> dict:
@@ -132,7 +141,8 @@ def main(argv):
     diff = {k: (saved.get(k), settings.get(k)) for k in settings if saved.get(k) != settings[k]}
     raise app.UsageError(f"{study_dir} holds a study with other settings (saved, requested): "
                          f"{diff}; use another --study_dir")
-  base = SearchConfig(horizon=_HORIZON.value, leaf_value=_LEAF.value)
+  base = SearchConfig(horizon=_HORIZON.value, leaf_value=_LEAF.value,
+                      temperature=_TEMPERATURE.value, backup=_BACKUP.value)
   episodes = tuning.tuning_episodes(_EPISODE_SEED.value, _EPISODES.value)
 
   def objective(trial):
@@ -149,7 +159,9 @@ def main(argv):
   best = write_reports(study, study_dir)
   with open(os.path.join(study_dir, "trials.md")) as f:
     print(f.read())
-  flags_ = " ".join(f"--{k}={v}" for k, v in best["params"].items())
+  fixed = {"temperature": _TEMPERATURE.value, "backup": _BACKUP.value}
+  fixed = {k: v for k, v in fixed.items() if k not in best["params"]}
+  flags_ = " ".join(f"--{k}={v}" for k, v in {**fixed, **best["params"]}.items())
   print(f"best: trial {best['trial']}, {best['mean']:.1f} ± {best['se']:.1f} on the tuning "
         f"episodes. On the evaluation set:\n  python experiments/evaluate_planner.py "
         f"--{_MODEL.value}_planner --expansions={_EXPANSIONS.value} --first=100 "

@@ -64,13 +64,20 @@ for n in (1, 4):
   mesh = Mesh(np.asarray(jax.devices()[:n]), ("data",))
   res = sweep.run_rows({tmp!r} + f"/mesh{{n}}", settings, rows, progress=False, mesh=mesh)
   out[n] = {{k: v["trial_returns"].tolist() for k, v in res.items()}}
+  # evaluate_fixed on the mesh: 7 episodes in batches of 5 and 2 (padded to 8 and 4).
+  from mbalchemy import agents
+  from mbalchemy.env import evaluation_set
+  es = evaluation_set.load(first=7)
+  fixed = agents.evaluate_fixed(rows[1].policy, jax.random.key(5), env_params, es.chemistry,
+                                es.items, batch_size=5, mesh=mesh)
+  out[n]["evaluate_fixed"] = np.asarray(fixed.trial_returns).tolist()
 print(json.dumps(out))
 """
 
 
 def test_sweep_on_four_devices_equals_one_device(tmp_path):
   """Episodes split over 4 fake CPU devices (shard_map; chunks padded to a multiple of 4)
-  give the same returns as 1 device."""
+  give the same returns as 1 device, in a sweep and in `evaluate_fixed`."""
   import subprocess
   import sys
   root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -79,8 +86,9 @@ def test_sweep_on_four_devices_equals_one_device(tmp_path):
                         capture_output=True, text=True, env=env, cwd=root)
   assert proc.returncode == 0, proc.stderr[-3000:]
   out = json.loads(proc.stdout.strip().splitlines()[-1])
-  for name in ("learned", "oracle"):
+  for name in ("learned", "oracle", "evaluate_fixed"):
     np.testing.assert_array_equal(out["1"][name], out["4"][name])
+  assert np.shape(out["4"]["evaluate_fixed"]) == (7, 10)
   assert np.asarray(out["1"]["oracle"]).sum() != 0  # the planner collected something
 
 

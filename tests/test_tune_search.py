@@ -32,6 +32,7 @@ def test_study_resumes_and_pins_its_settings(tmp_path):
   best = json.loads((study / "best.json").read_text())
   assert best["settings"]["expansions"] == 2 and set(best["params"]) == {"c1", "c2", "temperature"}
   assert "python experiments/evaluate_planner.py --oracle_planner" in first.stdout
+  assert "--backup=mean" in first.stdout  # Base settings that are not tuned are printed too.
   # Trial 0 is the paper's settings.
   paper = [l for l in rows if l.startswith("| 0 |")][0]
   assert "0.57" in paper and "16.1" in paper and "0.55" in paper

@@ -6,11 +6,12 @@ from mbalchemy.agents.oracle import oracle, trial_plan
 from mbalchemy.agents.planner import (BayesPlannerState, PlannerState, bayes_planner,
                                       learned_planner, oracle_planner)
 from mbalchemy.agents.report import summarize
-from mbalchemy.agents.rollout import EpisodeResults, evaluate_fixed, evaluate_random, rollout
+from mbalchemy.agents.rollout import (EpisodeResults, evaluate_fixed, evaluate_random, rollout,
+                                      rollout_on_mesh)
 
 BASELINES = {p.name: p for p in (uniform_random, random_heuristic, oracle)}
 
 __all__ = [
-    "BASELINES", "BayesPlannerState", "EpisodeResults", "PlannerState", "bayes_planner", "Policy", "learned_planner", "oracle_planner", "evaluate_fixed", "evaluate_random", "oracle",
+    "BASELINES", "BayesPlannerState", "EpisodeResults", "PlannerState", "bayes_planner", "Policy", "learned_planner", "oracle_planner", "evaluate_fixed", "evaluate_random", "rollout_on_mesh", "oracle",
     "random_heuristic", "rollout", "stone_action", "summarize", "trial_plan", "uniform_random",
 ]

@@ -1,7 +1,8 @@
 """Running policies on the simulator: random chemistries or fixed episodes.
 
 `rollout` is one jitted `lax.scan` over the 200 steps of a batch of episodes
-in lockstep (`act` vmapped with the step counter unbatched). The drivers
+in lockstep (`act` vmapped with the step counter unbatched). `rollout_on_mesh`
+splits a batch of any size over the local devices. The drivers
 `evaluate_random` / `evaluate_fixed` split large runs into batches, show a
 progress bar and return per-episode and per-trial returns.
 """
@@ -16,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 import tqdm
 from flax import struct
-from jax.sharding import Mesh, PartitionSpec as P
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from mbalchemy.agents.base import Policy
 from mbalchemy.env import alchemy
@@ -103,21 +104,49 @@ def _play(policy, env_params, policy_params, init_keys, step_keys, states) -> Ep
   return EpisodeResults(trial_returns=trial_returns, actions=actions.T)
 
 
+def local_mesh() -> Mesh:
+  """All local devices on one "data" axis."""
+  return Mesh(np.asarray(jax.devices()), ("data",))
+
+
+def rollout_on_mesh(policy: Policy, key: chex.PRNGKey, states: alchemy.EnvState,
+                    env_params: EnvParams, policy_params=None,
+                    mesh: Mesh | None = None) -> EpisodeResults:
+  """`rollout` of a batch of any size split over `mesh` (default: all local devices).
+
+  The batch is padded to a multiple of the device count with copies of its first episode and
+  the padding is dropped; episode b's keys do not depend on the batch size (`rollout`), so
+  the results equal those of one device. Returns host (numpy) arrays.
+  """
+  mesh = mesh or local_mesh()
+  batch = int(states.t.shape[0])
+  padded = -(-batch // mesh.size) * mesh.size
+  if padded != batch:
+    states = jax.tree.map(lambda x: jnp.concatenate([x, jnp.repeat(x[:1], padded - batch, 0)]),
+                          states)
+  replicated = NamedSharding(mesh, P())
+  states = jax.device_put(states, NamedSharding(mesh, P(mesh.axis_names)))
+  res = rollout(policy, jax.device_put(key, replicated), states, env_params,
+                jax.device_put(policy_params, replicated), mesh=mesh)
+  return jax.tree.map(lambda x: np.asarray(x)[:batch], jax.device_get(res))
+
+
 def _run_batches(policy, key, env_params, make_states, num_episodes, batch_size, progress,
-                 policy_params):
+                 policy_params, mesh):
   results = []
   starts = range(0, num_episodes, batch_size)
   for i, start in enumerate(tqdm.tqdm(starts, desc=policy.name, unit="batch", disable=not progress)):
     n = min(batch_size, num_episodes - start)
-    results.append(jax.device_get(rollout(policy, jax.random.fold_in(key, i), make_states(start, n),
-                                          env_params, policy_params)))
+    results.append(rollout_on_mesh(policy, jax.random.fold_in(key, i), make_states(start, n),
+                                   env_params, policy_params, mesh))
   return jax.tree.map(lambda *x: np.concatenate(x), *results)
 
 
 def evaluate_random(policy: Policy, key: chex.PRNGKey, env_params: EnvParams, num_episodes: int,
                     batch_size: int = 1000, progress: bool = False,
-                    policy_params=None) -> EpisodeResults:
-  """Runs `policy` on `num_episodes` episodes drawn from the level's prior.
+                    policy_params=None, mesh: Mesh | None = None) -> EpisodeResults:
+  """Runs `policy` on `num_episodes` episodes drawn from the level's prior, each batch split
+  over `mesh` (default: all local devices; `rollout_on_mesh`).
 
   Episode i's chemistry and items depend only on (key, i), not on the batch size.
   """
@@ -131,13 +160,14 @@ def evaluate_random(policy: Policy, key: chex.PRNGKey, env_params: EnvParams, nu
     return reset(keys, env_params)[1]
 
   return _run_batches(policy, k_policy, env_params, make_states, num_episodes, batch_size, progress,
-                      policy_params)
+                      policy_params, mesh)
 
 
 def evaluate_fixed(policy: Policy, key: chex.PRNGKey, env_params: EnvParams, chemistry, items,
                    batch_size: int = 1000, progress: bool = False,
-                   policy_params=None) -> EpisodeResults:
-  """Runs `policy` on fixed episodes (batched `Chemistry` and `Items`, e.g. the evaluation set)."""
+                   policy_params=None, mesh: Mesh | None = None) -> EpisodeResults:
+  """Runs `policy` on fixed episodes (batched `Chemistry` and `Items`, e.g. the evaluation set),
+  each batch split over `mesh` (default: all local devices; `rollout_on_mesh`)."""
   num_episodes = int(items.stones.shape[0])
   reset = jax.jit(jax.vmap(alchemy.reset_fixed, in_axes=(0, 0, None)), static_argnums=2)
 
@@ -146,4 +176,4 @@ def evaluate_fixed(policy: Policy, key: chex.PRNGKey, env_params: EnvParams, che
     return reset(take(chemistry), take(items), env_params)[1]
 
   return _run_batches(policy, key, env_params, make_states, num_episodes, batch_size, progress,
-                      policy_params)
+                      policy_params, mesh)

@@ -30,7 +30,7 @@ import tqdm
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from mbalchemy import env as aenv
-from mbalchemy.agents.rollout import rollout
+from mbalchemy.agents.rollout import local_mesh, rollout_on_mesh
 from mbalchemy.agents.base import Policy
 from mbalchemy.agents.report import summarize
 from mbalchemy.env import evaluation_set
@@ -135,11 +135,7 @@ def run_rows(output_dir: str, settings: dict, rows: list[Row], *, progress: bool
   check_settings(output_dir, settings)
   env_params, chemistry, items = episodes_from_settings(settings)
   n, batch = int(items.stones.shape[0]), settings["batch"]
-  mesh = mesh or Mesh(np.asarray(jax.devices()), ("data",))
-  # Chunks are padded to a multiple of the device count; the padding is dropped. Episode
-  # b's keys do not depend on the padded size (`rollout`), so neither do the results.
-  padded_batch = -(-batch // mesh.size) * mesh.size
-  sharding = NamedSharding(mesh, P(mesh.axis_names))
+  mesh = mesh or local_mesh()
   replicated = NamedSharding(mesh, P())
   reset = jax.jit(jax.vmap(aenv.reset_fixed, in_axes=(0, 0, None)), static_argnums=2)
   computed, results, index = 0, {}, -1
@@ -164,19 +160,13 @@ def run_rows(output_dir: str, settings: dict, rows: list[Row], *, progress: bool
           return results
         stop = min(start + batch, n)
         take = lambda tree: jax.tree.map(lambda x: np.asarray(x)[start:stop], tree)
-        chem, its = take(chemistry), take(items)
-        pad = padded_batch - (stop - start)
-        if pad:
-          chem, its = (jax.tree.map(lambda x: np.concatenate([x, x[:1].repeat(pad, 0)]), t)
-                       for t in (chem, its))
-        states = jax.device_put(reset(chem, its, env_params)[1], sharding)
+        states = reset(take(chemistry), take(items), env_params)[1]
         key = jax.random.fold_in(jax.random.fold_in(jax.random.key(settings["seed"]),
                                                     zlib.crc32(row.name.encode())), start)
         t0 = time.perf_counter()
-        res = jax.device_get(rollout(row.policy, jax.device_put(key, replicated), states,
-                                     env_params, policy_params,
-                                     mesh=mesh))
-        chunk = {"start": start, "trial_returns": np.asarray(res.trial_returns)[:stop - start].tolist(),
+        # Padded to a multiple of the device count and unpadded (`rollout_on_mesh`).
+        res = rollout_on_mesh(row.policy, key, states, env_params, policy_params, mesh)
+        chunk = {"start": start, "trial_returns": res.trial_returns.tolist(),
                  "wall_s": time.perf_counter() - t0}
         os.makedirs(os.path.dirname(path), exist_ok=True)
         with open(path + ".tmp", "w") as f:
