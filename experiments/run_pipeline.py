@@ -20,6 +20,7 @@ training from its last checkpoint and each evaluation from its last finished chu
 
 from __future__ import annotations
 
+import json
 import os
 import time
 
@@ -70,6 +71,25 @@ def _search_config():
   return search.SearchConfig(horizon=_HORIZON.value, leaf_value=_LEAF.value)
 
 
+def _validation(net, params, spec, step, config, model_dir) -> dict:
+  """The model's validation entropy by part, computed once per checkpoint step and episode
+  settings (kept in <model_dir>/validation.json, so a rerun does not recompute it)."""
+  path = os.path.join(model_dir, "validation.json")
+  key = {"step": int(step), "episodes": config.train.eval_episodes,
+         "batch": config.train.eval_batch_size, "seed": spec.seed, "level": spec.level}
+  if os.path.exists(path):
+    with open(path) as f:
+      saved = json.load(f)
+    if saved.get("key") == key:
+      return saved["entropy"]
+  val = train.evaluate(net, params, spec, config.train.eval_episodes, config.train.eval_batch_size)
+  entropy = {k: float(val[k]) for k in train.losses.PARTS}
+  with open(path + ".tmp", "w") as f:
+    json.dump({"key": key, "entropy": entropy}, f, indent=1)
+  os.replace(path + ".tmp", path)
+  return entropy
+
+
 def _evaluate(out_dir, checkpoint, step, expansions, rows):
   bayes = [r.meta["capacity"] for r in rows if r.meta.get("kind") == "bayes_planner"]
   settings = evaluation.settings_for(
@@ -106,7 +126,7 @@ def main(argv):
         f"{config.train.num_steps} steps) in {model_dir}")
   train.train(config, model_dir)
   net, params, step = train.restore_params(model_dir)
-  val = train.evaluate(net, params, spec, config.train.eval_episodes, config.train.eval_batch_size)
+  val = _validation(net, params, spec, step, config, model_dir)
   print("      validation entropy (nats/step): " + ", ".join(f"{k} {val[k]:.3f}" for k in train.losses.PARTS)
         + "  (paper: total 1.31, chemistry 0.066)")
 

@@ -17,6 +17,22 @@ L_EVAL = "perceptual_mapping_randomized_with_random_bottleneck"
 L_ROT = "perceptual_mapping_randomized_with_rotation_and_random_bottleneck"
 
 
+def pytest_collection_modifyitems(config, items):
+  """Tests marked slow run first (order otherwise kept): pytest-xdist hands out the rest, all
+  short, as workers free up, so the workers finish together."""
+  del config
+  items.sort(key=lambda item: item.get_closest_marker("slow") is None)
+
+
+def fast_compile_env(**overrides) -> dict:
+  """`os.environ` for a subprocess that runs a binary on a few episodes, whose time goes to
+  compiling: XLA's backend optimisations off (the run ~20 % shorter here). For tests that check
+  the plumbing, or compare runs made under the same flags, never figures made under others."""
+  env = dict(os.environ, **overrides)
+  env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
+  return env
+
+
 def load_fixture(name: str) -> dict:
   path = os.path.join(FIXTURES, name)
   if not os.path.exists(path):

@@ -62,6 +62,7 @@ def _states(num):
   return _reset(jax.random.split(jax.random.key(4), num), ENV)[1]
 
 
+@pytest.mark.slow
 def test_learned_planner_plays_episodes_on_the_real_history():
   """Two whole episodes. After the last `act` (t = 199) the agent's cache holds tokens
   0..198 = (o_i, r_i, a_i) of the real trajectory (r_0 = 0), equal to one full
@@ -171,6 +172,7 @@ def test_oracle_planner_beats_uniform_random():
   assert (res.returns <= es.search_oracle.sum(-1)).all()  # The exact oracle is an upper bound.
 
 
+@pytest.mark.slow
 def test_bayes_planner_keeps_the_exact_posterior_of_the_real_history():
   """Two whole episodes with the Bayes-model planner (8 expansions): after the last act its
   posterior mask is the support of `bayes.episode_nll`'s posterior on the real o_0..o_199,

@@ -64,17 +64,18 @@ for n in (1, 4):
   mesh = Mesh(np.asarray(jax.devices()[:n]), ("data",))
   res = sweep.run_rows({tmp!r} + f"/mesh{{n}}", settings, rows, progress=False, mesh=mesh)
   out[n] = {{k: v["trial_returns"].tolist() for k, v in res.items()}}
-  # evaluate_fixed on the mesh: 7 episodes in batches of 5 and 2 (padded to 8 and 4).
+  # evaluate_fixed on the mesh, in batches of 6 and 2 as the sweep's (no new compilation).
   from mbalchemy import agents
   from mbalchemy.env import evaluation_set
-  es = evaluation_set.load(first=7)
+  es = evaluation_set.load(first=8)
   fixed = agents.evaluate_fixed(rows[1].policy, jax.random.key(5), env_params, es.chemistry,
-                                es.items, batch_size=5, mesh=mesh)
+                                es.items, batch_size=6, mesh=mesh)
   out[n]["evaluate_fixed"] = np.asarray(fixed.trial_returns).tolist()
 print(json.dumps(out))
 """
 
 
+@pytest.mark.slow
 def test_sweep_on_four_devices_equals_one_device(tmp_path):
   """Episodes split over 4 fake CPU devices (shard_map; chunks padded to a multiple of 4)
   give the same returns as 1 device, in a sweep and in `evaluate_fixed`."""
@@ -88,23 +89,25 @@ def test_sweep_on_four_devices_equals_one_device(tmp_path):
   out = json.loads(proc.stdout.strip().splitlines()[-1])
   for name in ("learned", "oracle", "evaluate_fixed"):
     np.testing.assert_array_equal(out["1"][name], out["4"][name])
-  assert np.shape(out["4"]["evaluate_fixed"]) == (7, 10)
+  assert np.shape(out["4"]["evaluate_fixed"]) == (8, 10)
   assert np.asarray(out["1"]["oracle"]).sum() != 0  # the planner collected something
 
 
+@pytest.mark.slow
 def test_two_processes_of_a_job_array_equal_one_process(tmp_path):
   """`evaluate_planner.py --task_index=i --num_tasks=2` run as two concurrent processes into one
   directory computes each chunk once (task i: chunks i, i + 2, ...) and the table equals one
   process's; a task that still misses the other's chunks writes no table."""
   import subprocess
   import sys
-  from tests.conftest import ROOT
+  from tests.conftest import ROOT, fast_compile_env
   binary = os.path.join(ROOT, "experiments", "evaluate_planner.py")
   common = ["--nooracle_planner", "--evaluation_set", "--first=6", "--batch=2", "--seed=3"]
 
   def launch(out, *extra):
     return subprocess.Popen([sys.executable, binary, *common, f"--output_dir={out}", *extra],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
+                            env=fast_compile_env())
 
   one = launch(tmp_path / "one")
   tasks = [launch(tmp_path / "split", f"--task_index={i}", "--num_tasks=2") for i in range(2)]

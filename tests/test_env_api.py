@@ -121,6 +121,7 @@ def test_resample_future_items_keeps_past_and_current_trials():
   assert not np.array_equal(new.items.potions[3:], state.items.potions[3:])
 
 
+@pytest.mark.slow
 def test_auto_reset_wrappers():
   """After the 200th step the observation is a fresh reset; batched == unbatched semantics."""
   batch = 3

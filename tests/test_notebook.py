@@ -4,13 +4,16 @@ import os
 
 import pytest
 
-from tests.conftest import ROOT
+from tests.conftest import ROOT, fast_compile_env
 
 nbformat = pytest.importorskip("nbformat", reason="test extra: pip install -e '.[test]'")
 nbclient = pytest.importorskip("nbclient", reason="test extra: pip install -e '.[test]'")
 
 
-def test_quickstart_notebook_executes():
+@pytest.mark.slow
+def test_quickstart_notebook_executes(monkeypatch):
+  # The kernel inherits this process's environment; it only has to run (`fast_compile_env`).
+  monkeypatch.setenv("XLA_FLAGS", fast_compile_env()["XLA_FLAGS"])
   path = os.path.join(ROOT, "notebooks", "quickstart.ipynb")
   nb = nbformat.read(path, as_version=4)
   client = nbclient.NotebookClient(nb, timeout=600, kernel_name="python3",

@@ -6,9 +6,12 @@ import os
 import subprocess
 import sys
 
-from tests.conftest import ROOT
+import pytest
+
+from tests.conftest import ROOT, fast_compile_env
 
 
+@pytest.mark.slow
 def test_tiny_pipeline_end_to_end(tmp_path):
   """data -> 2 training steps -> the planner with that model and with the committed cpu_icl
   model, the Bayes- and oracle-model planners and the baselines on 2 episodes; one labelled table; a rerun
@@ -18,7 +21,7 @@ def test_tiny_pipeline_end_to_end(tmp_path):
          f"--workdir={workdir}", "--config.train.num_steps=2", "--config.train.eval_episodes=4",
          "--config.train.eval_batch_size=4", "--expansions=4", "--model_expansions=3",
          "--first=2", "--batch=2"]
-  proc = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
+  proc = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env=fast_compile_env())
   assert proc.returncode == 0, proc.stderr[-4000:]
   assert "| method | paper / quoted | ours |" in proc.stdout
   results = json.loads((workdir / "evaluation" / "results.json").read_text())
@@ -35,12 +38,19 @@ def test_tiny_pipeline_end_to_end(tmp_path):
   assert "Bayes-model planner (# expansions 3)" in md
   assert rows["bayes_planner_3"]["capacity"] == 2048
   assert (workdir / "evaluation" / "results.png").exists()
-  # Rerunning resumes (nothing recomputed) and gives the same table.
-  again = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
+  validation = json.loads((workdir / "model" / "validation.json").read_text())
+  assert validation["key"]["step"] == 2 and set(validation["entropy"]) >= {"total", "chemistry"}
+  # Rerunning resumes (nothing recomputed, the validation entropy included) and gives the same
+  # table.
+  (workdir / "model" / "validation.json").write_text(json.dumps(
+      {**validation, "entropy": {**validation["entropy"], "total": 12.345}}))
+  again = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env=fast_compile_env())
   assert again.returncode == 0, again.stderr[-4000:]
+  assert "total 12.345" in again.stdout  # read back, not recomputed
   assert json.loads((workdir / "evaluation" / "results.json").read_text())["rows"] == rows
 
 
+@pytest.mark.slow
 def test_eval_world_model_cli_per_trial_table_json_and_plot(tmp_path):
   """The validation-entropy CLI on the committed `cpu` model: table per trial, JSON, plot."""
   out, png = tmp_path / "eval.json", tmp_path / "by_trial.png"

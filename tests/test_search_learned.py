@@ -282,6 +282,7 @@ print(json.dumps({{k: [np.asarray(getattr(o, k)).tolist() for o in (plain, shard
 """
 
 
+@pytest.mark.slow
 def test_sharded_search_on_four_devices_equals_search():
   """`sharded_search` over 4 fake CPU devices == `search` on one (same key)."""
   import json

@@ -6,6 +6,7 @@ import functools
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from mbalchemy import data
 from mbalchemy import env as aenv
@@ -69,6 +70,7 @@ def _path(tree, b, c):
   return tokens[::-1]
 
 
+@pytest.mark.slow
 def test_tree_tokens_and_tables_equal_the_full_forward():
   """For every chance node: its token's K/V equals that token's in one causal forward over
   (root history + path), and the decision node's packed table equals `sequence_memory` of
@@ -101,6 +103,7 @@ def test_tree_tokens_and_tables_equal_the_full_forward():
   assert len({t.tobytes() for t in nodes}) > 1  # Paths wrote different outcomes.
 
 
+@pytest.mark.slow
 def test_planner_with_memory_tracks_the_real_history():
   """A whole episode with the memory model: the agent's history cache equals `prefill` and
   its table equals `sequence_memory` of the real trajectory."""

@@ -6,6 +6,7 @@ import functools
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from mbalchemy import agents
 from mbalchemy import env as aenv
@@ -114,6 +115,7 @@ def test_continued_search_adds_its_expansions_after_the_subtree():
   assert not bool(unmatched)
 
 
+@pytest.mark.slow
 def test_reusing_planners_play_whole_episodes():
   """Bayes and oracle planners with reuse on 2 evaluation episodes at 20 expansions: valid
   play, and the Bayes planner's posterior is the same exact posterior as without reuse."""

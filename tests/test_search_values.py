@@ -40,6 +40,7 @@ def test_cash_in_value_by_hand():
   assert float(values.cash_in_value(_obs([one, -1.0, third], used=(0, 2)), 3, GAMMA)) == 0.0
 
 
+@pytest.mark.slow
 def test_first_return_is_reward_plus_discounted_leaf_value():
   """One expansion from real roots (steps 0, 7, 19): Q(a) of the expanded action is
   r + gamma * mean_k V(child_k), V the cash-in value of each child's observation, 0 for a

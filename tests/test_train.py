@@ -58,6 +58,7 @@ def _params(state):
   return jax.tree.leaves(jax.device_get(state.params))
 
 
+@pytest.mark.slow
 def test_resume_equals_uninterrupted(tmp_path):
   full = train.train(smoke(), str(tmp_path / "a"), progress=False)
   train.train(smoke(), str(tmp_path / "b"), progress=False, stop_at=2)
@@ -92,6 +93,7 @@ def test_schedule_warmup_stable_decay_by_hand():
     train.learning_rate_schedule(smoke(num_steps=10, warmup_steps=4, decay_steps=8).train)
 
 
+@pytest.mark.slow
 def test_cool_down_added_on_resume_equals_a_run_planned_with_it(tmp_path):
   """A constant-rate run resumed with a cool-down ≡ a run configured with it from the start."""
   planned = train.train(smoke(num_steps=6, decay_steps=2), str(tmp_path / "a"), progress=False)
@@ -106,6 +108,7 @@ def test_cool_down_added_on_resume_equals_a_run_planned_with_it(tmp_path):
   assert open(tmp_path / "b" / "config.json").read() == saved
 
 
+@pytest.mark.slow
 def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(tmp_path):
   c = smoke(num_steps=6, learning_rate=1e30)  # Diverges within a few steps.
   with pytest.raises(train.NonFiniteLossError, match="non-finite loss"):
@@ -117,6 +120,7 @@ def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(tmp_path):
     assert all(np.isfinite(x).all() for x in jax.tree.leaves(params))
 
 
+@pytest.mark.slow
 def test_microbatched_step_equals_whole_batch_step():
   """Gradient accumulation over micro-batches ≡ one whole-batch step (no dropout in smoke)."""
   c = smoke()
@@ -191,6 +195,7 @@ print(json.dumps(out))
 """
 
 
+@pytest.mark.slow
 def test_four_devices_equal_one_device():
   """Data parallelism over 4 fake CPU devices (also with 2 micro-batches) gives the same losses
   and gradients as 1 device."""
@@ -218,6 +223,7 @@ print(json.dumps([len(jax.devices()), float(sum(np.abs(np.asarray(x)).sum()
 """
 
 
+@pytest.mark.slow
 def test_checkpoint_from_four_devices_restores_on_one(tmp_path):
   """A run trained on 4 devices restores its params in a 1-device process (no topology error)."""
   env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
@@ -264,6 +270,7 @@ def test_saved_configs_with_retired_switches_load_or_name_the_commit():
     train.upgrade_saved_config(old)
 
 
+@pytest.mark.slow
 def test_committed_icl_artifact_is_the_cpu_icl_run_and_infers_the_chemistry():
   """artifacts/cpu_world_model_icl is the `cpu_icl` preset's run to its last step, its evaluation
   JSON is the documented one, and on 25 held-out episodes (other than the 200 it was evaluated

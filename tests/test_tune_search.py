@@ -6,9 +6,11 @@ import os
 import subprocess
 import sys
 
+import pytest
+
 from mbalchemy.agents import tuning
 from mbalchemy.env import evaluation_set
-from tests.conftest import ROOT
+from tests.conftest import ROOT, fast_compile_env
 
 
 def test_tuning_episodes_avoid_the_evaluation_chemistries():
@@ -21,11 +23,13 @@ def test_tuning_episodes_avoid_the_evaluation_chemistries():
   assert tuning.chemistry_keys(again) == keys  # A pure function of the seed.
 
 
+@pytest.mark.slow
 def test_study_resumes_and_pins_its_settings(tmp_path):
   study = tmp_path / "study"
   base = [sys.executable, os.path.join(ROOT, "experiments", "tune_search.py"),
           f"--study_dir={study}", "--model=oracle", "--expansions=2", "--episodes=2", "--batch=2"]
-  first = subprocess.run(base + ["--trials=2"], capture_output=True, text=True, cwd=ROOT)
+  first = subprocess.run(base + ["--trials=2"], capture_output=True, text=True, cwd=ROOT,
+                         env=fast_compile_env())
   assert first.returncode == 0, first.stderr[-3000:]
   rows = [l for l in (study / "trials.md").read_text().splitlines()[2:] if l.startswith("|")]
   assert len(rows) == 2 and (study / "history.png").exists()
