@@ -12,6 +12,8 @@ from mbalchemy.agents.rollout import (EpisodeResults, evaluate_fixed, evaluate_r
 BASELINES = {p.name: p for p in (uniform_random, random_heuristic, oracle)}
 
 __all__ = [
-    "BASELINES", "BayesPlannerState", "EpisodeResults", "PlannerState", "bayes_planner", "Policy", "learned_planner", "oracle_planner", "evaluate_fixed", "evaluate_random", "rollout_on_mesh", "oracle",
-    "random_heuristic", "rollout", "stone_action", "summarize", "trial_plan", "uniform_random",
+    "BASELINES", "bayes_planner", "BayesPlannerState", "EpisodeResults", "evaluate_fixed",
+    "evaluate_random", "learned_planner", "oracle", "oracle_planner", "PlannerState", "Policy",
+    "random_heuristic", "rollout", "rollout_on_mesh", "stone_action", "summarize", "trial_plan",
+    "uniform_random",
 ]
