@@ -1,4 +1,4 @@
-"""World-model training configs. Presets: paper | cpu | cpu_icl | smoke.
+"""World-model training configs. Presets: paper | cpu | cpu_icl | cpu_icl_value | smoke.
 
   python experiments/train_world_model.py --config=configs/world_model.py:cpu --workdir=runs/cpu
   ... --config.train.batch_size=64   # any field can be overridden
@@ -6,7 +6,7 @@
 
 import ml_collections
 
-PRESETS = ("paper", "cpu", "cpu_icl", "smoke")
+PRESETS = ("paper", "cpu", "cpu_icl", "cpu_icl_value", "smoke")
 
 
 def get_config(preset: str = "smoke") -> ml_collections.ConfigDict:
@@ -19,7 +19,8 @@ def get_config(preset: str = "smoke") -> ml_collections.ConfigDict:
       backbone="transformer", obs_head="gru+linear", num_layers=3, d_model=256, num_heads=4,
       mlp_dim=256, dropout_rate=0.1, layer_norm="post", action_features=False,
       outcome_memory=False, copy_edit_head=False, head_mlp_dim=512, gru_hidden=32, rnn_layers=3,
-      rnn_dim=512, dtype="float32"))
+      rnn_dim=512, dtype="float32", value_head=False, belief_head=False, value_hidden=256,
+      value_discount=0.99))
   c.data = ml_collections.ConfigDict(dict(
       seed=0, level="perceptual_mapping_randomized_with_random_bottleneck",
       num_episodes=1_000_000, source="generate", files_dir=""))
@@ -30,8 +31,12 @@ def get_config(preset: str = "smoke") -> ml_collections.ConfigDict:
       checkpoint_every=5_000, keep_checkpoints=3,
       # Episodes per gradient-accumulation micro-batch: -1 auto (<= 25 on CPU, where a smaller
       # working set stays in cache; the whole batch on accelerators), 0 whole batch, or a size.
-      microbatch_size=-1))
-  if preset in ("cpu", "cpu_icl"):
+      microbatch_size=-1,
+      # A run that starts from another run's latest parameters (e.g. a trained world model under
+      # new heads), which of them train ("all" | "heads": the value and belief heads alone), and
+      # the heads' loss weight when all train.
+      init_from="", trainable="all", value_weight=1.0))
+  if preset in ("cpu", "cpu_icl", "cpu_icl_value"):
     # About one hour on 2 CPU cores (run with two XLA CPU devices, BUILD.md): the paper's depth
     # and heads (GRU hidden 32) on a narrower Transformer with pre-LN, small batches, a higher
     # learning rate with warmup and a linear cool-down over the last 2,000 steps, and no
@@ -43,12 +48,22 @@ def get_config(preset: str = "smoke") -> ml_collections.ConfigDict:
     c.train.update(batch_size=16, num_steps=6_000, learning_rate=1e-3, warmup_steps=500,
                    decay_steps=2_000, grad_clip=1.0, log_every=50, eval_every=1_000,
                    eval_episodes=200, checkpoint_every=500)
-    if preset == "cpu_icl":
+    if preset in ("cpu_icl", "cpu_icl_value"):
       # cpu + the inputs that make the in-context inference learnable on 2 cores (BUILD.md,
       # session 10): the outcome memory (what each potion colour did to each perceived stone
       # so far, `mbalchemy.model.memory`), the items a_t selects in the token, and the
       # copy-and-edit observation head. Every path supports them, the planner included.
       c.model.update(outcome_memory=True, copy_edit_head=True, action_features=True)
+    if preset == "cpu_icl_value":
+      # The committed cpu_icl model, frozen, under two heads for the search's leaf values: a
+      # value head regressed on the revealed value of every state (`mbalchemy.model.value`,
+      # leaf_value="learned") and a belief head, a learned posterior over the chemistry whose
+      # draws are priced by the exact trial optimum (`mbalchemy.model.belief`, "revealed").
+      c.model.update(value_head=True, belief_head=True)
+      c.train.update(init_from="artifacts/cpu_world_model_icl", trainable="heads",
+                     batch_size=16, num_steps=1_500, learning_rate=1e-3, warmup_steps=100,
+                     decay_steps=500, eval_every=500, checkpoint_every=250,
+                     keep_checkpoints=1)
   elif preset == "smoke":
     # Seconds: for tests and the demo pipeline.
     c.model.update(num_layers=1, d_model=32, num_heads=2, mlp_dim=64, head_mlp_dim=64, gru_hidden=16,

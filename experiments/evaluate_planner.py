@@ -58,7 +58,8 @@ _LEAF = flags.DEFINE_enum("leaf_value", "zero", list(search.SearchConfig.LEAF_VA
                           "Value of a new leaf: zero (Algorithm 1), cash_in (the return of "
                           "putting its positive stones into the cauldron now) or revealed (the "
                           "rest of the trial's optimum under the chemistry that produced it; "
-                          "Bayes and oracle models).")
+                          "Bayes and oracle models) or learned (the learned model's value "
+                          "head's estimate of it; a checkpoint with a value head).")
 _BACKUP = flags.DEFINE_enum("backup", "mean", list(search.SearchConfig.BACKUPS),
                             "Backup: mean (Algorithm 1: Q averages the returns) or max (Bellman: "
                             "Q = r + gamma E[V], V = max(leaf value, Q of the expanded actions)).")

@@ -57,7 +57,7 @@ PAPER = {"c1": 0.57, "c2": 16.15, "temperature": 0.55}
 
 def suggest(trial, tune, base: SearchConfig, model: str = "bayes") -> SearchConfig:
   """The trial's SearchConfig: the tuned fields from optuna, the others from `base`
-  (`model`'s leaf values: the learned model has no "revealed" ones)."""
+  (`model`'s leaf values: the learned model has no "revealed" ones, the others no "learned")."""
   values = {}
   if "c1" in tune:
     values["c1"] = trial.suggest_float("c1", 0.01, 10.0, log=True)
@@ -67,7 +67,7 @@ def suggest(trial, tune, base: SearchConfig, model: str = "bayes") -> SearchConf
     values["temperature"] = trial.suggest_float("temperature", 0.02, 2.0, log=True)
   for name, choices in (("horizon", SearchConfig.HORIZONS),
                         ("leaf_value", [v for v in SearchConfig.LEAF_VALUES
-                                        if model != "learned" or v != "revealed"]),
+                                        if v != ("revealed" if model == "learned" else "learned")]),
                         ("root_selection", SearchConfig.ROOT_SELECTIONS),
                         ("backup", SearchConfig.BACKUPS)):
     if name in tune:

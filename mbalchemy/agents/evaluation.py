@@ -27,7 +27,11 @@ def planner_rows(expansions, search_config, *, checkpoint: str | None, checkpoin
   `model_name`: how the learned-model rows are labelled (e.g. which model it is).
   `bayes_capacity`: particles per search of the Bayes model (None: its default).
   `reuse_subtree`: the Bayes- and oracle-model planners reuse the last search's subtree.
+  With `leaf_value="learned"` (the learned model's value head) the Bayes- and oracle-model
+  rows use "revealed", the value that head estimates the posterior mean of.
   """
+  reference_config = (dataclasses.replace(search_config, leaf_value="revealed")
+                      if search_config.leaf_value == "learned" else search_config)
   from mbalchemy.agents import planner  # Imported lazily: pulls in the model and the search.
   rows = []
   if checkpoint:
@@ -49,14 +53,14 @@ def planner_rows(expansions, search_config, *, checkpoint: str | None, checkpoin
     tables = bayes_search.bayes_params(env_params)
     for e in expansions:
       rows.append(sweep.Row(f"bayes_planner_{e}",
-                            planner.bayes_planner(env_params, search_config, e, distinct_only,
+                            planner.bayes_planner(env_params, reference_config, e, distinct_only,
                                                   capacity, reuse_subtree),
                             tables, {"label": f"Bayes-model planner (# expansions {e:,})",
                                      "expansions": e, "kind": "bayes_planner", "paper_row": True,
                                      "series": "Bayes-model planner", "capacity": capacity}))
   if oracle_planner:
     for e in expansions:
-      rows.append(sweep.Row(f"oracle_planner_{e}", planner.oracle_planner(env_params, search_config, e,
+      rows.append(sweep.Row(f"oracle_planner_{e}", planner.oracle_planner(env_params, reference_config, e,
                                                                       distinct_only, reuse_subtree),
                             None, {"label": f"Oracle-model planner (# expansions {e:,})",
                                    "expansions": e, "kind": "oracle_planner",

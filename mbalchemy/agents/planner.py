@@ -119,11 +119,19 @@ def learned_planner(net: WorldModel, search_config: SearchConfig = SearchConfig(
     A `Policy` named "learned_planner_{num_expansions}".
   """
   _check(search_config, num_expansions, "learned_planner")
-  if search_config.leaf_value == "revealed":
-    raise ValueError("learned_planner: search_config.leaf_value='revealed' needs the chemistry "
-                     "behind each sample, which the learned model does not have; use 'zero' or "
-                     "'cash_in'.")
-  model = learned.learned_model(net, search_config.episode_length, distinct_only)
+  leaf_values = (search_config.leaf_value if search_config.leaf_value in ("learned", "revealed")
+                 else None)
+  head = {"learned": ("value", net.config.value_head),
+          "revealed": ("belief", net.config.belief_head)}.get(leaf_values)
+  if head is not None and not head[1]:
+    raise ValueError(f"learned_planner: search_config.leaf_value={leaf_values!r} needs a world "
+                     f"model with a {head[0]} head (ModelConfig.{head[0]}_head=True, the "
+                     "cpu_icl_value preset); use 'zero' or 'cash_in' without one.")
+  if head is not None and search_config.discount != net.config.value_discount:
+    raise ValueError(f"learned_planner: search_config.discount={search_config.discount} but the "
+                     f"{head[0]} head prices leaves at value_discount={net.config.value_discount}; "
+                     "expected them equal.")
+  model = learned.learned_model(net, search_config.episode_length, distinct_only, leaf_values)
   capacities = root_capacities(root_buckets)
 
   def init(params, key, env_params):

@@ -22,6 +22,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from mbalchemy import env as aenv
+from mbalchemy.env import optimum
 
 TRAIN, VALIDATION = 0, 1
 INFINITE_RANGE = 2**31 - 1
@@ -37,6 +38,10 @@ class Trajectories:
   # diagnostics (e.g. `experiments/diagnose_world_model.py --mode=oracle_input`), never a model
   # input.
   chemistry: Optional[aenv.Chemistry] = None
+  # float32[B, 200] with `generate(..., value_discount=)`: entry t is
+  # `mbalchemy.env.optimum.trial_value` of the state after a_t under the episode's chemistry
+  # (the value head's training target; never a model input), None otherwise.
+  values: Optional[chex.Array] = None
 
   @property
   def batch_size(self) -> int:
@@ -64,8 +69,10 @@ class DatasetSpec:
     return jax.random.fold_in(jax.random.key(self.seed), split)
 
 
-def generate(key: chex.PRNGKey, indices: chex.Array, env_params: aenv.EnvParams) -> Trajectories:
-  """Episodes `indices` (int[B]) of the stream `key` under the uniform random policy."""
+def generate(key: chex.PRNGKey, indices: chex.Array, env_params: aenv.EnvParams,
+             value_discount: float | None = None) -> Trajectories:
+  """Episodes `indices` (int[B]) of the stream `key` under the uniform random policy; with
+  `value_discount`, also the revealed value of every state after a step (`Trajectories.values`)."""
 
   def one(index):
     k_reset, k_act = jax.random.split(jax.random.fold_in(key, index))
@@ -78,13 +85,16 @@ def generate(key: chex.PRNGKey, indices: chex.Array, env_params: aenv.EnvParams)
 
   def body(states, a):
     obs, states, reward, _, _ = vstep(None, states, a, env_params)
-    return states, (obs, reward)
+    if value_discount is None:
+      return states, (obs, reward, ())
+    return states, (obs, reward, jax.vmap(lambda s: optimum.trial_value(s, value_discount))(states))
 
-  _, (obs, rewards) = jax.lax.scan(body, states, actions.T)
+  _, (obs, rewards, values) = jax.lax.scan(body, states, actions.T)
   obs = jnp.concatenate([obs0[:, None], jnp.moveaxis(obs, 0, 1)], axis=1)
   rewards = jnp.concatenate([jnp.zeros((indices.shape[0], 1)), rewards.T], axis=1)
   return Trajectories(obs=obs, rewards=rewards.astype(jnp.float32), actions=actions.astype(jnp.int32),
-                      chemistry=states.chemistry)
+                      chemistry=states.chemistry,
+                      values=None if value_discount is None else values.T.astype(jnp.float32))
 
 
 def train_indices(spec: DatasetSpec, step, batch_size: int) -> chex.Array:
@@ -95,11 +105,15 @@ def train_indices(spec: DatasetSpec, step, batch_size: int) -> chex.Array:
   return jax.random.randint(key, (batch_size,), 0, high)
 
 
-def train_batch(spec: DatasetSpec, step, batch_size: int) -> Trajectories:
+def train_batch(spec: DatasetSpec, step, batch_size: int,
+                value_discount: float | None = None) -> Trajectories:
   """The training batch of step `step` (jit-able; generate on the device)."""
-  return generate(spec.split_key(TRAIN), train_indices(spec, step, batch_size), spec.env_params)
+  return generate(spec.split_key(TRAIN), train_indices(spec, step, batch_size), spec.env_params,
+                  value_discount)
 
 
-def validation_batch(spec: DatasetSpec, start: int, batch_size: int) -> Trajectories:
+def validation_batch(spec: DatasetSpec, start: int, batch_size: int,
+                     value_discount: float | None = None) -> Trajectories:
   """Validation episodes [start, start + batch_size) (a stream disjoint from training)."""
-  return generate(spec.split_key(VALIDATION), start + jnp.arange(batch_size), spec.env_params)
+  return generate(spec.split_key(VALIDATION), start + jnp.arange(batch_size), spec.env_params,
+                  value_discount)

@@ -57,9 +57,12 @@ from mbalchemy.model.inference import (
     prefill,
     sample_next,
     sequence_nll,
+    sequence_nll_and_values,
     step,
 )
 from mbalchemy.model.layers import sinusoidal_positions
+from mbalchemy.model import belief
+from mbalchemy.model import value
 from mbalchemy.model.world_model import WorldModel
 
 __all__ = [
@@ -106,6 +109,7 @@ __all__ = [
     "prefill",
     "sample_next",
     "sequence_nll",
+    "sequence_nll_and_values",
     "sinusoidal_positions",
     "step",
 ]

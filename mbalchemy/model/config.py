@@ -53,6 +53,14 @@ class ModelConfig:
       (with `outcome_memory`) the recorded outcome of that dip for the stone's features and,
       at each stone's reward indicator, the indicator recorded for the features just drawn
       for it; the head then only has to learn what changes (not in the paper).
+    value_head: adds `mbalchemy.model.value.ValueHead`, the estimated value of the rest of the
+      trial if the chemistry were revealed (trained on `optimum.trial_value` targets; the
+      search's `leaf_value="learned"`; not in the paper).
+    belief_head: adds `mbalchemy.model.belief.BeliefHead`, a learned posterior over the
+      chemistry (four factored softmaxes trained on the true chemistry), whose draws give the
+      learned model's leaves their revealed values (`leaf_value="revealed"`; not in the paper).
+    value_hidden: width of the value and belief heads' two hidden layers.
+    value_discount: the discount of its targets (the search's gamma must equal it).
   """
 
   backbone: str = "transformer"
@@ -71,6 +79,10 @@ class ModelConfig:
   action_features: bool = False
   outcome_memory: bool = False
   copy_edit_head: bool = False
+  value_head: bool = False
+  belief_head: bool = False
+  value_hidden: int = 256
+  value_discount: float = 0.99
 
   def __post_init__(self):
     def choice(name, options):
@@ -83,7 +95,7 @@ class ModelConfig:
     choice("layer_norm", LAYER_NORMS)
     choice("dtype", DTYPES)
     for name in ("num_layers", "d_model", "num_heads", "mlp_dim", "rnn_layers", "rnn_dim",
-                 "head_mlp_dim", "gru_hidden"):
+                 "head_mlp_dim", "gru_hidden", "value_hidden"):
       value = getattr(self, name)
       if not isinstance(value, int) or value < 1:
         raise ValueError(f"ModelConfig.{name}={value!r}: expected a positive int")
@@ -92,7 +104,10 @@ class ModelConfig:
                        f"num_heads={self.num_heads}")
     if self.d_model % 2:
       raise ValueError(f"ModelConfig.d_model={self.d_model} must be even (sinusoidal positions)")
-    for name in ("action_features", "outcome_memory", "copy_edit_head"):
+    if not 0.0 <= self.value_discount <= 1.0:
+      raise ValueError(f"ModelConfig.value_discount={self.value_discount!r}: expected in [0, 1]")
+    for name in ("action_features", "outcome_memory", "copy_edit_head", "value_head",
+                 "belief_head"):
       if not isinstance(getattr(self, name), bool):
         raise ValueError(f"ModelConfig.{name}={getattr(self, name)!r}: expected a bool")
     if self.copy_edit_head and self.obs_head == "linear":

@@ -99,6 +99,8 @@ def init_params(model: WorldModel, key: jax.Array):
   """Initial parameters ({'params': ...}) of `model`."""
   o = jnp.zeros((1, _DUMMY_T, enc.OBS_DIM), jnp.int32)
   z = jnp.zeros((1, _DUMMY_T), jnp.int32)
+  if model.config.value_head or model.config.belief_head:  # Module paths fix each init.
+    return model.init(key, o, z, z, o, method=WorldModel.with_values)
   return model.init(key, o, z, z, o)
 
 
@@ -182,6 +184,24 @@ def sequence_nll(model: WorldModel, params, obs, rewards, actions, *,
       params, obs_ids[:, :-1], reward_ids[:, :-1], actions, obs_ids[:, 1:],
       deterministic=dropout_key is None, rngs=_rngs(dropout_key))
   return nll_from_logits(obs_logits, reward_logits, obs_ids[:, 1:], reward_ids[:, 1:])
+
+
+def sequence_nll_and_values(model: WorldModel, params, obs, rewards, actions, *,
+                            dropout_key: Optional[jax.Array] = None, detach_values: bool = False):
+  """`sequence_nll` and the value / belief heads (`ModelConfig.value_head`, `belief_head`) in
+  one forward.
+
+  Returns:
+    (SequenceNLL, heads): `WorldModel.with_values`' dict ("value" float32[B, T]: entry t
+    estimates the revealed value of the state after a_t; "belief": `belief.Factors` of
+    logits); `detach_values` stops their gradients at e_t.
+  """
+  obs_ids, reward_ids, actions = _trajectory_ids(obs, rewards, actions)
+  obs_logits, reward_logits, heads = model.apply(
+      params, obs_ids[:, :-1], reward_ids[:, :-1], actions, obs_ids[:, 1:],
+      deterministic=dropout_key is None, detach_values=detach_values, rngs=_rngs(dropout_key),
+      method=WorldModel.with_values)
+  return nll_from_logits(obs_logits, reward_logits, obs_ids[:, 1:], reward_ids[:, 1:]), heads
 
 
 def _trajectory_ids(obs, rewards, actions):

@@ -20,7 +20,9 @@ Methods (call with `model.apply(params, ..., method=...)`):
   step      one token against an explicit K/V context (Transformer);
   rnn_step  one token against a recurrent state (GRU backbone);
   obs_logits / reward_logits / sample   the heads on given encodings;
-  sequence_memory / head_inputs   the outcome memory of whole sequences, the head's inputs.
+  sequence_memory / head_inputs   the outcome memory of whole sequences, the head's inputs;
+  value / belief / with_values   the value and belief heads (`ModelConfig.value_head`,
+            `belief_head`) on given encodings, and the training forward with them.
 """
 
 from __future__ import annotations
@@ -37,6 +39,8 @@ from mbalchemy.model.config import ModelConfig
 from mbalchemy.model.heads import CopyEditInputs, ObsHead, RewardHead
 from mbalchemy.model.gru import GRULayer
 from mbalchemy.model.layers import LN_EPSILON, Dropout, TransformerLayer, sinusoidal_positions
+from mbalchemy.model.belief import BeliefHead
+from mbalchemy.model.value import ValueHead
 
 
 class WorldModel(nn.Module):
@@ -67,6 +71,10 @@ class WorldModel(nn.Module):
       self.rnn = [GRULayer(c.rnn_dim) for _ in range(c.rnn_layers)]
     self.reward_head = RewardHead(c)
     self.obs_head = ObsHead(c)
+    if c.value_head:
+      self.value_head = ValueHead(c.value_hidden, c.dtype)
+    if c.belief_head:
+      self.belief_head = BeliefHead(c.value_hidden, c.dtype)
 
   # -- inputs -------------------------------------------------------------------------------
 
@@ -295,6 +303,29 @@ class WorldModel(nn.Module):
                        "and a_t (obs_ids=, actions=)")
     return self.head_inputs(obs_ids, actions, memory)
 
+  def value(self, e: jax.Array, next_obs_ids: jax.Array, next_memory, position) -> jax.Array:
+    """The value head (`mbalchemy.model.value`): float32[...] the estimated revealed value of
+    the state after token t, from e_t [..., E], the ids of o_{t+1} [..., 39], with
+    `outcome_memory` the table after o_{t+1} [..., MEMORY_SIZE] (else None) and t + 1."""
+    if not self.config.value_head:
+      raise ValueError("WorldModel.value needs ModelConfig.value_head=True")
+    return self.value_head(e, next_obs_ids, self._next_memory(next_memory), position)
+
+  def belief(self, e: jax.Array, next_obs_ids: jax.Array, next_memory, position):
+    """The belief head (`mbalchemy.model.belief`): `Factors` of logits, the learned posterior
+    over the chemistry after o_{t+1}; inputs as `value`'s."""
+    if not self.config.belief_head:
+      raise ValueError("WorldModel.belief needs ModelConfig.belief_head=True")
+    return self.belief_head(e, next_obs_ids, self._next_memory(next_memory), position)
+
+  def _next_memory(self, next_memory):
+    if not self.config.outcome_memory:
+      return None
+    if next_memory is None:
+      raise ValueError("ModelConfig.outcome_memory=True: the value and belief heads need the "
+                       "memory table after o_{t+1}")
+    return next_memory
+
   def reward_logits(self, e: jax.Array) -> jax.Array:
     """e [..., E] -> logits of r_{t+1}, float32[..., 5]."""
     return self.reward_head(e)
@@ -335,3 +366,35 @@ class WorldModel(nn.Module):
     e, _ = self.encode(obs_ids, reward_ids, actions, deterministic, memory)
     head = self.head_inputs(obs_ids, actions, memory)
     return self.obs_head(e, next_obs_ids, **head), self.reward_head(e)
+
+  def with_values(self, obs_ids, reward_ids, actions, next_obs_ids, deterministic: bool = True,
+                  detach_values: bool = False):
+    """`__call__` plus the value and belief heads for the state after every token.
+
+    Args:
+      obs_ids, reward_ids, actions, next_obs_ids, deterministic: as in `__call__`.
+      detach_values: stop the heads' gradients at e_t (fine-tuning the heads alone on a
+        trained world model).
+
+    Returns:
+      (obs_logits, reward_logits, heads): `heads` holds "value", float32[B, T] (entry t
+      estimates the revealed value of s_{t+1}, `mbalchemy.model.value`) and "belief", the
+      `belief.Factors` of logits [B, T, size] after o_{t+1}, for the heads the model has.
+    """
+    memory = next_memory = None
+    if self.config.outcome_memory:  # Tables after o_0..o_T; a_T (never used) padded.
+      all_obs = jnp.concatenate([obs_ids, next_obs_ids[..., -1:, :]], axis=-2)
+      all_actions = jnp.concatenate([actions, jnp.zeros_like(actions[..., :1])], axis=-1)
+      tables = self.sequence_memory(all_obs, all_actions)
+      memory, next_memory = tables[..., :-1, :], tables[..., 1:, :]
+    e, _ = self.encode(obs_ids, reward_ids, actions, deterministic, memory)
+    head = self.head_inputs(obs_ids, actions, memory)
+    obs_logits, reward_logits = self.obs_head(e, next_obs_ids, **head), self.reward_head(e)
+    head_e = jax.lax.stop_gradient(e) if detach_values else e
+    position = jnp.arange(1, obs_ids.shape[-2] + 1)
+    heads = {}
+    if self.config.value_head:
+      heads["value"] = self.value(head_e, next_obs_ids, next_memory, position)
+    if self.config.belief_head:
+      heads["belief"] = self.belief(head_e, next_obs_ids, next_memory, position)
+    return obs_logits, reward_logits, heads

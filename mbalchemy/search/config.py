@@ -41,7 +41,10 @@ class SearchConfig:
       positive stones into the cauldron now; needs a model with `observation`)
       or "revealed" (the model's own value of the sample, `Expansion.values`:
       the rest of the trial's optimum under the chemistry that produced it;
-      oracle and Bayes models built with `value_discount`). A leaf at or beyond
+      oracle and Bayes models built with `value_discount`; the learned model
+      draws the chemistry from its belief head) or "learned" (the
+      learned model's value head: its estimate of the posterior mean of the
+      revealed value, `learned_model(values=True)`). A leaf at or beyond
       the horizon is worth 0 either way.
     root_selection: "uct" (Algorithm 1: the selection score at the root too,
       and the played action drawn from N^(1/T)) or "gumbel" (Gumbel-top-k and
@@ -81,7 +84,7 @@ class SearchConfig:
   BACKUPS = ("mean", "max")
   ROOT_SELECTIONS = ("uct", "gumbel")
   HORIZONS = ("episode", "trial")
-  LEAF_VALUES = ("zero", "cash_in", "revealed")
+  LEAF_VALUES = ("zero", "cash_in", "revealed", "learned")
 
   def __post_init__(self):
     def _check(ok, name, expected):

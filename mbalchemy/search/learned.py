@@ -41,6 +41,8 @@ import jax.numpy as jnp
 
 from mbalchemy.env import actions as env_actions
 from mbalchemy.env import constants
+from mbalchemy.env import optimum
+from mbalchemy.model import belief as belief_lib
 from mbalchemy.model import encoding as enc
 from mbalchemy.model import inference
 from mbalchemy.model import memory as memory_lib
@@ -250,7 +252,8 @@ def _check_net(net: WorldModel) -> None:
 
 @functools.lru_cache(maxsize=None)
 def learned_model(net: WorldModel, episode_length: int = constants.EPISODE_LENGTH,
-                  distinct_only: bool = False) -> protocol.SearchModel:
+                  distinct_only: bool = False,
+                  leaf_values: str | None = None) -> protocol.SearchModel:
   """A `SearchModel` sampling (o', r') from the Transformer world model `net`.
 
   Cached: equal arguments give the same object, so jitted searches are reused.
@@ -264,6 +267,11 @@ def learned_model(net: WorldModel, episode_length: int = constants.EPISODE_LENGT
     distinct_only: restrict the search to `mbalchemy.env.actions.distinct_actions`
       of each node's (predicted) observation: no certain no-ops, one potion per
       colour. False: all 40 actions (Algorithm 1 as printed).
+    leaf_values: each expansion also gives its K children's values (`Expansion.values`, at
+      the heads' `value_discount`), for the same `SearchConfig.leaf_value`: "learned", the
+      value head's estimate (`ModelConfig.value_head`, `mbalchemy.model.value`); "revealed",
+      the trial optimum under one chemistry drawn per child from the belief head
+      (`ModelConfig.belief_head`, `mbalchemy.model.belief`); None: no values.
 
   Returns:
     A `SearchModel` with |A| = 40, decision payload `Token`, chance payload one
@@ -271,6 +279,15 @@ def learned_model(net: WorldModel, episode_length: int = constants.EPISODE_LENGT
     root context `RootContext`.
   """
   _check_net(net)
+  needs = {None: True, "learned": net.config.value_head, "revealed": net.config.belief_head}
+  if leaf_values not in needs:
+    raise ValueError(f"learned_model: leaf_values={leaf_values!r}; expected None, 'learned' or "
+                     "'revealed'.")
+  if not needs[leaf_values]:
+    raise ValueError(f"learned_model(leaf_values={leaf_values!r}) needs a world model with a "
+                     f"{'value' if leaf_values == 'learned' else 'belief'} head "
+                     "(ModelConfig.value_head / belief_head, e.g. the cpu_icl_value preset).")
+  value_discount = net.config.value_discount
   kv_shape = net.config.token_kv_shape
   kv_dtype = jnp.dtype(net.config.dtype)
 
@@ -290,10 +307,25 @@ def learned_model(net: WorldModel, episode_length: int = constants.EPISODE_LENGT
                             node.ancestor_chance, node.ancestor_mask, node.depth, table)
     obs_ids, reward_ids = inference.sample_next(net, params, key, e, num_samples,
                                                 obs=node.payload.obs, action=action, memory=table)
-    child_memory = None
+    child_table = child_memory = None
     if use_memory:  # Each child's table: this one plus the transition to its observation.
-      child_memory = memory_lib.pack(memory_lib.update_ids(
-          node.payload.memory, node.payload.obs, action, obs_ids, node.step + 1))
+      child_table = memory_lib.update_ids(node.payload.memory, node.payload.obs, action, obs_ids,
+                                          node.step + 1)
+      child_memory = memory_lib.pack(child_table)
+    child_values = None
+    e_k = jnp.broadcast_to(e, (num_samples,) + e.shape)  # Children share e_t, not o_{t+1}.
+    if leaf_values == "learned":
+      child_values = net.apply(params, e_k, obs_ids, child_table, node.step + 1,
+                               method=WorldModel.value)
+    elif leaf_values == "revealed":
+      logits = net.apply(params, e_k, obs_ids, child_table, node.step + 1,
+                         method=WorldModel.belief)
+      keys = jax.random.split(jax.random.fold_in(key, 1), 2 * num_samples)
+      chemistry = jax.vmap(belief_lib.chemistry_of)(jax.vmap(belief_lib.sample)(
+          logits, keys[:num_samples]))
+      states = jax.vmap(belief_lib.state_showing, in_axes=(0, 0, 0, None))(
+          chemistry, keys[num_samples:], enc.decode_obs(obs_ids), node.step + 1)
+      child_values = jax.vmap(lambda s: optimum.trial_value(s, value_discount))(states)
     terminal = jnp.broadcast_to(node.step + 1 >= episode_length, (num_samples,))
     return protocol.Expansion(
         child_payloads=Token(obs=obs_ids.astype(jnp.int8), reward=reward_ids.astype(jnp.int8),
@@ -301,7 +333,7 @@ def learned_model(net: WorldModel, episode_length: int = constants.EPISODE_LENGT
         rewards=enc.decode_reward(reward_ids),
         chance_payload=token_kv.astype(kv_dtype),
         merge_keys=merge_codes(obs_ids, reward_ids),
-        terminal=terminal)
+        terminal=terminal, values=child_values)
 
   def legal_actions(payload: Token):
     return env_actions.distinct_actions(enc.decode_obs(payload.obs))

@@ -8,12 +8,15 @@ first, one per step, while the trial lasts (left-over stones are lost at the tri
 a lower bound on the optimal value inside the trial, cheap (no model call), and the same for
 every model that can show the leaf's observation.
 
-`"revealed"` prices a leaf by the value the model itself attaches to it (`Expansion.values`).
+`"revealed"` and `"learned"` price a leaf by the value the model itself attaches to it
+(`Expansion.values`).
 The oracle and Bayes models give `mbalchemy.env.optimum.trial_value` under the chemistry that
 produced the sample: the best return of the rest of the trial if that chemistry were revealed.
 With the oracle model it is the true optimum; with the Bayes model, one draw of it from the
 posterior, whose mean is the value of perfect information (QMDP-like: it over-rates a leaf
 that still has to find the chemistry out, and the tree above the leaf is what pays for that).
+`"learned"` is the learned model's value head (`mbalchemy.model.value`), trained on the same
+revealed values of uniform-random episodes: an estimate of that posterior mean from the history.
 """
 
 from __future__ import annotations
@@ -80,11 +83,11 @@ def leaf_values(root_step, depth, child_payloads, terminal, model, config, model
   step = root_step + depth + 1
   beyond = ((step >= config.horizon_end(root_step)) | (depth + 1 >= config.path_length)
             | terminal)
-  if config.leaf_value == "revealed":
+  if config.leaf_value in ("revealed", "learned"):
     if model_values is None:
-      raise ValueError("SearchConfig.leaf_value='revealed' needs a model whose expansions give "
-                       "`values` (oracle_model / bayes_model built with value_discount=); this "
-                       "one gives none.")
+      raise ValueError(f"SearchConfig.leaf_value={config.leaf_value!r} needs a model whose "
+                       "expansions give `values` (oracle_model / bayes_model built with "
+                       "value_discount=, learned_model(values=True)); this one gives none.")
     return jnp.where(beyond, 0.0, jnp.asarray(model_values, jnp.float32))
   if model.observation is None:
     raise ValueError(f"SearchConfig.leaf_value={config.leaf_value!r} needs a SearchModel with "

@@ -20,6 +20,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 import tqdm
 from absl import logging
+from flax import traverse_util
 
 from mbalchemy import data
 from mbalchemy import model as wm
@@ -50,13 +51,42 @@ def init_state(net, tx, key) -> state_lib.TrainState:
   return state_lib.TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=tx.init(params))
 
 
-def loss_parts(net, params, batch: data.Trajectories, dropout_key=None):
-  """The training loss (the validation entropy's `total`) and its parts in nats per predicted
-  step (`losses.split_nll`)."""
-  nll = wm.sequence_nll(net, params, batch.obs, batch.rewards, batch.actions,
-                        dropout_key=dropout_key)
-  parts = losses.split_nll(nll.obs, nll.reward)
-  return parts["total"], parts
+def loss_parts(net, params, batch: data.Trajectories, dropout_key=None, train_config=None):
+  """The training loss and its parts.
+
+  Without a value head: the validation entropy's `total`, and its parts in nats per predicted
+  step (`losses.split_nll`). With `ModelConfig.value_head` / `belief_head`, the parts also hold
+  `value_mse` (`losses.value_errors` against `batch.values`) / `belief_ce`
+  (`losses.belief_errors` against `batch.chemistry`): the loss is `total + value_weight *
+  (value_mse + belief_ce)`, or the heads' terms alone with `train.trainable="heads"` (the world
+  model frozen; its entropy parts are then not computed).
+  """
+  c = net.config
+  if not (c.value_head or c.belief_head):
+    nll = wm.sequence_nll(net, params, batch.obs, batch.rewards, batch.actions,
+                          dropout_key=dropout_key)
+    parts = losses.split_nll(nll.obs, nll.reward)
+    return parts["total"], parts
+  if c.value_head and batch.values is None:
+    raise ValueError("ModelConfig.value_head=True: the batch needs value targets "
+                     "(data.generate(..., value_discount=))")
+  if c.belief_head and batch.chemistry is None:
+    raise ValueError("ModelConfig.belief_head=True: the batch needs its chemistries "
+                     "(generated batches carry them)")
+  tc = train_config if train_config is not None else ml_collections.ConfigDict()
+  heads_only = tc.get("trainable", "all") == "heads"
+  nll, heads = wm.sequence_nll_and_values(net, params, batch.obs, batch.rewards, batch.actions,
+                                          dropout_key=dropout_key, detach_values=heads_only)
+  extra = {}
+  if c.value_head:
+    extra["value_mse"] = losses.value_errors(heads["value"], batch.values)[0]
+  if c.belief_head:
+    extra["belief_ce"] = losses.belief_errors(heads["belief"], batch.chemistry)[0]
+  head_loss = sum(extra.values())  # Separate parameters: each head gets only its own term.
+  if heads_only:  # The logits are dead code: XLA drops the observation head.
+    return head_loss, {"total": head_loss, **extra}
+  parts = dict(losses.split_nll(nll.obs, nll.reward), **extra)
+  return parts["total"] + tc.get("value_weight", 1.0) * head_loss, parts
 
 
 # Largest micro-batch (episodes) of the automatic setting on CPU (BUILD.md: paper size, 25 x 10
@@ -88,7 +118,7 @@ def num_microbatches(train_config, num_devices: int = 1) -> int:
   return batch // size
 
 
-def make_update(net, tx, num_microbatches: int = 1):
+def make_update(net, tx, num_microbatches: int = 1, train_config=None):
   """update(state, batch, key) -> (state, metrics): one Adam step on a batch.
 
   With `num_microbatches` = n > 1 the loss and its gradient are accumulated over n
@@ -100,10 +130,10 @@ def make_update(net, tx, num_microbatches: int = 1):
 
   def grads_and_parts(params, batch, dropout_key):
     def loss_fn(params):
-      return loss_parts(net, params, batch, dropout_key)
+      return loss_parts(net, params, batch, dropout_key, train_config)
 
-    (_, parts), grads = jax.value_and_grad(loss_fn, has_aux=True)(params)
-    return grads, parts
+    (loss, parts), grads = jax.value_and_grad(loss_fn, has_aux=True)(params)
+    return grads, dict(parts, loss=loss)
 
   def update(state, batch, key):
     dropout_key = jax.random.fold_in(key, state.step)
@@ -125,7 +155,7 @@ def make_update(net, tx, num_microbatches: int = 1):
                                                           dropout_key))
       total, _ = jax.lax.scan(body, zeros, (jnp.arange(n), micro))
       grads, parts = jax.tree.map(lambda a: a / n, total)
-    loss = parts["total"]
+    loss = parts.pop("loss")
     updates, opt_state = tx.update(grads, state.opt_state, state.params)
     params = jax.tree.map(lambda p, u: p + u, state.params, updates)
     grad_norm = jnp.sqrt(sum(jnp.vdot(g, g) for g in jax.tree.leaves(grads)))
@@ -136,16 +166,18 @@ def make_update(net, tx, num_microbatches: int = 1):
 
 
 def make_train_step(net, tx, spec: data.DatasetSpec, batch_size: int, mesh,
-                    num_microbatches: int = 1):
-  """Jitted step(state, key) that generates its batch on the devices (see `make_update`)."""
+                    num_microbatches: int = 1, train_config=None):
+  """Jitted step(state, key) that generates its batch on the devices (see `make_update`);
+  with a value head, the batch carries its value targets."""
   if batch_size % mesh.size:
     raise ValueError(f"batch_size={batch_size} must be divisible by the {mesh.size} devices")
-  update = make_update(net, tx, num_microbatches)
+  update = make_update(net, tx, num_microbatches, train_config)
   sharded = state_lib.batch_sharded(mesh)
+  value_discount = net.config.value_discount if net.config.value_head else None  # Targets.
 
   def step(state, key):
     indices = jax.lax.with_sharding_constraint(data.train_indices(spec, state.step, batch_size), sharded)
-    batch = data.generate(spec.split_key(data.TRAIN), indices, spec.env_params)
+    batch = data.generate(spec.split_key(data.TRAIN), indices, spec.env_params, value_discount)
     batch = jax.lax.with_sharding_constraint(batch, sharded)
     return update(state, batch, key)
 
@@ -171,13 +203,16 @@ def _compiled_step(config_json: str, mesh):
   net, tx, spec = build(config)
   n = num_microbatches(config.train, mesh.size)
   if config.data.source == "generate":
-    return make_train_step(net, tx, spec, config.train.batch_size, mesh, n)
+    return make_train_step(net, tx, spec, config.train.batch_size, mesh, n, config.train)
   if config.data.source == "files":
+    if net.config.value_head or net.config.belief_head:
+      raise ValueError("model.value_head / belief_head need data.source='generate' (their "
+                       "targets come from the simulator's states, which files do not hold)")
     return make_file_train_step(net, tx, mesh, n)
   raise ValueError(f"config.data.source={config.data.source!r}: expected 'generate' or 'files'")
 
 
-_LOGGED = ("total", "trial_start", "chemistry", "rest", "grad_norm")
+_LOGGED = ("total", "trial_start", "chemistry", "rest", "value_mse", "belief_ce", "grad_norm")
 
 
 def _append_metrics(workdir: str, record: dict) -> None:
@@ -238,6 +273,24 @@ def restore_params(workdir: str, config=None, step: int | None = None):
   return net, restored.params, step
 
 
+def _initialised_from(state, source: str, tx, mesh) -> state_lib.TrainState:
+  """A fresh state whose parameters are those of run `source`'s latest checkpoint wherever it
+  has them (e.g. a trained world model, under a new value head): same names, same shapes."""
+  _, loaded, step = restore_params(source)
+  flat, src = traverse_util.flatten_dict(state.params), traverse_util.flatten_dict(loaded)
+  missing = sorted("/".join(k) for k in src if k not in flat)
+  wrong = sorted("/".join(k) for k in src if k in flat and flat[k].shape != src[k].shape)
+  if missing or wrong:
+    raise ValueError(f"train.init_from={source!r}: its parameters {missing or wrong} are not in "
+                     "this model or have other shapes; expected the same architecture (plus new "
+                     "heads)")
+  params = traverse_util.unflatten_dict({**flat, **src})
+  logging.info("initialised %d of %d parameter arrays from %s (step %d)", len(src), len(flat),
+               source, step)
+  return jax.device_put(state.replace(params=params, opt_state=tx.init(params)),
+                        state_lib.replicated(mesh))
+
+
 def train(config: ml_collections.ConfigDict, workdir: str, *, mesh=None, progress: bool = True,
           stop_at: int | None = None) -> state_lib.TrainState:
   """Trains (or resumes) a world model in `workdir`.
@@ -267,6 +320,8 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, mesh=None, progres
   if mngr.latest_step() is not None:
     state = mngr.restore(mngr.latest_step(), args=ocp.args.StandardRestore(state))
     logging.info("resumed from step %d", int(state.step))
+  elif tc.get("init_from", ""):
+    state = _initialised_from(state, tc.init_from, tx, mesh)
   start = int(state.step)
   if saved_config is not None:
     run_config.check_schedule_history(saved_config, config, start)
@@ -301,7 +356,8 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, mesh=None, progres
       record = {"step": done, "split": "train", "steps_per_s": len(window) / dt,
                 **{k: float(np.mean([m[k] for m in window])) for k in _LOGGED if k in metrics}}
       _append_metrics(workdir, record)
-      bar.set_postfix(loss=f"{record['total']:.3f}", chem=f"{record['chemistry']:.3f}")
+      bar.set_postfix({k: f"{record[k]:.3f}" for k in ("total", "chemistry", "value_mse", "belief_ce")
+                       if k in record})
       window, t0 = [], time.perf_counter()
     if tc.eval_every and (done % tc.eval_every == 0 or done == tc.num_steps):
       ev = evaluate(net, state.params, spec, tc.eval_episodes, tc.eval_batch_size)

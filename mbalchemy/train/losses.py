@@ -18,6 +18,7 @@ a chemistry part that falls from trial to trial, one that does not is flat.
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -81,3 +82,46 @@ def _parts(obs_nll, reward_nll, reduce) -> dict:
   chemistry = reduce(jnp.where(start, 0.0, chem)) * norm
   return {"total": total, "trial_start": trial_start, "chemistry": chemistry,
           "rest": total - trial_start - chemistry}
+
+
+def value_mask(num_steps: int = C.EPISODE_LENGTH) -> np.ndarray:
+  """bool[T]: the value targets that count: every state after a step but the episode's end."""
+  return np.arange(1, num_steps + 1) < C.EPISODE_LENGTH
+
+
+def _masked_mean(per_step):
+  """(mean [], mean by trial [10]) of float[B, T] over the `value_mask`ed steps."""
+  t = per_step.shape[1]
+  mask = jnp.asarray(value_mask(t), jnp.float32)
+  sq = per_step * mask
+  onehot = jnp.asarray(np.eye(C.NUM_TRIALS, dtype=np.float32)[trial_of_prediction(t)])
+  by_trial = (sq.sum(0) @ onehot) / (per_step.shape[0] * (mask @ onehot))
+  return sq.sum() / (per_step.shape[0] * mask.sum()), by_trial
+
+
+def belief_errors(logits, chemistry) -> tuple:
+  """Cross-entropy in nats of the belief head (`mbalchemy.model.belief`) against the true
+  chemistry, summed over its four factors: (mean [], mean by trial [10]) as `value_errors`.
+
+  Args:
+    logits: `belief.Factors` of logits [B, T, size]; chemistry: the episodes' `Chemistry` [B].
+  """
+  from mbalchemy.model import belief  # The model package imports nothing from train.
+  target = jax.tree.map(lambda x: jnp.broadcast_to(x[:, None], logits[0].shape[:2]),
+                        belief.chemistry_factors(chemistry))
+  return _masked_mean(belief.cross_entropy(logits, target))
+
+
+def value_errors(values, targets) -> tuple:
+  """Mean squared error of value estimates (`mbalchemy.model.value`), overall and per trial.
+
+  Args:
+    values, targets: float[B, T]: estimates and `Trajectories.values` of the states after
+      a_0..a_{T-1}.
+
+  Returns:
+    (mse [], mse_by_trial [10]): the mean over the batch and the masked steps (`value_mask`),
+    and the same over the states of each trial (by the trial of s_{t+1}; a trial's first
+    state, its fresh items, counts in that trial).
+  """
+  return _masked_mean(jnp.square(values - targets))

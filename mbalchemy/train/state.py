@@ -6,6 +6,7 @@ import jax
 import numpy as np
 import optax
 from flax import struct
+from flax import traverse_util
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 DATA_AXIS = "data"
@@ -46,13 +47,23 @@ def learning_rate_schedule(config) -> optax.Schedule:
 
 
 def make_optimizer(config) -> optax.GradientTransformation:
-  """Adam (paper: lr 1e-4) on `learning_rate_schedule`, optional global-norm clipping."""
+  """Adam (paper: lr 1e-4) on `learning_rate_schedule`, optional global-norm clipping; with
+  `trainable="heads"` only the value and belief heads' parameters move (the rest get zero updates)."""
   lr = learning_rate_schedule(config)
   parts = []
   if config.get("grad_clip", 0.0):
     parts.append(optax.clip_by_global_norm(config.grad_clip))
   parts.append(optax.adam(lr))
-  return optax.chain(*parts)
+  tx = optax.chain(*parts)
+  trainable = config.get("trainable", "all")
+  if trainable == "all":
+    return tx
+  if trainable != "heads":
+    raise ValueError(f"train.trainable={trainable!r}: expected 'all' or 'heads' (the value and "
+                     "belief heads alone, the rest of the world model frozen)")
+  labels = lambda params: traverse_util.path_aware_map(
+      lambda path, _: "train" if {"value_head", "belief_head"} & set(path) else "frozen", params)
+  return optax.multi_transform({"train": tx, "frozen": optax.set_to_zero()}, labels)
 
 
 def data_mesh(devices=None) -> Mesh:

@@ -20,9 +20,21 @@ def _parts(obs_nll, reward_nll):
 
 @functools.partial(jax.jit, static_argnums=(0, 2, 3, 4))
 def _model_sums(net, params, spec, start, batch_size):
-  batch = data.validation_batch(spec, start, batch_size)
-  nll = wm.sequence_nll(net, params, batch.obs, batch.rewards, batch.actions)
-  return _parts(nll.obs, nll.reward)
+  c = net.config
+  if not (c.value_head or c.belief_head):
+    batch = data.validation_batch(spec, start, batch_size)
+    nll = wm.sequence_nll(net, params, batch.obs, batch.rewards, batch.actions)
+    return _parts(nll.obs, nll.reward)
+  batch = data.validation_batch(spec, start, batch_size,
+                                c.value_discount if c.value_head else None)
+  nll, heads = wm.sequence_nll_and_values(net, params, batch.obs, batch.rewards, batch.actions)
+  total, by_trial = _parts(nll.obs, nll.reward)
+  if c.value_head:
+    total["value_mse"], by_trial["value_mse"] = losses.value_errors(heads["value"], batch.values)
+  if c.belief_head:
+    total["belief_ce"], by_trial["belief_ce"] = losses.belief_errors(heads["belief"],
+                                                                     batch.chemistry)
+  return total, by_trial
 
 
 @functools.partial(jax.jit, static_argnums=(1, 2, 3))
@@ -46,7 +58,9 @@ def evaluate(net, params, spec: data.DatasetSpec, num_episodes: int, batch_size:
 
   Returns:
     {"total", "trial_start", "chemistry", "rest"}: floats (`losses.split_nll`), and
-    "by_trial": the same parts as lists of 10 floats (`losses.split_by_trial`).
+    "by_trial": the same parts as lists of 10 floats (`losses.split_by_trial`). With a value
+    head, also "value_mse" (`losses.value_errors`), with a belief head "belief_ce"
+    (`losses.belief_errors`), in both.
   """
   return _average(lambda s, b: _model_sums(net, params, spec, s, b), num_episodes, batch_size)
 
