@@ -5,9 +5,13 @@ same search with the exact Bayesian model and the oracle model.
   python experiments/bench_search.py --batch_sizes=1,16,64,250 --expansions=100,1250
   python experiments/bench_search.py --nomctx --batch_sizes=16 --expansions=100
   python experiments/bench_search.py --root_capacity=125    # the planner's 4 root buckets
+  python experiments/bench_search.py --checkpoint=artifacts/cpu_world_model_icl --nomctx \
+      --batch_sizes=64 --expansions=1250                   # a trained model beside the Bayes one
 
 For each batch size B (searches in lockstep) and budget E (expansions per
-search), with the paper-size Transformer (random weights), K = 3 and a root
+search), with the paper-size Transformer (random weights; or a trained checkpoint with
+--checkpoint, its outcome memory, heads and --leaf_value included, from the roots of real
+validation histories), K = 3 and a root
 history of --root_length tokens (cache padded to --root_capacity slots). The B
 searches are split over the local devices (`--devices`; on CPU,
 `cpu_devices` makes one device per core), ours and mctx alike:
@@ -77,13 +81,28 @@ _CAPACITY = flags.DEFINE_integer("bayes_capacity", 2048, "Particles of the Bayes
                                  lower_bound=32)
 _REPEATS = flags.DEFINE_integer("repeats", 1, "Timed runs per cell (best kept).", lower_bound=1)
 _DTYPE = flags.DEFINE_enum("dtype", "float32", ["float32", "bfloat16"], "Model dtype.")
+_CHECKPOINT = flags.DEFINE_string("checkpoint", None, "Time this trained world model (a training "
+                                  "workdir) instead of the paper-size one with random weights.")
+_LEAF = flags.DEFINE_enum("leaf_value", "zero", list(S.SearchConfig.LEAF_VALUES),
+                          "Leaf values of every model's search (the learned model: 'learned' and "
+                          "'revealed' need its value / belief head).")
 _DEVICES = flags.DEFINE_integer("devices", None, "Split the B searches over at most this many "
                                 "local devices (default: all; the largest count dividing B).",
                                 lower_bound=1)
 
 
-def _root(net, params, batch, root_length):
-  """Root of B random histories: RootContext (cache of 200) and last (obs, reward)."""
+def _root(net, params, batch, root_length, real=False):
+  """Root of B random histories (`real`: validation episodes of the default level, as a
+  trained model needs): RootContext (cache of 200), last (obs, reward), and the outcome memory
+  after the last observation (None without the switch)."""
+  if real:
+    from mbalchemy import data  # pylint: disable=import-outside-toplevel
+    b = data.validation_batch(data.DatasetSpec(), 0, batch)
+    prefill = jax.jit(functools.partial(wm.prefill, net, max_len=constants.EPISODE_LENGTH))
+    _, cache = prefill(params, b.obs[:, :root_length], b.rewards[:, :root_length],
+                       b.actions[:, :root_length])
+    root = learned.learned_root(cache, b.obs[:, root_length], b.rewards[:, root_length])
+    return root.context, root.payload.obs, root.payload.reward, root.payload.memory
   obs, rew, act = testing.random_batch(0, batch, max(root_length, 1))
   if root_length == 0:
     context = jax.tree.map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape),
@@ -92,7 +111,7 @@ def _root(net, params, batch, root_length):
     prefill = jax.jit(functools.partial(wm.prefill, net, max_len=constants.EPISODE_LENGTH))
     _, cache = prefill(params, obs[:, :root_length], rew[:, :root_length], act[:, :root_length])
     context = jax.jit(learned.root_context)(cache)
-  return context, obs[:, root_length], rew[:, root_length]
+  return context, obs[:, root_length], rew[:, root_length], None
 
 
 def _timed(compiled, args, repeats):
@@ -118,9 +137,11 @@ def mesh_for(batch: int, max_devices: int) -> Mesh:
   return Mesh(np.asarray(jax.local_devices()[:count]), ("data",))
 
 
-def bench_ours(net, params, context, obs, rew, config, num_expansions, repeats, mesh):
-  root = learned.learned_root(context, obs, rew)
-  model = learned.learned_model(net)
+def bench_ours(net, params, context, obs, rew, config, num_expansions, repeats, mesh,
+               memory=None):
+  root = learned.learned_root(context, obs, rew, memory)
+  leaf = config.leaf_value if config.leaf_value in ("learned", "revealed") else None
+  model = learned.learned_model(net, leaf_values=leaf)
   fn = jax.jit(S.sharded_search, static_argnames=("model", "config", "num_expansions", "mesh"))
   args = (params, jax.random.key(0), root)
   compiled = fn.lower(*args, model=model, config=config, num_expansions=num_expansions,
@@ -137,15 +158,17 @@ def bench_simulator_models(name, batch, num_expansions, repeats, mesh, capacity)
   env_params = aenv.make_params()
   obs, states = jax.vmap(aenv.reset, in_axes=(0, None))(
       jax.random.split(jax.random.key(0), batch), env_params)
-  config = S.SearchConfig()
+  leaf = "revealed" if _LEAF.value == "learned" else _LEAF.value
+  config = S.SearchConfig(leaf_value=leaf)
+  discount = S.values.model_value_discount(config)
   if name == "bayes":
     params = S.bayes_params(env_params)
     masks = jax.vmap(lambda o: S.bayes.prior_mask(params, o))(obs)
     root = S.bayes_root(params, jax.random.key(1), masks, obs, jnp.zeros((batch,), jnp.int32),
                         capacity)
-    model = S.bayes_model(env_params)
+    model = S.bayes_model(env_params, True, discount)
   else:
-    params, root, model = (), S.oracle_root(states), S.oracle_model(env_params, True)
+    params, root, model = (), S.oracle_root(states), S.oracle_model(env_params, True, discount)
   fn = jax.jit(S.sharded_search, static_argnames=("model", "config", "num_expansions", "mesh"))
   args = (params, jax.random.key(0), root)
   compiled = fn.lower(*args, model=model, config=config, num_expansions=num_expansions,
@@ -278,12 +301,21 @@ def main(argv):
                          f"{_ROOT_CAPACITY.value}")
   batch_sizes = [int(b) for b in _BATCH_SIZES.value]
   budgets = sorted(int(e) for e in _EXPANSIONS.value)
-  net = wm.WorldModel(wm.ModelConfig(dtype=_DTYPE.value))
-  params = testing.random_params(net)
-  config = S.SearchConfig(max_depth=_MAX_DEPTH.value)
-  print(f"# bench_search: paper-size model ({net.config.num_layers} layers, d={net.config.d_model},"
+  if _CHECKPOINT.value:
+    from mbalchemy import train  # pylint: disable=import-outside-toplevel
+    net, params, step = train.restore_params(_CHECKPOINT.value)
+    what = f"checkpoint {_CHECKPOINT.value} (step {step})"
+  else:
+    net = wm.WorldModel(wm.ModelConfig(dtype=_DTYPE.value))
+    params = testing.random_params(net)
+    what = "paper-size model (random weights)"
+  config = S.SearchConfig(max_depth=_MAX_DEPTH.value, leaf_value=_LEAF.value)
+  if use_mctx and (net.config.outcome_memory or net.config.copy_edit_head):
+    print("# mctx skipped: its wrapper carries no outcome memory", flush=True)
+    use_mctx = False
+  print(f"# bench_search: {what} ({net.config.num_layers} layers, d={net.config.d_model},"
         f" token KV {net.config.token_kv_bytes()} B), K={config.num_samples},"
-        f" D={config.path_length},"
+        f" D={config.path_length}, leaf value {config.leaf_value},"
         f" root length {_ROOT_LENGTH.value} (capacity {_ROOT_CAPACITY.value}), {os.cpu_count()} CPUs, "
         f"{jax.local_device_count()} {jax.default_backend()} devices, load average "
         f"{os.getloadavg()[0]:.1f} at start", flush=True)
@@ -299,11 +331,12 @@ def main(argv):
         print(f"{name}  B={batch} E={num}: {batch * num / wall:.0f} exp/s", flush=True)
     if "learned" not in _MODELS.value:
       continue
-    context, obs, rew = _root(net, params, batch, _ROOT_LENGTH.value)
+    context, obs, rew, memory = _root(net, params, batch, _ROOT_LENGTH.value,
+                                      real=bool(_CHECKPOINT.value))
     context = learned.truncate_root(context, _ROOT_CAPACITY.value)  # ours and mctx alike
     for num in budgets:
       wall, sizes, depth = bench_ours(net, params, context, obs, rew, config, num, _REPEATS.value,
-                                      mesh)
+                                      mesh, memory)
       row = {"B": batch, "E": num, "devices": mesh.size, "ours_s": wall,
              "ours_rate": batch * num / wall,
              "ours_step_ms": 1e3 * wall / num, "ours_bytes": sizes["per_expansion"],

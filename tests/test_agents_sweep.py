@@ -38,6 +38,23 @@ def test_resume_equals_uninterrupted_and_mismatch_is_an_error(tmp_path):
   assert (tmp_path / "full" / "results.png").stat().st_size > 10_000
   with pytest.raises(ValueError, match="other settings"):
     evaluation.run(str(tmp_path / "full"), _settings(seed=1), rows, progress=False)
+  # A chunk cut short is named with what to do, and nothing else is touched; deleting it
+  # recomputes it.
+  chunk = tmp_path / "part" / "chunks" / "random_heuristic" / "000004.json"
+  good = chunk.read_text()
+  chunk.write_text(good[:20])
+  before = {p: p.read_bytes() for p in (tmp_path / "part").rglob("*.json") if p != chunk}
+  with pytest.raises(ValueError, match=r"000004\.json: a result chunk is corrupt or truncated.*"
+                                       r"delete it to recompute"):
+    evaluation.run(str(tmp_path / "part"), _settings(), rows, progress=False)
+  assert {p: p.read_bytes() for p in before} == before and chunk.read_text() == good[:20]
+  chunk.unlink()
+  again = evaluation.run(str(tmp_path / "part"), _settings(), rows, progress=False)
+  np.testing.assert_array_equal(again["random_heuristic"]["trial_returns"],
+                                full["random_heuristic"]["trial_returns"])
+  (tmp_path / "part" / "settings.json").write_text("{")
+  with pytest.raises(ValueError, match="settings.json: the sweep's settings is corrupt"):
+    evaluation.run(str(tmp_path / "part"), _settings(), rows, progress=False)
 
 
 _SHARDED_SWEEP = r"""

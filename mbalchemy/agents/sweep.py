@@ -66,8 +66,19 @@ def saved_expansions(output_dir: str) -> list[int]:
   path = os.path.join(output_dir, SETTINGS_FILE)
   if not os.path.exists(path):
     return []
-  with open(path) as f:
-    return list(json.load(f).get("expansions") or [])
+  return list(_read_json(path, "the sweep's settings").get("expansions") or [])
+
+
+def _read_json(path: str, what: str):
+  """A JSON file of a sweep; a truncated or corrupt one raises ValueError naming it and what to
+  do (nothing else in the directory is touched)."""
+  try:
+    with open(path) as f:
+      return json.load(f)
+  except (json.JSONDecodeError, UnicodeDecodeError) as e:
+    fix = ("delete it to recompute that chunk (the other chunks are kept)" if "chunk" in what
+           else "restore it (e.g. from git) or use another --output_dir")
+    raise ValueError(f"{path}: {what} is corrupt or truncated ({e}); {fix}") from e
 
 
 def check_settings(output_dir: str, settings: dict) -> None:
@@ -80,8 +91,7 @@ def check_settings(output_dir: str, settings: dict) -> None:
   path = os.path.join(output_dir, SETTINGS_FILE)
   settings = json.loads(json.dumps(settings))
   if os.path.exists(path):
-    with open(path) as f:
-      saved = json.load(f)
+    saved = _read_json(path, "the sweep's settings")
     if isinstance(saved.get("search"), dict) and isinstance(settings.get("search"), dict):
       # A search field added after the sweep was saved: the search ran without it then.
       saved["search"] = {**_legacy_search_values(), **saved["search"]}
@@ -153,8 +163,7 @@ def run_rows(output_dir: str, settings: dict, rows: list[Row], *, progress: bool
         complete = False  # Another task's chunk, not finished yet.
         continue
       if os.path.exists(path):
-        with open(path) as f:
-          chunk = json.load(f)
+        chunk = _read_json(path, "a result chunk")
       else:
         if stop_after_chunks is not None and computed >= stop_after_chunks:
           return results
