@@ -247,7 +247,8 @@ def checkpoint_manager(workdir: str, config=None) -> ocp.CheckpointManager:
 
 
 def restore_params(workdir: str, config=None, step: int | None = None):
-  """(params, step) of a run's checkpoint (latest by default); clear errors if missing."""
+  """(net, params, step) of a run's checkpoint (latest by default): the `WorldModel` of its
+  saved config, its parameters and the checkpoint's step; clear errors if missing."""
   ckpt_dir = os.path.join(os.path.abspath(workdir), "checkpoints")
   if not os.path.isdir(ckpt_dir):
     raise FileNotFoundError(f"no checkpoints under {workdir} (expected {ckpt_dir})")
@@ -338,28 +339,37 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, mesh=None, progres
   end = tc.num_steps if stop_at is None else min(stop_at, tc.num_steps)
   bar = tqdm.tqdm(total=tc.num_steps, initial=start, desc="train", unit="step", disable=not progress,
                   dynamic_ncols=True)
-  window, t0 = [], time.perf_counter()
+  # Metrics stay on the devices until a step that logs, evaluates or checkpoints (a fetch per
+  # step would stall an accelerator's queue); they are checked for NaN there, before any
+  # checkpoint is written, so the last checkpoint is always a good one.
+  window, pending, t0 = [], [], time.perf_counter()
   for step in range(start, end):
     state, metrics = next_step(state)
-    metrics = jax.device_get(metrics)
-    if not metrics["finite"]:
-      bar.close()
-      mngr.wait_until_finished()
-      raise NonFiniteLossError(
-          f"non-finite loss/gradient at step {step + 1} (loss {metrics['total']}, grad norm "
-          f"{metrics['grad_norm']}); stopped. Last good checkpoint: step {mngr.latest_step()} in "
-          f"{workdir}/checkpoints. Out-of-vocabulary inputs also give NaN.")
-    window.append(metrics)
+    pending.append(metrics)
     done = step + 1
-    if done % tc.log_every == 0 or done == end:
+    logs = done % tc.log_every == 0 or done == end
+    evaluates = tc.eval_every and (done % tc.eval_every == 0 or done == tc.num_steps)
+    if logs or evaluates or done % tc.checkpoint_every == 0:
+      for i, m in enumerate(jax.device_get(pending)):
+        if not m["finite"]:
+          bar.close()
+          mngr.wait_until_finished()
+          raise NonFiniteLossError(
+              f"non-finite loss/gradient at step {done - len(pending) + i + 1} (loss "
+              f"{m['total']}, grad norm {m['grad_norm']}); stopped. Last good checkpoint: step "
+              f"{mngr.latest_step()} in {workdir}/checkpoints. Out-of-vocabulary inputs also "
+              "give NaN.")
+        window.append(m)
+      pending = []
+    if logs:
       dt = time.perf_counter() - t0
       record = {"step": done, "split": "train", "steps_per_s": len(window) / dt,
-                **{k: float(np.mean([m[k] for m in window])) for k in _LOGGED if k in metrics}}
+                **{k: float(np.mean([m[k] for m in window])) for k in _LOGGED if k in window[0]}}
       _append_metrics(workdir, record)
       bar.set_postfix({k: f"{record[k]:.3f}" for k in ("total", "chemistry", "value_mse", "belief_ce")
                        if k in record})
       window, t0 = [], time.perf_counter()
-    if tc.eval_every and (done % tc.eval_every == 0 or done == tc.num_steps):
+    if evaluates:
       ev = evaluate(net, state.params, spec, tc.eval_episodes, tc.eval_batch_size)
       _append_metrics(workdir, {"step": done, "split": "validation", **ev})
       logging.info("step %d validation %s (chemistry by trial %s)", done,
