@@ -209,3 +209,19 @@ def test_combined_table_names_each_sweeps_rows_and_keeps_one_baseline(tmp_path):
   md = (tmp_path / "out" / "results.md").read_text()
   assert "as printed: Bayes-model planner" in md and md.count("Random heuristic") == 1
   assert (tmp_path / "out" / "results.png").exists()
+
+
+def test_checkpoint_paths_are_portable_and_old_absolute_ones_resume(tmp_path):
+  """Sweep settings name a checkpoint inside the repository relative to its root, so a committed
+  sweep resumes in any clone; one saved as an absolute path in another clone still resumes."""
+  assert evaluation.portable_path("artifacts/cpu_world_model_icl") == "artifacts/cpu_world_model_icl"
+  assert os.path.isabs(evaluation.portable_path(str(tmp_path / "run")))
+  settings = dict(_settings(), checkpoint="artifacts/cpu_world_model_icl")
+  out = tmp_path / "sweep"
+  out.mkdir()
+  old = dict(settings, checkpoint="/elsewhere/clone/artifacts/cpu_world_model_icl")
+  (out / "settings.json").write_text(json.dumps(old))
+  sweep.check_settings(str(out), settings)  # Accepted; the saved file is left as it was.
+  assert json.loads((out / "settings.json").read_text()) == old
+  with pytest.raises(ValueError, match="other settings"):
+    sweep.check_settings(str(out), dict(settings, checkpoint="artifacts/cpu_world_model_v3"))

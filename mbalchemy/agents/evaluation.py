@@ -16,6 +16,17 @@ from mbalchemy.agents import report
 from mbalchemy.agents import sweep
 
 
+_REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+
+def portable_path(path: str) -> str:
+  """`path` relative to the repository root when it lies inside it (so a committed sweep
+  resumes from any clone), else absolute."""
+  full = os.path.abspath(path)
+  rel = os.path.relpath(full, _REPO)
+  return full if rel.startswith("..") else rel
+
+
 def planner_rows(expansions, search_config, *, checkpoint: str | None, checkpoint_step=None,
                  oracle_planner: bool = True, env_params=None, distinct_only: bool = True,
                  model_name: str = "Ours, learned model", bayes_planner: bool = False,
@@ -45,7 +56,7 @@ def planner_rows(expansions, search_config, *, checkpoint: str | None, checkpoin
                             params,
                             {"label": f"{model_name} (# expansions {e:,})", "expansions": e,
                              "paper_row": True, "kind": "planner", "series": model_name,
-                             "checkpoint": f"{os.path.abspath(checkpoint)}@{step}",
+                             "checkpoint": f"{portable_path(checkpoint)}@{step}",
                              "max_depth": learned_config.max_depth}))
   if bayes_planner:
     from mbalchemy.search import bayes as bayes_search
@@ -181,7 +192,7 @@ def settings_for(*, evaluation_set: bool, first, episodes, level, seed, batch, e
   return {"evaluation_set": bool(evaluation_set), "first": first if evaluation_set else None,
           "episodes": None if evaluation_set else episodes, "level": level,
           "episode_seed": seed, "seed": seed, "batch": batch, "expansions": list(expansions),
-          "checkpoint": os.path.abspath(checkpoint) if checkpoint else None,
+          "checkpoint": portable_path(checkpoint) if checkpoint else None,
           "checkpoint_step": checkpoint_step, "search": dataclasses.asdict(search_config),
           "distinct_actions": bool(distinct_only),
           # How the learned model draws its samples: results of another sampler differ.

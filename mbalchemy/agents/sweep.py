@@ -92,6 +92,10 @@ def check_settings(output_dir: str, settings: dict) -> None:
   settings = json.loads(json.dumps(settings))
   if os.path.exists(path):
     saved = _read_json(path, "the sweep's settings")
+    ckpt, wanted = saved.get("checkpoint"), settings.get("checkpoint")
+    if (isinstance(ckpt, str) and isinstance(wanted, str) and os.path.isabs(ckpt)
+        and not os.path.isabs(wanted) and ckpt.endswith(os.sep + wanted)):
+      saved["checkpoint"] = wanted  # Saved as an absolute path in another clone.
     if isinstance(saved.get("search"), dict) and isinstance(settings.get("search"), dict):
       # A search field added after the sweep was saved: the search ran without it then.
       saved["search"] = {**_legacy_search_values(), **saved["search"]}
