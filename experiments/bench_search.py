@@ -86,6 +86,9 @@ _CHECKPOINT = flags.DEFINE_string("checkpoint", None, "Time this trained world m
 _LEAF = flags.DEFINE_enum("leaf_value", "zero", list(S.SearchConfig.LEAF_VALUES),
                           "Leaf values of every model's search (the learned model: 'learned' and "
                           "'revealed' need its value / belief head).")
+_PROFILE = flags.DEFINE_bool("profile", False, "Also time the parts of one learned expansion "
+                              "(token step, sampler, children's memories, leaf values) for each B, "
+                              "on one device.")
 _DEVICES = flags.DEFINE_integer("devices", None, "Split the B searches over at most this many "
                                 "local devices (default: all; the largest count dividing B).",
                                 lower_bound=1)
@@ -176,6 +179,64 @@ def bench_simulator_models(name, batch, num_expansions, repeats, mesh, capacity)
   jax.block_until_ready(compiled(*args))  # Untimed: the first run also allocates.
   wall, out = _timed(lambda *a: compiled(*a), args, repeats)
   return wall, S.bytes_per_expansion(out.tree)["per_expansion"]
+
+
+def profile_expansion(net, params, context, obs, rew, memory, config, repeats):
+  """ms per lockstep expansion of B searches (one device) for each part of a learned expansion
+  at the root, each jitted and timed on its own: the token step (attention over the root
+  context), the sampler (the observation head's 39-step loop, K draws), the K children's
+  outcome memories, and the leaf values (`config.leaf_value`)."""
+  from mbalchemy.model import memory as memory_lib  # pylint: disable=import-outside-toplevel
+  from mbalchemy.model.world_model import WorldModel  # pylint: disable=import-outside-toplevel
+  batch, k = obs.shape[0], config.num_samples
+  root = learned.learned_root(context, obs, rew, memory)
+  action = jnp.full((batch,), 20, jnp.int32)  # Stone 1 into potion 5: legal at most roots.
+  anc = jnp.zeros((batch, config.path_length) + net.config.token_kv_shape,
+                  jnp.dtype(net.config.dtype))
+  mask = jnp.zeros((batch, config.path_length), bool)
+  table = (None if memory is None else jax.vmap(memory_lib.unpack)(root.payload.memory))
+  tok = root.payload
+
+  def step(p):
+    return jax.vmap(lambda c, o, r, a, an, m, t: learned.tree_step(
+        net, p, o, r, a, c, an, m, jnp.int32(0), t))(
+            root.context, tok.obs, tok.reward, action, anc, mask, table)
+
+  e, _ = jax.jit(step)(params)
+  keys = jax.random.split(jax.random.key(0), batch)
+  sample = lambda p: jax.vmap(lambda kk, ee, o, a, t: wm.sample_next(
+      net, p, kk, ee, k, obs=o, action=a, memory=t))(keys, e, tok.obs, action, table)
+  child_obs, _ = jax.jit(sample)(params)
+  parts = {"token step": (step, (params,)), "sampler (K draws)": (sample, (params,))}
+  if memory is not None:
+    parts["children's memories"] = (lambda w, o: jax.vmap(lambda ww, oo, a, co, t: memory_lib.pack(
+        memory_lib.update_ids(ww, oo, a, co, t)))(w, o, action, child_obs, root.step + 1),
+                                    (tok.memory, tok.obs))
+  if config.leaf_value == "learned":
+    parts["value head"] = (lambda p: net.apply(
+        p, jnp.broadcast_to(e[:, None], (batch, k) + e.shape[1:]), child_obs,
+        jnp.zeros(child_obs.shape[:2] + (memory_lib.MEMORY_SIZE,)), (root.step + 1)[:, None],
+        method=WorldModel.value), (params,))
+  if config.leaf_value == "revealed":  # One belief draw per child, priced by the optimum.
+    from mbalchemy.env import optimum  # pylint: disable=import-outside-toplevel
+    from mbalchemy.model import belief  # pylint: disable=import-outside-toplevel
+
+    def revealed(p):
+      logits = net.apply(p, jnp.broadcast_to(e[:, None], (batch, k) + e.shape[1:]), child_obs,
+                         jnp.zeros(child_obs.shape[:2] + (memory_lib.MEMORY_SIZE,)),
+                         (root.step + 1)[:, None], method=WorldModel.belief)
+      draw = lambda lg, kk, o, t: optimum.trial_value(belief.state_showing(
+          belief.chemistry_of(belief.sample(lg, kk)), kk, wm.decode_obs(o), t), 0.99)
+      return jax.vmap(jax.vmap(draw, in_axes=(0, 0, 0, None)))(
+          logits, jax.random.split(jax.random.key(1), (batch, k)), child_obs, root.step + 1)
+
+    parts["belief draws + trial optimum"] = (revealed, (params,))
+  out = {}
+  for name, (fn, args) in parts.items():
+    compiled = jax.jit(fn).lower(*args).compile()
+    jax.block_until_ready(compiled(*args))
+    out[name] = 1e3 * _timed(lambda *a: compiled(*a), args, max(repeats, 3))[0]
+  return out
 
 
 # ---------------------------------------------------------------------------- mctx
@@ -334,6 +395,11 @@ def main(argv):
     context, obs, rew, memory = _root(net, params, batch, _ROOT_LENGTH.value,
                                       real=bool(_CHECKPOINT.value))
     context = learned.truncate_root(context, _ROOT_CAPACITY.value)  # ours and mctx alike
+    if _PROFILE.value:
+      parts = profile_expansion(net, params, context, obs, rew, memory, config, _REPEATS.value)
+      total = sum(parts.values())
+      print(f"profile B={batch} (one device, ms per lockstep expansion): " + ", ".join(
+          f"{k} {v:.2f} ({v / total:.0%})" for k, v in parts.items()), flush=True)
     for num in budgets:
       wall, sizes, depth = bench_ours(net, params, context, obs, rew, config, num, _REPEATS.value,
                                       mesh, memory)
