@@ -272,3 +272,19 @@ def test_value_head_fine_tuned_alone_on_a_trained_model(tmp_path):
   bad.train.update(num_steps=1, init_from=str(tmp_path / "world"), trainable="heads")
   with pytest.raises(ValueError, match="init_from"):
     train.train(bad, str(tmp_path / "bad"), progress=False)
+
+
+def test_committed_heads_artifact_keeps_the_icl_world_model():
+  """`artifacts/cpu_world_model_icl_value` is the `cpu_icl_value` preset run: the committed
+  `cpu_icl` parameters unchanged under the two trained heads."""
+  import os
+  from tests.conftest import ROOT
+  root = os.path.join(ROOT, "artifacts")
+  net, heads, step = train.restore_params(os.path.join(root, "cpu_world_model_icl_value"))
+  _, base, _ = train.restore_params(os.path.join(root, "cpu_world_model_icl"))
+  assert step == get_config("cpu_icl_value").train.num_steps
+  assert net.config.value_head and net.config.belief_head
+  got, src = _flat(heads), _flat(base)
+  for k, v in src.items():
+    np.testing.assert_array_equal(got[k], v)
+  assert {k[1] for k in got if k not in src} == {"value_head", "belief_head"}

@@ -112,7 +112,8 @@ def test_cool_down_added_on_resume_equals_a_run_planned_with_it(tmp_path):
 def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(tmp_path):
   # Diverges within a few steps; metrics are fetched only at logging (every 3) and checkpoint
   # (every 2) steps, and checked before any checkpoint is written.
-  c = smoke(num_steps=6, learning_rate=1e30, log_every=3)
+  c = smoke(num_steps=6, learning_rate=1e30)
+  c.train.log_every = 3
   with pytest.raises(train.NonFiniteLossError, match="non-finite loss"):
     train.train(c, str(tmp_path / "nan"), progress=False)
   mngr = train.checkpoint_manager(str(tmp_path / "nan"))
