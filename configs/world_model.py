@@ -50,7 +50,7 @@ def get_config(preset: str = "smoke") -> ml_collections.ConfigDict:
                    eval_episodes=200, checkpoint_every=500)
     if preset in ("cpu_icl", "cpu_icl_value"):
       # cpu + the inputs that make the in-context inference learnable on 2 cores (BUILD.md,
-      # session 10): the outcome memory (what each potion colour did to each perceived stone
+      # the outcome-memory probes of 2026-12-15): the outcome memory (what each potion colour did to each perceived stone
       # so far, `mbalchemy.model.memory`), the items a_t selects in the token, and the
       # copy-and-edit observation head. Every path supports them, the planner included.
       c.model.update(outcome_memory=True, copy_edit_head=True, action_features=True)

@@ -1,4 +1,4 @@
-"""Two diagnostic trainings of a config's model (BUILD.md, session 8); not part of the pipeline.
+"""Two diagnostic trainings of a config's model (BUILD.md, the diagnostics of 2026-12-14); not part of the pipeline.
 
   python experiments/diagnose_world_model.py --mode=oracle_input --steps=3000 --output=runs/oracle_input.jsonl
   python experiments/diagnose_world_model.py --mode=prefix --prefix=20 --batch=160 --steps=3000 --output=runs/prefix20.jsonl

@@ -28,8 +28,7 @@ import numpy as np
 from mbalchemy import env as aenv
 from mbalchemy.env import chemistry as chem_lib
 from mbalchemy.env import constants as C
-from mbalchemy.model import encoding as enc
-from mbalchemy.model.value import steps_left_onehot
+from mbalchemy.model.value import head_inputs, hidden_layers
 
 FACTORS = ("rotation", "stone_map", "potion_map", "graph")
 FACTOR_SIZES = (len(chem_lib.ROTATIONS), 8, 48, len(chem_lib.GRAPHS))
@@ -109,14 +108,6 @@ class BeliefHead(nn.Module):
   @nn.compact
   def __call__(self, e, next_obs_ids, memory, position) -> Factors:
     dtype = jnp.dtype(self.dtype)
-    obs = jax.nn.one_hot(next_obs_ids, enc.MAX_VOCAB, dtype=dtype)
-    parts = [e.astype(dtype), obs.reshape(obs.shape[:-2] + (enc.OBS_DIM * enc.MAX_VOCAB,)),
-             jnp.broadcast_to(steps_left_onehot(position), e.shape[:-1] + (C.STEPS_PER_TRIAL,)
-                              ).astype(dtype)]
-    if memory is not None:
-      parts.append(memory.astype(dtype))
-    x = jnp.concatenate(parts, axis=-1)
-    for i in range(2):
-      x = nn.relu(nn.Dense(self.hidden, dtype=dtype, name=f"hidden_{i}")(x))
+    x = hidden_layers(head_inputs(e, next_obs_ids, memory, position, dtype), self.hidden, dtype)
     return Factors(*(nn.Dense(n, dtype=dtype, name=name)(x).astype(jnp.float32)
                      for name, n in zip(FACTORS, FACTOR_SIZES)))

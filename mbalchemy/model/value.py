@@ -39,6 +39,25 @@ def steps_left_onehot(position) -> jax.Array:
   return jax.nn.one_hot(left - 1, C.STEPS_PER_TRIAL)
 
 
+def head_inputs(e, next_obs_ids, memory, position, dtype) -> jax.Array:
+  """[..., F]: what the value and belief heads read for the state after token t: e_t, the
+  one-hot ids of o_{t+1}, the steps left in the trial and (if not None) the memory after o_{t+1}."""
+  obs = jax.nn.one_hot(next_obs_ids, enc.MAX_VOCAB, dtype=dtype)
+  parts = [e.astype(dtype), obs.reshape(obs.shape[:-2] + (enc.OBS_DIM * enc.MAX_VOCAB,)),
+           jnp.broadcast_to(steps_left_onehot(position), e.shape[:-1] + (C.STEPS_PER_TRIAL,)
+                            ).astype(dtype)]
+  if memory is not None:
+    parts.append(memory.astype(dtype))
+  return jnp.concatenate(parts, axis=-1)
+
+
+def hidden_layers(x, hidden: int, dtype) -> jax.Array:
+  """The heads' two hidden ReLU layers (call inside an `nn.compact` method)."""
+  for i in range(2):
+    x = nn.relu(nn.Dense(hidden, dtype=dtype, name=f"hidden_{i}")(x))
+  return x
+
+
 class ValueHead(nn.Module):
   """(e_t [..., E], ids of o_{t+1} [..., 39], memory after o_{t+1} [..., M] or None, step t + 1
   [...]) -> float32[...], the estimated revealed value of s_{t+1}.
@@ -54,14 +73,6 @@ class ValueHead(nn.Module):
   @nn.compact
   def __call__(self, e, next_obs_ids, memory, position):
     dtype = jnp.dtype(self.dtype)
-    obs = jax.nn.one_hot(next_obs_ids, enc.MAX_VOCAB, dtype=dtype)
-    parts = [e.astype(dtype), obs.reshape(obs.shape[:-2] + (enc.OBS_DIM * enc.MAX_VOCAB,)),
-             jnp.broadcast_to(steps_left_onehot(position), e.shape[:-1] + (C.STEPS_PER_TRIAL,)
-                              ).astype(dtype)]
-    if memory is not None:
-      parts.append(memory.astype(dtype))
-    x = jnp.concatenate(parts, axis=-1)
-    for i in range(2):
-      x = nn.relu(nn.Dense(self.hidden, dtype=dtype, name=f"hidden_{i}")(x))
+    x = hidden_layers(head_inputs(e, next_obs_ids, memory, position, dtype), self.hidden, dtype)
     out = nn.Dense(1, dtype=dtype, name="out")(x)[..., 0]
     return out.astype(jnp.float32) * VALUE_SCALE
