@@ -69,11 +69,7 @@ def test_value_errors_by_hand():
 
 
 def _params():
-  params = testing.random_params(NET, seed=1)
-  p = jax.tree.map(np.array, params["params"])
-  p["obs_head"]["linear"]["bias"][:-4, 0] += 20.0
-  p["reward_head"]["logits"]["bias"] += np.array([0.0, 0.0, 0.0, 3.0, 1.5])
-  return {"params": jax.tree.map(jnp.asarray, p)}
+  return testing.peaked_params(NET)
 
 
 @functools.lru_cache(maxsize=None)

@@ -26,13 +26,7 @@ _search = testing.fast_jit(S.search, static_argnames=("model", "config", "num_ex
 
 
 def _params():
-  """Random weights with a strong pull towards the first id of most dims and towards positive
-  rewards, so that the tree grows deep and its children both merge and branch."""
-  params = testing.random_params(NET, seed=1)
-  p = jax.tree.map(np.array, params["params"])
-  p["obs_head"]["linear"]["bias"][:-4, 0] += 20.0
-  p["reward_head"]["logits"]["bias"] += np.array([0.0, 0.0, 0.0, 3.0, 1.5])
-  return {"params": jax.tree.map(jnp.asarray, p)}
+  return testing.peaked_params(NET)
 
 
 @functools.lru_cache(maxsize=None)

@@ -85,3 +85,14 @@ def fast_jit(fun, **kwargs):
   For tests, whose run time is dominated by compiling small programs.
   """
   return jax.jit(fun, compiler_options={"xla_backend_optimization_level": 0}, **kwargs)
+
+
+def peaked_params(net, seed: int = 1, free_dims: int = 4):
+  """`random_params` with a strong pull towards the first id of every observation dimension but
+  the last `free_dims` and towards positive rewards: searches on such a model grow deep trees
+  whose children both merge and branch."""
+  params = random_params(net, seed=seed)
+  p = jax.tree.map(np.array, params["params"])
+  p["obs_head"]["linear"]["bias"][:-free_dims, 0] += 20.0
+  p["reward_head"]["logits"]["bias"] += np.array([0.0, 0.0, 0.0, 3.0, 1.5])
+  return {"params": jax.tree.map(jnp.asarray, p)}
