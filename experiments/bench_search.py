@@ -10,7 +10,7 @@ same search with the exact Bayesian model and the oracle model.
 
 For each batch size B (searches in lockstep) and budget E (expansions per
 search), with the paper-size Transformer (random weights; or a trained checkpoint with
---checkpoint, its outcome memory, heads and --leaf_value included, from the roots of real
+--checkpoint, its outcome memory, heads and --search.leaf_value included, from the roots of real
 validation histories), K = 3 and a root
 history of --root_length tokens (cache padded to --root_capacity slots). The B
 searches are split over the local devices (`--devices`; on CPU,
@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import cpu_devices  # noqa: F401  (first: one XLA CPU device per core)
 
+import dataclasses
 import functools
 import os
 import time
@@ -52,6 +53,7 @@ import numpy as np
 from absl import app, flags
 
 import cli  # one-line errors for bad input (experiments/cli.py)
+import search_flags  # --search=configs/search.py:<preset>
 from jax.sharding import Mesh
 
 from mbalchemy import model as wm
@@ -83,9 +85,8 @@ _REPEATS = flags.DEFINE_integer("repeats", 1, "Timed runs per cell (best kept)."
 _DTYPE = flags.DEFINE_enum("dtype", "float32", ["float32", "bfloat16"], "Model dtype.")
 _CHECKPOINT = flags.DEFINE_string("checkpoint", None, "Time this trained world model (a training "
                                   "workdir) instead of the paper-size one with random weights.")
-_LEAF = flags.DEFINE_enum("leaf_value", "zero", list(S.SearchConfig.LEAF_VALUES),
-                          "Leaf values of every model's search (the learned model: 'learned' and "
-                          "'revealed' need its value / belief head).")
+_SEARCH = search_flags.define()  # Every model's search (a value / belief head for the
+# learned model's "learned" / "revealed" leaf values).
 _PROFILE = flags.DEFINE_bool("profile", False, "Also time the parts of one learned expansion "
                               "(token step, sampler, children's memories, leaf values) for each B, "
                               "on one device.")
@@ -161,8 +162,9 @@ def bench_simulator_models(name, batch, num_expansions, repeats, mesh, capacity)
   env_params = aenv.make_params()
   obs, states = jax.vmap(aenv.reset, in_axes=(0, None))(
       jax.random.split(jax.random.key(0), batch), env_params)
-  leaf = "revealed" if _LEAF.value == "learned" else _LEAF.value
-  config = S.SearchConfig(leaf_value=leaf)
+  config = search_flags.read(_SEARCH).config
+  if config.leaf_value == "learned":  # The simulator models' own values in its place.
+    config = dataclasses.replace(config, leaf_value="revealed")
   discount = S.values.model_value_discount(config)
   if name == "bayes":
     params = S.bayes_params(env_params)
@@ -370,7 +372,7 @@ def main(argv):
     net = wm.WorldModel(wm.ModelConfig(dtype=_DTYPE.value))
     params = testing.random_params(net)
     what = "paper-size model (random weights)"
-  config = S.SearchConfig(max_depth=_MAX_DEPTH.value, leaf_value=_LEAF.value)
+  config = dataclasses.replace(search_flags.read(_SEARCH).config, max_depth=_MAX_DEPTH.value)
   if use_mctx and (net.config.outcome_memory or net.config.copy_edit_head):
     print("# mctx skipped: its wrapper carries no outcome memory", flush=True)
     use_mctx = False

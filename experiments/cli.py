@@ -53,6 +53,20 @@ def _parse_flags(argv):
     _fail(_one_line(error))
 
 
+def config_flag(define, name: str, *args, **kwargs):
+  """`define(name, ...)` (a `config_flags.DEFINE_config_*`) with a bad override on the command
+  line (`--<name>.nosuch=1`, which config_flags looks up while defining the flag) reported as
+  one line and exit status 2, as any other bad flag."""
+  try:
+    return define(name, *args, **kwargs)
+  except (AttributeError, KeyError) as error:
+    if os.environ.get("MBALCHEMY_TRACEBACK"):
+      raise
+    wanted = [a.split("=")[0] for a in sys.argv[1:] if a.startswith(f"--{name}.")]
+    _fail(f"{', '.join(wanted) or '--' + name}: no such field in the config "
+          f"({_one_line(error)}); --helpfull lists the fields")
+
+
 def run(main) -> None:
   """`absl.app.run(main)` with bad input reported as one line and exit status 2."""
 

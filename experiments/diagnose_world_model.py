@@ -36,7 +36,8 @@ from mbalchemy.env import chemistry as chem_lib
 from mbalchemy.model import inference
 from mbalchemy.train import losses
 
-_CONFIG = config_flags.DEFINE_config_file("config", "configs/world_model.py:cpu", "Model config.")
+_CONFIG = cli.config_flag(config_flags.DEFINE_config_file, "config", "configs/world_model.py:cpu",
+                          "Model config.")
 _MODE = flags.DEFINE_enum("mode", "oracle_input", ["oracle_input", "prefix"], "Which diagnostic.")
 _STEPS = flags.DEFINE_integer("steps", 3000, "Optimisation steps.", lower_bound=1)
 _PREFIX = flags.DEFINE_integer("prefix", 20, "--mode=prefix: steps of each episode trained on.",

@@ -28,14 +28,15 @@ import jax
 from absl import app, flags, logging
 
 import cli  # one-line errors for bad input (experiments/cli.py)
+import search_flags  # --search=configs/search.py:<preset>
 from ml_collections import config_flags
 
-from mbalchemy import data, search, train
+from mbalchemy import data, train
 from mbalchemy import env as aenv
 from mbalchemy.agents import evaluation
 
-_CONFIG = config_flags.DEFINE_config_file("config", "configs/world_model.py:smoke",
-                                          "World-model training config[:preset].", lock_config=True)
+_CONFIG = cli.config_flag(config_flags.DEFINE_config_file, "config",
+                          "configs/world_model.py:smoke", "World-model training config[:preset].", lock_config=True)
 _WORKDIR = flags.DEFINE_string("workdir", "runs/pipeline", "Pipeline directory.")
 _EXPANSIONS = flags.DEFINE_list("expansions", ["25"], "Planner budgets with the model trained "
                                 "here (expansions per step).")
@@ -45,12 +46,7 @@ _MODEL_EXPANSIONS = flags.DEFINE_list("model_expansions", ["100"], "Planner budg
                                       "(and the oracle-model planner).")
 _BAYES = flags.DEFINE_bool("bayes_planner", True, "Also plan with the exact Bayesian model at "
                            "--model_expansions.")
-_HORIZON = flags.DEFINE_enum("horizon", "trial", list(search.SearchConfig.HORIZONS),
-                             "Search horizon of every planner row (BUILD.md: the trial's end "
-                             "scores higher; `episode` is Algorithm 1).")
-_LEAF = flags.DEFINE_enum("leaf_value", "cash_in", ["zero", "cash_in"],
-                          "Leaf values of every planner row (`zero` is Algorithm 1; the learned "
-                          "model has no `revealed` values).")
+_SEARCH = search_flags.define("main_job")
 _FIRST = flags.DEFINE_integer("first", 50, "Evaluation-set episodes to play.", lower_bound=1,
                               upper_bound=1000)
 _BATCH = flags.DEFINE_integer("batch", 50, "Episodes per lockstep batch.", lower_bound=1)
@@ -68,7 +64,11 @@ def _budgets(flag, values) -> list[int]:
 
 
 def _search_config():
-  return search.SearchConfig(horizon=_HORIZON.value, leaf_value=_LEAF.value)
+  setup = search_flags.read(_SEARCH)
+  if not setup.distinct_actions or setup.reuse_subtree:
+    raise app.UsageError("the main job's planners search distinct actions without subtree "
+                         "reuse: --search.distinct_actions=True --search.reuse_subtree=False")
+  return setup.config
 
 
 def _validation(net, params, spec, step, config, model_dir) -> dict:
@@ -162,8 +162,7 @@ def main(argv):
               model_expansions if _BAYES.value else [], rows + evaluation.baseline_rows())
   parts[""] = os.path.join(eval_dir, "committed")
   caption = (f"Mean episode return ± s.e. on the first {_FIRST.value} evaluation-set episodes, seed "
-             f"{_SEED.value}; search: min-max Q, distinct actions, horizon {_HORIZON.value}, "
-             f"leaf value {_LEAF.value}. Planner rows "
+             f"{_SEED.value}; search: {search_flags.read(_SEARCH).label}. Planner rows "
              f"are labelled with their model: '{trained_name}' is this run's demonstration model, "
              f"'{model_name}' the committed trained one, the Bayes model the exact posterior "
              "predictive (no learning), the oracle model the true chemistry (privileged).")

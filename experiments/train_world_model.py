@@ -27,8 +27,8 @@ from ml_collections import config_flags
 
 from mbalchemy import train
 
-_CONFIG = config_flags.DEFINE_config_file("config", "configs/world_model.py:smoke",
-                                          "Training config file[:preset].", lock_config=True)
+_CONFIG = cli.config_flag(config_flags.DEFINE_config_file, "config",
+                          "configs/world_model.py:smoke", "Training config file[:preset].", lock_config=True)
 _WORKDIR = flags.DEFINE_string("workdir", None, "Run directory (created; resumed if it exists).",
                                required=True)
 _DISTRIBUTED = flags.DEFINE_bool("distributed", False, "Call jax.distributed.initialize() first "

@@ -5,8 +5,10 @@
       --expansions=1250 --episodes=50 --trials=20
   # C1 and C2 only, with T = 0, the trial horizon and revealed leaf values held fixed:
   python experiments/tune_search.py --study_dir=results/tune_bayes_500 --model=bayes \
-      --expansions=500 --tune=c1 --tune=c2 --temperature=0 --horizon=trial \
-      --leaf_value=revealed --trials=20
+      --expansions=500 --tune=c1 --tune=c2 --search=configs/search.py:best_learned --trials=20
+
+The fields that are not tuned keep the values of the `--search` preset (configs/search.py,
+default `default`; `--search.<field>=` overrides one).
 
 The objective is the mean return of the planner on --episodes episodes drawn from the level's
 prior with --episode_seed, none of whose chemistries is in the evaluation set
@@ -28,6 +30,7 @@ import os
 from absl import app, flags
 
 import cli  # one-line errors for bad input (experiments/cli.py)
+import search_flags  # --search=configs/search.py:<preset>
 
 from mbalchemy.agents import tuning
 from mbalchemy.search import SearchConfig
@@ -44,13 +47,8 @@ _TRIALS = flags.DEFINE_integer("trials", 10, "Trials to add in this run.", lower
 _TUNE = flags.DEFINE_multi_enum("tune", ["c1", "c2", "temperature"],
                                 ["c1", "c2", "temperature", "horizon", "leaf_value",
                                  "root_selection", "backup"], "Hyperparameters to tune; the others stay "
-                                "at --base values.")
-_HORIZON = flags.DEFINE_enum("horizon", "episode", list(SearchConfig.HORIZONS), "Base horizon.")
-_LEAF = flags.DEFINE_enum("leaf_value", "zero", list(SearchConfig.LEAF_VALUES), "Base leaf value.")
-_TEMPERATURE = flags.DEFINE_float("temperature", SearchConfig.temperature,
-                                  "Base temperature (0: play the most visited action).",
-                                  lower_bound=0.0)
-_BACKUP = flags.DEFINE_enum("backup", SearchConfig.backup, list(SearchConfig.BACKUPS), "Base backup.")
+                                "at the values of the --search preset.")
+_SEARCH = search_flags.define()
 
 PAPER = {"c1": 0.57, "c2": 16.15, "temperature": 0.55}
 
@@ -75,11 +73,21 @@ def suggest(trial, tune, base: SearchConfig, model: str = "bayes") -> SearchConf
   return dataclasses.replace(base, **values)
 
 
-def pinned_settings() -> dict:
-  return {"model": _MODEL.value, "expansions": _EXPANSIONS.value, "episodes": _EPISODES.value,
-          "episode_seed": _EPISODE_SEED.value, "seed": _SEED.value, "tune": sorted(_TUNE.value),
-          "horizon": _HORIZON.value, "leaf_value": _LEAF.value,
-          "temperature": _TEMPERATURE.value, "backup": _BACKUP.value}
+def pinned_settings(setup: search_flags.Search) -> dict:
+  """What defines the objective. The base search fields are pinned as four keys (what the
+  studies saved before the presets) plus every other field whose value differs from the
+  `default` preset, so an earlier study resumes with the same command's values."""
+  base = setup.config
+  pinned = {"model": _MODEL.value, "expansions": _EXPANSIONS.value, "episodes": _EPISODES.value,
+            "episode_seed": _EPISODE_SEED.value, "seed": _SEED.value, "tune": sorted(_TUNE.value),
+            "horizon": base.horizon, "leaf_value": base.leaf_value,
+            "temperature": base.temperature, "backup": base.backup}
+  default = search_flags.presets.get_config("default")
+  for name in search_flags.presets.SEARCH_FIELDS + ("distinct_actions",):
+    value = getattr(base, name) if name != "distinct_actions" else setup.distinct_actions
+    if name not in pinned and value != default[name]:
+      pinned[name] = value
+  return pinned
 
 
 def write_reports(study, study_dir: str) -> dict:
@@ -132,7 +140,11 @@ def main(argv):
                               storage=f"sqlite:///{os.path.abspath(study_dir)}/study.db",
                               sampler=optuna.samplers.TPESampler(seed=_SEED.value),
                               load_if_exists=True)
-  settings = pinned_settings()
+  setup = search_flags.read(_SEARCH)
+  if not setup.distinct_actions or setup.reuse_subtree:
+    raise app.UsageError("tune_search.py searches distinct actions without subtree reuse: "
+                         "--search.distinct_actions=True --search.reuse_subtree=False")
+  settings = pinned_settings(setup)
   saved = study.user_attrs.get("settings")
   if saved is None:
     study.set_user_attr("settings", settings)
@@ -141,8 +153,7 @@ def main(argv):
     diff = {k: (saved.get(k), settings.get(k)) for k in settings if saved.get(k) != settings[k]}
     raise app.UsageError(f"{study_dir} holds a study with other settings (saved, requested): "
                          f"{diff}; use another --study_dir")
-  base = SearchConfig(horizon=_HORIZON.value, leaf_value=_LEAF.value,
-                      temperature=_TEMPERATURE.value, backup=_BACKUP.value)
+  base = setup.config
   episodes = tuning.tuning_episodes(_EPISODE_SEED.value, _EPISODES.value)
 
   def objective(trial):
@@ -159,13 +170,14 @@ def main(argv):
   best = write_reports(study, study_dir)
   with open(os.path.join(study_dir, "trials.md")) as f:
     print(f.read())
-  fixed = {"temperature": _TEMPERATURE.value, "backup": _BACKUP.value}
-  fixed = {k: v for k, v in fixed.items() if k not in best["params"]}
-  flags_ = " ".join(f"--{k}={v}" for k, v in {**fixed, **best["params"]}.items())
+  preset = search_flags.presets.get_config(setup.preset)
+  overrides = {k: _SEARCH.value[k] for k in search_flags.presets.SEARCH_FIELDS
+               if _SEARCH.value[k] != preset[k] and k not in best["params"]}
+  flags_ = " ".join(f"--search.{k}={v}" for k, v in {**overrides, **best["params"]}.items())
   print(f"best: trial {best['trial']}, {best['mean']:.1f} ± {best['se']:.1f} on the tuning "
         f"episodes. On the evaluation set:\n  python experiments/evaluate_planner.py "
         f"--{_MODEL.value}_planner --expansions={_EXPANSIONS.value} --first=100 "
-        f"--horizon={_HORIZON.value} --leaf_value={_LEAF.value} {flags_} "
+        f"--search=configs/search.py:{setup.preset} {flags_} "
         f"--output_dir=results/tuned_{_MODEL.value}")
 
 

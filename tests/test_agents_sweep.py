@@ -119,7 +119,8 @@ def test_two_processes_of_a_job_array_equal_one_process(tmp_path):
   import sys
   from tests.conftest import ROOT, fast_compile_env
   binary = os.path.join(ROOT, "experiments", "evaluate_planner.py")
-  common = ["--nooracle_planner", "--evaluation_set", "--first=6", "--batch=2", "--seed=3"]
+  common = ["--nooracle_planner", "--evaluation_set", "--first=6", "--batch=2", "--seed=3",
+            "--search=configs/search.py:main_job"]
 
   def launch(out, *extra):
     return subprocess.Popen([sys.executable, binary, *common, f"--output_dir={out}", *extra],
@@ -136,6 +137,9 @@ def test_two_processes_of_a_job_array_equal_one_process(tmp_path):
     assert final.wait(timeout=600) == 0
   rows = lambda d: json.loads((tmp_path / d / "results.json").read_text())["rows"]
   a, b = rows("one"), rows("split")
+  saved = json.loads((tmp_path / "one" / sweep.SETTINGS_FILE).read_text())  # The preset's values.
+  assert saved["search_preset"] == "main_job (horizon=trial, leaf_value=cash_in)"
+  assert (saved["search"]["horizon"], saved["search"]["leaf_value"]) == ("trial", "cash_in")
   assert set(a) == set(b) == {"random_heuristic", "oracle"}
   for name in a:
     np.testing.assert_array_equal(a[name]["trial_returns"], b[name]["trial_returns"])

@@ -27,7 +27,8 @@ def test_tuning_episodes_avoid_the_evaluation_chemistries():
 def test_study_resumes_and_pins_its_settings(tmp_path):
   study = tmp_path / "study"
   base = [sys.executable, os.path.join(ROOT, "experiments", "tune_search.py"),
-          f"--study_dir={study}", "--model=oracle", "--expansions=2", "--episodes=2", "--batch=2"]
+          f"--study_dir={study}", "--model=oracle", "--expansions=2", "--episodes=2", "--batch=2",
+          "--search=configs/search.py:main_job", "--search.backup=max"]
   first = subprocess.run(base + ["--trials=2"], capture_output=True, text=True, cwd=ROOT,
                          env=fast_compile_env())
   assert first.returncode == 0, first.stderr[-3000:]
@@ -36,13 +37,18 @@ def test_study_resumes_and_pins_its_settings(tmp_path):
   best = json.loads((study / "best.json").read_text())
   assert best["settings"]["expansions"] == 2 and set(best["params"]) == {"c1", "c2", "temperature"}
   assert "python experiments/evaluate_planner.py --oracle_planner" in first.stdout
-  assert "--backup=mean" in first.stdout  # Base settings that are not tuned are printed too.
+  # The preset and the overridden base fields that are not tuned are printed too.
+  assert "--search=configs/search.py:main_job --search.backup=max --search.c1=" in first.stdout
+  assert json.loads((study / "best.json").read_text())["settings"]["horizon"] == "trial"
   # Trial 0 is the paper's settings.
   paper = [l for l in rows if l.startswith("| 0 |")][0]
   assert "0.57" in paper and "16.1" in paper and "0.55" in paper
   resumed = subprocess.run(base + ["--trials=0"], capture_output=True, text=True, cwd=ROOT)
   assert resumed.returncode == 0, resumed.stderr[-3000:]
   assert resumed.stdout.count("\n| ") >= 2  # The two trials are still there.
-  other = subprocess.run(base[:-3] + ["--expansions=3", "--episodes=2", "--batch=2", "--trials=0"],
+  other = subprocess.run(base[:5] + ["--expansions=3", "--episodes=2", "--batch=2", "--trials=0"],
                          capture_output=True, text=True, cwd=ROOT)
   assert other.returncode == 2 and "other settings" in other.stderr
+  # The same study under another base backup is another objective.
+  backup = subprocess.run(base[:-1] + ["--trials=0"], capture_output=True, text=True, cwd=ROOT)
+  assert backup.returncode == 2 and "'backup'" in backup.stderr

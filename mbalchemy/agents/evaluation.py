@@ -182,10 +182,13 @@ def write_combined(output_dir: str, parts: dict[str, str], caption: str,
 
 def settings_for(*, evaluation_set: bool, first, episodes, level, seed, batch, expansions, checkpoint,
                  checkpoint_step, search_config, distinct_only: bool = True,
-                 bayes_capacity: int | None = None, reuse_subtree: bool = False) -> dict:
+                 bayes_capacity: int | None = None, reuse_subtree: bool = False,
+                 search_preset: str | None = None) -> dict:
   """The settings that define a sweep's results (pinned in settings.json).
 
   `bayes_capacity`: the Bayes model's particles, pinned when its rows are part of the sweep.
+  `search_preset`: a label saved beside them (the preset of configs/search.py and what was
+  overridden; `sweep.LABELS`: not compared when a sweep resumes, its values are).
   """
   if evaluation_set and level != aenv.DEFAULT_LEVEL:
     raise ValueError(f"the evaluation set is of level {aenv.DEFAULT_LEVEL!r}, got --level={level!r}")
@@ -198,4 +201,5 @@ def settings_for(*, evaluation_set: bool, first, episodes, level, seed, batch, e
           # How the learned model draws its samples: results of another sampler differ.
           "model_sampler": prng.SAMPLER if checkpoint else None,
           **({"bayes_capacity": bayes_capacity} if bayes_capacity else {}),
-          **({"reuse_subtree": True} if reuse_subtree else {})}
+          **({"reuse_subtree": True} if reuse_subtree else {}),
+          **({"search_preset": search_preset} if search_preset else {})}

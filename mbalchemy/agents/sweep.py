@@ -58,6 +58,9 @@ def episodes_from_settings(settings: dict):
 
 # Settings a sweep may grow: more planner budgets are more rows on the same episodes.
 GROWING = ("expansions",)
+# Labels saved beside the settings that do not define the results (the search preset's name:
+# two presets with the same values are the same sweep); the first run's label is kept.
+LABELS = ("search_preset",)
 
 
 def saved_expansions(output_dir: str) -> list[int]:
@@ -102,11 +105,12 @@ def check_settings(output_dir: str, settings: dict) -> None:
     grows = lambda k: (k in GROWING and isinstance(saved.get(k), list)
                        and isinstance(settings.get(k), list) and set(saved[k]) <= set(settings[k]))
     diff = {k: (saved.get(k), settings.get(k)) for k in set(saved) | set(settings)
-            if saved.get(k) != settings.get(k) and not grows(k)}
+            if saved.get(k) != settings.get(k) and not grows(k) and k not in LABELS}
     if diff:
       raise ValueError(f"{output_dir} holds a sweep with other settings (saved, requested): {diff}; "
                        "use another --output_dir or the same settings")
-    if saved == settings:
+    strip = lambda d: {k: v for k, v in d.items() if k not in LABELS}
+    if strip(saved) == strip(settings):
       return
   # Atomic: the tasks of a job array may start at once (they write the same file).
   tmp = f"{path}.{os.getpid()}.tmp"

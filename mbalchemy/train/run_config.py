@@ -37,7 +37,7 @@ _ADDED_FIELDS = {
     "train": {"init_from": "", "trainable": "all", "value_weight": 1.0},
 }
 
-# Experimental switches retired once their probes were recorded (BUILD.md, sessions 7-9), with
+# Experimental switches retired once their probes of 2026-12-14 were recorded (BUILD.md), with
 # their neutral values, and the last commit that has them. A saved config holding one at its
 # neutral value loads as before; a run that used one needs that commit.
 _RETIRED_FIELDS = {

@@ -1,0 +1,86 @@
+"""Named search presets: one flag selects the planner's settings in every binary that searches.
+
+    python experiments/evaluate_planner.py --search=configs/search.py:best_bayes --bayes_planner ...
+    python experiments/evaluate_planner.py --search=configs/search.py:default --search.c1=1.0 ...
+
+(`ml_collections.config_flags`: `--search.<field>=<value>` overrides one field of the preset;
+an unknown preset or field is one line with exit status 2.) A preset holds the fields of
+`mbalchemy.search.SearchConfig` that a binary may set, plus two planner switches that are not
+part of the search's static config: `distinct_actions` (search only distinct actions) and
+`reuse_subtree` (Bayes and oracle models: start from the last search's subtree).
+
+Presets (figures: mean episode return on DeepMind's evaluation episodes, seed 0, 2 CPU cores;
+BUILD.md has the commands and the paired deltas):
+
+* `paper`: Algorithm 1 as printed (raw Q in the score, all 40 actions, the episode horizon,
+  zero leaf values, T = 0.55, C1 0.57, C2 16.15, K 3, gamma 0.99). Bayes model, first 100
+  episodes: 77.5 at 500 and 84.3 at 1,250 expansions (2026-12-15).
+* `default`: the project's default, Algorithm 1 + min-max Q + distinct actions (both only
+  prune or rescale: no state's value changes). Bayes model 190.1 / 213.3 at 500 / 1,250;
+  learned `cpu_icl` 180.1 / 209.2 (first 100, 2026-12-15).
+* `main_job`: the default + the trial horizon + cash-in leaf values, what the main job plans
+  with at 100 expansions (it fits the job's 10 minutes with every model). Bayes model 216.9 /
+  236.0 at 500 / 1,250 (first 100, 2026-12-15).
+* `best_bayes`: the trial horizon, revealed leaf values, T = 0 and the C1, C2 of the optuna
+  study: 272.0 ± 5.2 at 500 (first 100, 2026-12-16; +4.5 ± 1.5 paired over the paper's C1, C2,
+  whose setting gets 271.8 ± 1.6 on all 1,000).
+* `best_oracle`: the trial horizon, revealed leaf values and the Bellman backup: 288.5 ± 1.5 at
+  500 on all 1,000 (2026-12-15), the exact oracle's return on 99.6 % of the episodes.
+* `best_learned`: the trial horizon, revealed leaf values drawn from the belief head, T = 0 (a
+  checkpoint with `ModelConfig.belief_head`, e.g. `artifacts/cpu_world_model_icl_value`):
+  232.5 ± 12.4 at 500 on the first 20 (2026-12-16; +17.2 ± 5.4 paired over cash-in).
+"""
+
+from __future__ import annotations
+
+import ml_collections
+
+from mbalchemy.search.config import SearchConfig
+
+PRESETS = ("paper", "default", "main_job", "best_bayes", "best_oracle", "best_learned")
+
+# The SearchConfig fields a preset sets (the episode and trial lengths are the level's, and
+# max_depth is each model's: 16 for the learned model, the horizon for the others).
+SEARCH_FIELDS = ("num_samples", "discount", "c1", "c2", "temperature", "q_transform", "horizon",
+                 "leaf_value", "root_selection", "gumbel_actions", "gumbel_c_visit",
+                 "gumbel_c_scale", "backup")
+PLANNER_FIELDS = ("distinct_actions", "reuse_subtree")
+
+
+def get_config(preset: str = "default") -> ml_collections.ConfigDict:
+  if preset not in PRESETS:
+    raise ValueError(f"unknown search preset {preset!r}; expected one of {PRESETS}")
+  base = SearchConfig()
+  c = ml_collections.ConfigDict({name: getattr(base, name) for name in SEARCH_FIELDS})
+  c.preset = preset
+  c.distinct_actions = True
+  c.reuse_subtree = False
+  if preset == "paper":
+    c.q_transform = "none"
+    c.distinct_actions = False
+  elif preset == "main_job":
+    c.horizon, c.leaf_value = "trial", "cash_in"
+  elif preset == "best_bayes":
+    c.horizon, c.leaf_value, c.temperature = "trial", "revealed", 0.0
+    c.c1, c.c2 = 7.78, 7.07
+  elif preset == "best_oracle":
+    c.horizon, c.leaf_value, c.backup = "trial", "revealed", "max"
+  elif preset == "best_learned":
+    c.horizon, c.leaf_value, c.temperature = "trial", "revealed", 0.0
+  return c
+
+
+def search_config(c) -> SearchConfig:
+  """The `SearchConfig` of a preset (possibly overridden); a ValueError names a bad field."""
+  unknown = sorted(set(c.keys()) - set(SEARCH_FIELDS) - set(PLANNER_FIELDS) - {"preset"})
+  if unknown:
+    raise ValueError(f"--search holds unknown fields {unknown}; expected {SEARCH_FIELDS + PLANNER_FIELDS}")
+  return SearchConfig.from_mapping({name: c[name] for name in SEARCH_FIELDS})
+
+
+def describe(c) -> str:
+  """A short label of the settings, e.g. "best_bayes (c1=7.78, c2=7.07, horizon=trial, ...)":
+  the preset's name and the fields that differ from the `default` preset."""
+  default = get_config("default")
+  changed = [f"{k}={c[k]}" for k in SEARCH_FIELDS + PLANNER_FIELDS if c[k] != default[k]]
+  return f"{c.get('preset', 'custom')} ({', '.join(changed)})" if changed else c.get("preset", "default")

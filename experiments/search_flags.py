@@ -1,0 +1,52 @@
+"""The `--search` flag of every binary that searches: a named preset of `configs/search.py`
+(`--search=configs/search.py:best_bayes`) whose fields `--search.<field>=<value>` override.
+
+    import search_flags
+    _SEARCH = search_flags.define()            # default: the project's `default` preset
+    ...
+    setup = search_flags.read(_SEARCH)         # .config (SearchConfig), .distinct_actions, ...
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from typing import NamedTuple
+
+from ml_collections import config_flags
+
+import cli  # one-line errors for bad input (experiments/cli.py)
+
+_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+if _ROOT not in sys.path:  # `configs` is a package at the repository root.
+  sys.path.insert(0, _ROOT)
+
+from configs import search as presets  # noqa: E402  pylint: disable=wrong-import-position
+
+PRESET_FILE = os.path.join(_ROOT, "configs", "search.py")
+
+
+class Search(NamedTuple):
+  """What `--search` selects: the search's static config, the two planner switches, the
+  preset's name and a label of the settings (name + the fields that differ from `default`)."""
+  config: object
+  distinct_actions: bool
+  reuse_subtree: bool
+  preset: str
+  label: str
+
+
+def define(default: str = "default", name: str = "search"):
+  """Defines `--<name>` (a config file flag) with preset `default`; returns its holder."""
+  return cli.config_flag(
+      config_flags.DEFINE_config_file, name, f"{PRESET_FILE}:{default}",
+      f"Search settings: a preset of configs/search.py ({', '.join(presets.PRESETS)}), e.g. "
+      f"--{name}=configs/search.py:best_bayes; override a field with --{name}.<field>=<value>.",
+      lock_config=True)
+
+
+def read(holder) -> Search:
+  c = holder.value
+  return Search(config=presets.search_config(c), distinct_actions=bool(c.distinct_actions),
+                reuse_subtree=bool(c.reuse_subtree), preset=str(c.get("preset", "custom")),
+                label=presets.describe(c))
