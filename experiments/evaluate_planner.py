@@ -43,7 +43,8 @@ _BATCH = flags.DEFINE_integer("batch", 50, "Episodes per lockstep batch (sharded
 _SEED = flags.DEFINE_integer("seed", 0, "PRNG seed.")
 _OUTPUT_DIR = flags.DEFINE_string("output_dir", None, "Sweep directory (resumed if it exists).",
                                   required=True)
-_ORACLE = flags.DEFINE_bool("oracle_planner", True, "Also run the oracle-model planner.")
+_ORACLE = flags.DEFINE_bool("oracle_planner", False, "Also run the oracle-model planner (the true "
+                            "chemistry: an upper bound; as slow as the Bayes model).")
 _BAYES = flags.DEFINE_bool("bayes_planner", False, "Also run the planner with the exact Bayesian "
                            "model (posterior predictive; mbalchemy.search.bayes).")
 _CAPACITY = flags.DEFINE_integer("bayes_capacity", 2048, "Particles per search of the Bayes "
@@ -89,6 +90,8 @@ def main(argv):
                                  bayes_capacity=_CAPACITY.value, reuse_subtree=setup.reuse_subtree)
   if _BASELINES.value:
     rows += evaluation.baseline_rows()
+  if rows:
+    print(f"rows: {', '.join(r.name for r in rows)}; search: {setup.label}", flush=True)
   if not rows:
     raise app.UsageError("nothing to evaluate: give --checkpoint, --bayes_planner, --oracle_planner or "
                          "--baselines")

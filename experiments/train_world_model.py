@@ -32,14 +32,28 @@ _CONFIG = cli.config_flag(config_flags.DEFINE_config_file, "config",
 _WORKDIR = flags.DEFINE_string("workdir", None, "Run directory (created; resumed if it exists).",
                                required=True)
 _DISTRIBUTED = flags.DEFINE_bool("distributed", False, "Call jax.distributed.initialize() first "
-                                 "(multi-host training; the cluster's environment gives the rest).")
+                                 "(multi-host training; the cluster's environment gives the rest "
+                                 "unless the three flags below are given).")
+_COORDINATOR = flags.DEFINE_string("coordinator_address", None, "With --distributed: host:port of "
+                                   "process 0 (else from the cluster's environment).")
+_NUM_PROCESSES = flags.DEFINE_integer("num_processes", None, "With --distributed: the processes.",
+                                      lower_bound=1)
+_PROCESS_ID = flags.DEFINE_integer("process_id", None, "With --distributed: this process's index.",
+                                   lower_bound=0)
 
 
 def main(argv):
   if len(argv) > 1:
     raise app.UsageError(f"unexpected arguments: {argv[1:]}")
+  explicit = [f.value for f in (_COORDINATOR, _NUM_PROCESSES, _PROCESS_ID)]
+  if any(v is not None for v in explicit) and not (_DISTRIBUTED.value and all(
+      v is not None for v in explicit)):
+    raise app.UsageError("--coordinator_address, --num_processes and --process_id go together, "
+                         "with --distributed")
   if _DISTRIBUTED.value:
-    jax.distributed.initialize()
+    # Collectives between CPU processes (the CPU backend only; accelerators use their own).
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    jax.distributed.initialize(_COORDINATOR.value, _NUM_PROCESSES.value, _PROCESS_ID.value)
     logging.info("process %d of %d", jax.process_index(), jax.process_count())
   train.quiet_checkpoint_logs()
   logging.info("devices: %s", jax.devices())

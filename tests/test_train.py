@@ -91,6 +91,11 @@ def test_schedule_warmup_stable_decay_by_hand():
   assert float(train.learning_rate_schedule(smoke(learning_rate=3e-4).train)(123)) == pytest.approx(3e-4)
   with pytest.raises(ValueError, match="decay_steps=8"):
     train.learning_rate_schedule(smoke(num_steps=10, warmup_steps=4, decay_steps=8).train)
+  # A short run of a long preset says which flags to lower, with values that work.
+  with pytest.raises(ValueError, match=r"lower them too \(e\.g\. --config\.train\.warmup_steps=0 "
+                     r"--config\.train\.decay_steps=2\)"):
+    train.learning_rate_schedule(smoke(num_steps=10, warmup_steps=4, decay_steps=8).train)
+  assert train.learning_rate_schedule(smoke(num_steps=10, warmup_steps=0, decay_steps=2).train)(9) > 0
 
 
 @pytest.mark.slow

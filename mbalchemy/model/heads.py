@@ -42,7 +42,7 @@ from mbalchemy.model import memory as memory_lib
 from mbalchemy.model import selection
 
 START_ID = enc.OBS_VOCAB_TOTAL  # Global id of the GRU's start input (row 165).
-_LOGIT_MASK = jnp.asarray(enc.OBS_VOCAB_MASK)  # [39, V]
+_LOGIT_MASK = np.asarray(enc.OBS_VOCAB_MASK)  # [39, V] (numpy: no backend at import)
 
 
 def mask_logits(logits: jax.Array) -> jax.Array:

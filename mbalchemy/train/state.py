@@ -34,7 +34,9 @@ def learning_rate_schedule(config) -> optax.Schedule:
   decay = int(config.get("decay_steps", 0))
   if decay < 0 or warmup < 0 or warmup + decay > config.num_steps:
     raise ValueError(f"train.warmup_steps={warmup} and train.decay_steps={decay}: expected "
-                     f"non-negative values with warmup + decay <= num_steps={config.num_steps}")
+                     f"non-negative values with warmup + decay <= num_steps={config.num_steps}; "
+                     f"for a shorter run lower them too (e.g. --config.train.warmup_steps=0 "
+                     f"--config.train.decay_steps={max(config.num_steps // 4, 0)})")
   pieces, boundaries = [], []
   if warmup:
     pieces.append(optax.linear_schedule(0.0, lr, warmup))
