@@ -67,3 +67,15 @@ def test_the_process_flags_go_together():
                          "--num_processes=2", "--workdir=/tmp/never"], capture_output=True,
                         text=True, cwd=ROOT, timeout=300)
   assert proc.returncode == 2 and "go together, with --distributed" in proc.stderr, proc.stderr
+
+
+def test_importing_the_package_starts_no_jax_backend():
+  """`jax.distributed.initialize` must come before any backend: no module may build a device
+  array at import (a module-level `jnp.asarray` did, and broke `--distributed`)."""
+  code = ("import jax._src.xla_bridge as xb\n"
+          "import mbalchemy, mbalchemy.train, mbalchemy.agents, mbalchemy.search\n"
+          "import mbalchemy.model, mbalchemy.data, mbalchemy.env\n"
+          "assert not xb._backends, list(xb._backends)\n")
+  proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT,
+                        timeout=300)
+  assert proc.returncode == 0, proc.stderr[-2000:]
