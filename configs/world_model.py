@@ -6,7 +6,7 @@
 
 import ml_collections
 
-PRESETS = ("paper", "cpu", "cpu_icl", "cpu_icl_value", "smoke")
+PRESETS = ("paper", "cpu", "cpu_icl", "cpu_icl_value", "cpu_icl_belief", "smoke")
 
 
 def get_config(preset: str = "smoke") -> ml_collections.ConfigDict:
@@ -19,7 +19,8 @@ def get_config(preset: str = "smoke") -> ml_collections.ConfigDict:
       backbone="transformer", obs_head="gru+linear", num_layers=3, d_model=256, num_heads=4,
       mlp_dim=256, dropout_rate=0.1, layer_norm="post", action_features=False,
       outcome_memory=False, copy_edit_head=False, head_mlp_dim=512, gru_hidden=32, rnn_layers=3,
-      rnn_dim=512, dtype="float32", value_head=False, belief_head=False, value_hidden=256,
+      rnn_dim=512, dtype="float32", value_head=False, belief_head=False, belief_frame="latent",
+      belief_inputs="all", value_hidden=256,
       value_discount=0.99))
   c.data = ml_collections.ConfigDict(dict(
       seed=0, level="perceptual_mapping_randomized_with_random_bottleneck",
@@ -36,7 +37,7 @@ def get_config(preset: str = "smoke") -> ml_collections.ConfigDict:
       # new heads), which of them train ("all" | "heads": the value and belief heads alone), and
       # the heads' loss weight when all train.
       init_from="", trainable="all", value_weight=1.0))
-  if preset in ("cpu", "cpu_icl", "cpu_icl_value"):
+  if preset in ("cpu", "cpu_icl", "cpu_icl_value", "cpu_icl_belief"):
     # About one hour on 2 CPU cores (run with two XLA CPU devices, BUILD.md): the paper's depth
     # and heads (GRU hidden 32) on a narrower Transformer with pre-LN, small batches, a higher
     # learning rate with warmup and a linear cool-down over the last 2,000 steps, and no
@@ -48,7 +49,7 @@ def get_config(preset: str = "smoke") -> ml_collections.ConfigDict:
     c.train.update(batch_size=16, num_steps=6_000, learning_rate=1e-3, warmup_steps=500,
                    decay_steps=2_000, grad_clip=1.0, log_every=50, eval_every=1_000,
                    eval_episodes=200, checkpoint_every=500)
-    if preset in ("cpu_icl", "cpu_icl_value"):
+    if preset in ("cpu_icl", "cpu_icl_value", "cpu_icl_belief"):
       # cpu + the inputs that make the in-context inference learnable on 2 cores (BUILD.md,
       # the outcome-memory probes of 2026-12-15): the outcome memory (what each potion colour did to each perceived stone
       # so far, `mbalchemy.model.memory`), the items a_t selects in the token, and the
@@ -63,6 +64,17 @@ def get_config(preset: str = "smoke") -> ml_collections.ConfigDict:
       c.train.update(init_from="artifacts/cpu_world_model_icl", trainable="heads",
                      batch_size=16, num_steps=1_500, learning_rate=1e-3, warmup_steps=100,
                      decay_steps=500, eval_every=500, checkpoint_every=250,
+                     keep_checkpoints=1)
+    if preset == "cpu_icl_belief":
+      # The committed cpu_icl model, frozen, under a belief head alone that reads the outcome
+      # memory and the observation (no e_t, so the step never runs the Transformer: XLA drops
+      # it) and predicts the chemistry in perceived coordinates, where a dip's outcome names
+      # its factors directly (BUILD.md, the belief-head probes of 2026-12-17).
+      c.model.update(belief_head=True, belief_frame="perceived", belief_inputs="memory",
+                     value_hidden=512)
+      c.train.update(init_from="artifacts/cpu_world_model_icl", trainable="heads",
+                     batch_size=16, num_steps=6_000, learning_rate=1e-3, warmup_steps=100,
+                     decay_steps=1_000, eval_every=1_000, checkpoint_every=250,
                      keep_checkpoints=1)
   elif preset == "smoke":
     # Seconds: for tests and the demo pipeline.

@@ -228,7 +228,7 @@ def profile_expansion(net, params, context, obs, rew, memory, config, repeats):
                          jnp.zeros(child_obs.shape[:2] + (memory_lib.MEMORY_SIZE,)),
                          (root.step + 1)[:, None], method=WorldModel.belief)
       draw = lambda lg, kk, o, t: optimum.trial_value(belief.state_showing(
-          belief.chemistry_of(belief.sample(lg, kk)), kk, wm.decode_obs(o), t), 0.99)
+          belief.draw(lg, kk, net.config.belief_frame), kk, wm.decode_obs(o), t), 0.99)
       return jax.vmap(jax.vmap(draw, in_axes=(0, 0, 0, None)))(
           logits, jax.random.split(jax.random.key(1), (batch, k)), child_obs, root.step + 1)
 

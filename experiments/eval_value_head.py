@@ -82,12 +82,12 @@ def posterior_mean_values(tables, obs, actions, discount, capacity, key, true_h)
                      (masks, obs[1:], steps, jax.random.split(key, steps.shape[0]))), ce
 
 
-def belief_mean_values(logits, obs, discount, draws, key):
+def belief_mean_values(logits, obs, discount, draws, key, frame="latent"):
   """float32[T]: the mean over `draws` chemistries from the belief head's factored posterior of
   the trial optimum of s_{t+1} (what its revealed leaf values estimate), along one episode."""
   def one(lg, o, t, k):
     keys = jax.random.split(k, 2 * draws)
-    chem = jax.vmap(lambda kk: belief.chemistry_of(belief.sample(lg, kk)))(keys[:draws])
+    chem = jax.vmap(lambda kk: belief.draw(lg, kk, frame))(keys[:draws])
     return jnp.mean(jax.vmap(lambda c, kk: optimum.trial_value(
         belief.state_showing(c, kk, o, t), discount))(chem, keys[draws:]))
 
@@ -115,8 +115,9 @@ def main(argv):
       net, p, b.obs, b.rewards, b.actions)[1])
   floor = jax.jit(jax.vmap(lambda o, a, k, h: posterior_mean_values(
       tables, o, a, gamma, _PARTICLES.value, k, h)))
+  frame = net.config.belief_frame
   belief_values = jax.jit(jax.vmap(lambda lg, o, k: belief_mean_values(
-      lg, o, gamma, _DRAWS.value, k)))
+      lg, o, gamma, _DRAWS.value, k, frame)))
   sizes = belief.FACTOR_SIZES
   cash = jax.jit(jax.vmap(jax.vmap(lambda o, t: values_lib.cash_in_value(o, t, gamma))))
   batch = min(_BATCH.value, _EPISODES.value)
@@ -136,7 +137,8 @@ def main(argv):
     if "belief" in out:
       rows["belief"].append(np.asarray(belief_values(out["belief"], b.obs, jax.random.split(
           jax.random.key(start + 1), batch))))
-      target = jax.tree.map(lambda x: jnp.broadcast_to(x[:, None], ce.shape), f)
+      target = jax.tree.map(lambda x: jnp.broadcast_to(x[:, None], ce.shape),
+                            belief.in_frame(f, frame))
       ces["belief"].append(np.asarray(belief.cross_entropy(out["belief"], target)))
     rows["cash_in"].append(np.asarray(cash(b.obs[:, 1:], jnp.broadcast_to(
         jnp.arange(1, C.EPISODE_LENGTH + 1), (batch, C.EPISODE_LENGTH)))))

@@ -238,13 +238,16 @@ def _flat(params):
 @pytest.mark.slow
 def test_value_head_fine_tuned_alone_on_a_trained_model(tmp_path):
   """`init_from` + `trainable="heads"`: the run starts from the source's parameters, only the
-  value head moves, its error falls, and the run resumes like any other."""
+  heads move (a value head and a memory-only belief head in the perceived frame), their errors
+  fall, and the run resumes like any other."""
   base = get_config("smoke")
+  base.model.outcome_memory = True
   base.train.update(num_steps=2, checkpoint_every=2, log_every=1, eval_every=0)
   train.train(base, str(tmp_path / "world"), progress=False)
   _, source, _ = train.restore_params(str(tmp_path / "world"))
   c = get_config("smoke")
-  c.model.value_head = True
+  c.model.update(outcome_memory=True, value_head=True, belief_head=True,
+                 belief_frame="perceived", belief_inputs="memory")
   c.train.update(num_steps=6, checkpoint_every=3, log_every=1, eval_every=6, eval_episodes=10,
                  init_from=str(tmp_path / "world"), trainable="heads", learning_rate=3e-3)
   state = train.train(c, str(tmp_path / "value"), progress=False)
@@ -252,19 +255,21 @@ def test_value_head_fine_tuned_alone_on_a_trained_model(tmp_path):
   for k, v in src.items():
     np.testing.assert_array_equal(got[k], v)
   new = [k for k in got if k not in src]
-  assert new and all("value_head" in k for k in new)
+  assert {k[1] for k in new} == {"value_head", "belief_head"}
   records = train.read_metrics(str(tmp_path / "value"))
-  mse = [r["value_mse"] for r in records if r["split"] == "train"]
-  assert len(mse) == 6 and mse[-1] < mse[0]
+  for name in ("value_mse", "belief_ce"):
+    errors = [r[name] for r in records if r["split"] == "train"]
+    assert len(errors) == 6 and errors[-1] < errors[0], (name, errors)
   validation = [r for r in records if r["split"] == "validation"][0]
   assert len(validation["by_trial"]["value_mse"]) == 10 and validation["value_mse"] > 0
-  # A rerun restores its own checkpoint (step 6, the trained head), not init_from's.
+  assert len(validation["by_trial"]["belief_ce"]) == 10 and validation["belief_ce"] > 0
+  # A rerun restores its own checkpoint (step 6, the trained heads), not init_from's.
   again = train.train(c, str(tmp_path / "value"), progress=False)
   assert int(again.step) == 6
   for k, v in _flat(again.params).items():
     np.testing.assert_array_equal(v, got[k])
   bad = get_config("smoke")
-  bad.model.update(value_head=True, d_model=48)
+  bad.model.update(outcome_memory=True, value_head=True, d_model=48)
   bad.train.update(num_steps=1, init_from=str(tmp_path / "world"), trainable="heads")
   with pytest.raises(ValueError, match="init_from"):
     train.train(bad, str(tmp_path / "bad"), progress=False)

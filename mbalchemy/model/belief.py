@@ -13,7 +13,19 @@ posterior; its draws price the learned model's leaves exactly as the Bayes model
 
 Inputs, as the value head's (the state after token t, so that the K children of a chance node
 share e_t): e_t, the one-hot ids of o_{t+1}, with `outcome_memory` the table after o_{t+1}, and
-the steps left in the trial.
+the steps left in the trial; with `ModelConfig.belief_inputs="memory"` all but e_t (the memory
+holds what the history says about the chemistry, and the head then trains without the
+Transformer).
+
+Frames (`ModelConfig.belief_frame`). The chemistry's own indices are latent: the potion map's
+signs and the graph's edges are those of the latent cube, which the stones show reflected by
+the stone map (perceived = stone_signs * latent on this level's identity rotation). A dip shows
+them in perceived coordinates: a colour's perceived direction is stone_sign * potion_sign on its
+axis, an edge crossed or blocked is a perceived edge. In the "perceived" frame the head predicts
+(stone map, potion map with the perceived signs, graph reflected into perceived coordinates):
+the same 41,856 chemistries, one to one (the 109 graphs are closed under the cube's
+reflections), but each factor a local function of the outcome memory instead of an XOR with the
+stone map. `in_frame` maps between the frames (an involution).
 """
 
 from __future__ import annotations
@@ -35,6 +47,32 @@ FACTOR_SIZES = (len(chem_lib.ROTATIONS), 8, 48, len(chem_lib.GRAPHS))
 _GRAPH_CODES = (chem_lib.GRAPHS.reshape(len(chem_lib.GRAPHS), -1).astype(np.int64)
                 << np.arange(24)).sum(-1)
 _ROTATIONS = np.asarray(chem_lib.ROTATIONS, np.float32)
+FRAMES = ("latent", "perceived")
+
+
+def _frame_tables():
+  """(reflect [109, 8]: the index of graph g reflected by sign vector s; product [8, 8]: the
+  index of the elementwise product of two sign vectors)."""
+  graphs = np.asarray(chem_lib.GRAPHS, bool)
+  signs = np.asarray(chem_lib.SIGN_VECTORS)
+  vertices = np.asarray(C.VERTEX_COORDS)
+  index = {g.tobytes(): i for i, g in enumerate(graphs)}
+  sign_index = {tuple(v): i for i, v in enumerate(signs.tolist())}
+  # Vertex v reflected by s: the vertex with coordinates s * coords(v).
+  moved = (vertices[None, :, None, :] * signs[:, None, None, :] == vertices[None, None]).all(-1)
+  moved = moved.argmax(-1)  # [8 signs, 8 vertices]
+  reflect = np.zeros((len(graphs), len(signs)), np.int32)
+  for g, edges in enumerate(graphs):
+    for s in range(len(signs)):
+      out = np.zeros_like(edges)
+      out[moved[s]] = edges  # edges[v, k] is the edge along axis k at v: at s * v after.
+      reflect[g, s] = index[out.tobytes()]  # KeyError if the graphs were not closed.
+  product = np.array([[sign_index[tuple((signs[a] * signs[b]).tolist())] for b in range(8)]
+                      for a in range(8)], np.int32)
+  return reflect, product
+
+
+_REFLECT, _SIGN_PRODUCT = _frame_tables()
 
 
 class Factors(NamedTuple):
@@ -86,6 +124,29 @@ def state_showing(chem: aenv.Chemistry, key, obs, t) -> aenv.EnvState:
                        t=jnp.asarray(t, jnp.int32))
 
 
+def in_frame(f: Factors, frame: str) -> Factors:
+  """The indices of the same chemistry in the other frame: latent -> `frame`, and (an
+  involution: reflecting twice by the same signs is the identity) `frame` -> latent."""
+  if frame not in FRAMES:
+    raise ValueError(f"belief frame {frame!r}: expected one of {FRAMES}")
+  if frame == "latent":
+    return f
+  s = f.stone_map
+  return Factors(rotation=f.rotation, stone_map=s,
+                 potion_map=8 * (f.potion_map // 8) + jnp.asarray(_SIGN_PRODUCT)[s, f.potion_map % 8],
+                 graph=jnp.asarray(_REFLECT)[f.graph, s])
+
+
+def targets(chem: aenv.Chemistry, frame: str = "latent") -> Factors:
+  """The belief head's training targets: the indices of `chem` in `frame`."""
+  return in_frame(chemistry_factors(chem), frame)
+
+
+def draw(logits: Factors, key, frame: str = "latent") -> aenv.Chemistry:
+  """One chemistry drawn from the head's factored posterior (logits in `frame`)."""
+  return chemistry_of(in_frame(sample(logits, key), frame))
+
+
 def cross_entropy(logits: Factors, target: Factors) -> jax.Array:
   """float32[...]: the sum over the four factors of -log p(true index)."""
   return sum(-jnp.take_along_axis(jax.nn.log_softmax(l), jnp.asarray(t)[..., None], -1)[..., 0]
@@ -104,10 +165,12 @@ class BeliefHead(nn.Module):
 
   hidden: int = 256
   dtype: str = "float32"
+  read_e: bool = True  # False: `ModelConfig.belief_inputs="memory"` (e_t is ignored).
 
   @nn.compact
   def __call__(self, e, next_obs_ids, memory, position) -> Factors:
     dtype = jnp.dtype(self.dtype)
-    x = hidden_layers(head_inputs(e, next_obs_ids, memory, position, dtype), self.hidden, dtype)
+    x = head_inputs(e if self.read_e else None, next_obs_ids, memory, position, dtype)
+    x = hidden_layers(x, self.hidden, dtype)
     return Factors(*(nn.Dense(n, dtype=dtype, name=name)(x).astype(jnp.float32)
                      for name, n in zip(FACTORS, FACTOR_SIZES)))

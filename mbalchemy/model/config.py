@@ -14,6 +14,8 @@ BACKBONES = ("transformer", "gru")
 OBS_HEADS = ("gru+linear", "linear", "gru")
 LAYER_NORMS = ("post", "pre")
 DTYPES = ("float32", "bfloat16")
+BELIEF_FRAMES = ("latent", "perceived")
+BELIEF_INPUTS = ("all", "memory")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -59,6 +61,13 @@ class ModelConfig:
     belief_head: adds `mbalchemy.model.belief.BeliefHead`, a learned posterior over the
       chemistry (four factored softmaxes trained on the true chemistry), whose draws give the
       learned model's leaves their revealed values (`leaf_value="revealed"`; not in the paper).
+    belief_frame: the coordinates of the belief head's four factors: "latent" (the chemistry's
+      own indices, `belief.chemistry_factors`) or "perceived" (the potion map's signs and the
+      graph expressed in the stones' perceived coordinates, `belief.in_frame`: what a dip
+      shows directly; the same 41,856 chemistries, one to one).
+    belief_inputs: what the belief head reads: "all" (e_t, o_{t+1}, the memory after o_{t+1}
+      and the steps left, as the value head) or "memory" (the same without e_t: a function of
+      the outcome memory and the observation alone, which trains without the Transformer).
     value_hidden: width of the value and belief heads' two hidden layers.
     value_discount: the discount of its targets (the search's gamma must equal it).
   """
@@ -81,6 +90,8 @@ class ModelConfig:
   copy_edit_head: bool = False
   value_head: bool = False
   belief_head: bool = False
+  belief_frame: str = "latent"
+  belief_inputs: str = "all"
   value_hidden: int = 256
   value_discount: float = 0.99
 
@@ -94,6 +105,11 @@ class ModelConfig:
     choice("obs_head", OBS_HEADS)
     choice("layer_norm", LAYER_NORMS)
     choice("dtype", DTYPES)
+    choice("belief_frame", BELIEF_FRAMES)
+    choice("belief_inputs", BELIEF_INPUTS)
+    if self.belief_inputs == "memory" and self.belief_head and not self.outcome_memory:
+      raise ValueError("ModelConfig.belief_inputs='memory' reads the outcome memory: it needs "
+                       "outcome_memory=True")
     for name in ("num_layers", "d_model", "num_heads", "mlp_dim", "rnn_layers", "rnn_dim",
                  "head_mlp_dim", "gru_hidden", "value_hidden"):
       value = getattr(self, name)

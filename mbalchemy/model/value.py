@@ -40,12 +40,15 @@ def steps_left_onehot(position) -> jax.Array:
 
 
 def head_inputs(e, next_obs_ids, memory, position, dtype) -> jax.Array:
-  """[..., F]: what the value and belief heads read for the state after token t: e_t, the
-  one-hot ids of o_{t+1}, the steps left in the trial and (if not None) the memory after o_{t+1}."""
+  """[..., F]: what the value and belief heads read for the state after token t: e_t (unless
+  None), the one-hot ids of o_{t+1}, the steps left in the trial and (if not None) the memory
+  after o_{t+1}."""
   obs = jax.nn.one_hot(next_obs_ids, enc.MAX_VOCAB, dtype=dtype)
-  parts = [e.astype(dtype), obs.reshape(obs.shape[:-2] + (enc.OBS_DIM * enc.MAX_VOCAB,)),
-           jnp.broadcast_to(steps_left_onehot(position), e.shape[:-1] + (C.STEPS_PER_TRIAL,)
-                            ).astype(dtype)]
+  batch = next_obs_ids.shape[:-1]
+  parts = [] if e is None else [e.astype(dtype)]
+  parts += [obs.reshape(batch + (enc.OBS_DIM * enc.MAX_VOCAB,)),
+            jnp.broadcast_to(steps_left_onehot(position), batch + (C.STEPS_PER_TRIAL,)
+                             ).astype(dtype)]
   if memory is not None:
     parts.append(memory.astype(dtype))
   return jnp.concatenate(parts, axis=-1)

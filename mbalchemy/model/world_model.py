@@ -74,7 +74,7 @@ class WorldModel(nn.Module):
     if c.value_head:
       self.value_head = ValueHead(c.value_hidden, c.dtype)
     if c.belief_head:
-      self.belief_head = BeliefHead(c.value_hidden, c.dtype)
+      self.belief_head = BeliefHead(c.value_hidden, c.dtype, read_e=c.belief_inputs == "all")
 
   # -- inputs -------------------------------------------------------------------------------
 

@@ -321,8 +321,8 @@ def learned_model(net: WorldModel, episode_length: int = constants.EPISODE_LENGT
       logits = net.apply(params, e_k, obs_ids, child_table, node.step + 1,
                          method=WorldModel.belief)
       keys = jax.random.split(jax.random.fold_in(key, 1), 2 * num_samples)
-      chemistry = jax.vmap(belief_lib.chemistry_of)(jax.vmap(belief_lib.sample)(
-          logits, keys[:num_samples]))
+      chemistry = jax.vmap(lambda lg, k: belief_lib.draw(lg, k, net.config.belief_frame))(
+          logits, keys[:num_samples])
       states = jax.vmap(belief_lib.state_showing, in_axes=(0, 0, 0, None))(
           chemistry, keys[num_samples:], enc.decode_obs(obs_ids), node.step + 1)
       child_values = jax.vmap(lambda s: optimum.trial_value(s, value_discount))(states)

@@ -81,7 +81,8 @@ def loss_parts(net, params, batch: data.Trajectories, dropout_key=None, train_co
   if c.value_head:
     extra["value_mse"] = losses.value_errors(heads["value"], batch.values)[0]
   if c.belief_head:
-    extra["belief_ce"] = losses.belief_errors(heads["belief"], batch.chemistry)[0]
+    extra["belief_ce"] = losses.belief_errors(heads["belief"], batch.chemistry,
+                                              c.belief_frame)[0]
   head_loss = sum(extra.values())  # Separate parameters: each head gets only its own term.
   if heads_only:  # The logits are dead code: XLA drops the observation head.
     return head_loss, {"total": head_loss, **extra}

@@ -99,16 +99,17 @@ def _masked_mean(per_step):
   return sq.sum() / (per_step.shape[0] * mask.sum()), by_trial
 
 
-def belief_errors(logits, chemistry) -> tuple:
+def belief_errors(logits, chemistry, frame: str = "latent") -> tuple:
   """Cross-entropy in nats of the belief head (`mbalchemy.model.belief`) against the true
   chemistry, summed over its four factors: (mean [], mean by trial [10]) as `value_errors`.
 
   Args:
-    logits: `belief.Factors` of logits [B, T, size]; chemistry: the episodes' `Chemistry` [B].
+    logits: `belief.Factors` of logits [B, T, size] in `frame` (`ModelConfig.belief_frame`);
+      chemistry: the episodes' `Chemistry` [B].
   """
   from mbalchemy.model import belief  # The model package imports nothing from train.
   target = jax.tree.map(lambda x: jnp.broadcast_to(x[:, None], logits[0].shape[:2]),
-                        belief.chemistry_factors(chemistry))
+                        belief.targets(chemistry, frame))
   return _masked_mean(belief.cross_entropy(logits, target))
 
 

@@ -33,7 +33,8 @@ _RESUMABLE_CHANGES = {"num_steps", "log_every", "eval_every", "checkpoint_every"
 # Config fields added after runs were saved, with the value that reproduces those runs.
 _ADDED_FIELDS = {
     "model": {"action_features": False, "outcome_memory": False, "copy_edit_head": False,
-              "value_head": False, "belief_head": False, "value_hidden": 256, "value_discount": 0.99},
+              "value_head": False, "belief_head": False, "value_hidden": 256, "value_discount": 0.99,
+              "belief_frame": "latent", "belief_inputs": "all"},
     "train": {"init_from": "", "trainable": "all", "value_weight": 1.0},
 }
 

@@ -32,8 +32,8 @@ def _model_sums(net, params, spec, start, batch_size):
   if c.value_head:
     total["value_mse"], by_trial["value_mse"] = losses.value_errors(heads["value"], batch.values)
   if c.belief_head:
-    total["belief_ce"], by_trial["belief_ce"] = losses.belief_errors(heads["belief"],
-                                                                     batch.chemistry)
+    total["belief_ce"], by_trial["belief_ce"] = losses.belief_errors(
+        heads["belief"], batch.chemistry, c.belief_frame)
   return total, by_trial
 
 
