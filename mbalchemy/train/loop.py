@@ -223,13 +223,33 @@ def _append_metrics(workdir: str, record: dict) -> None:
     f.write(json.dumps(record) + "\n")
 
 
+def _parse_metrics(path: str, partial_last_ok: bool = False) -> list[dict]:
+  """The records of a metrics file. A line that does not parse is an error naming the file and
+  the line, except (with `partial_last_ok`) a last line without its newline: the partial write
+  of a run killed while logging, dropped with a warning."""
+  with open(path) as f:
+    lines = f.read().split("\n")
+  records = []
+  for number, line in enumerate(lines, 1):
+    if not line.strip():
+      continue
+    try:
+      records.append(json.loads(line))
+    except json.JSONDecodeError as e:
+      if partial_last_ok and number == len(lines):  # no newline after it: cut short
+        logging.warning("%s: dropping its last line, cut short (%s): %r", path, e, line[:80])
+        continue
+      raise ValueError(f"{path}, line {number}: not a JSON record ({e}); delete that line (or "
+                       "restore the file) and rerun: the other records are kept") from e
+  return records
+
+
 def _truncate_metrics(workdir: str, last_step: int) -> None:
   """Drops records past the restored step (they will be recomputed identically)."""
   path = os.path.join(workdir, METRICS_FILE)
   if jax.process_index() or not os.path.exists(path):
     return
-  with open(path) as f:
-    records = [json.loads(line) for line in f if line.strip()]
+  records = _parse_metrics(path, partial_last_ok=True)
   with open(path, "w") as f:
     for r in records:
       if r["step"] <= last_step:
@@ -237,8 +257,8 @@ def _truncate_metrics(workdir: str, last_step: int) -> None:
 
 
 def read_metrics(workdir: str) -> list[dict]:
-  with open(os.path.join(workdir, METRICS_FILE)) as f:
-    return [json.loads(line) for line in f if line.strip()]
+  """The run's metric records (a corrupt line is a ValueError naming the file and the line)."""
+  return _parse_metrics(os.path.join(workdir, METRICS_FILE))
 
 
 def checkpoint_manager(workdir: str, config=None) -> ocp.CheckpointManager:
@@ -254,8 +274,8 @@ def restore_params(workdir: str, config=None, step: int | None = None):
   if not os.path.isdir(ckpt_dir):
     raise FileNotFoundError(f"no checkpoints under {workdir} (expected {ckpt_dir})")
   if config is None:
-    with open(os.path.join(workdir, CONFIG_FILE)) as f:
-      config = ml_collections.ConfigDict(upgrade_saved_config(json.load(f)))
+    config = ml_collections.ConfigDict(upgrade_saved_config(
+        read_json_file(os.path.join(workdir, CONFIG_FILE), "the run's config")))
   net, tx, _ = build(config)
   mngr = checkpoint_manager(workdir)
   step = mngr.latest_step() if step is None else step
@@ -267,12 +287,34 @@ def restore_params(workdir: str, config=None, step: int | None = None):
   rep = state_lib.replicated(state_lib.data_mesh())
   abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=rep),
                           jax.eval_shape(lambda: init_state(net, tx, jax.random.key(0))))
-  try:
-    restored = mngr.restore(step, args=ocp.args.StandardRestore(abstract))
-  except Exception as e:  # Orbax raises several types for structure mismatches.
-    raise ValueError(f"checkpoint {ckpt_dir}/{step} is incompatible with the model config "
-                     f"{config.model.to_dict() if hasattr(config.model, 'to_dict') else config.model}: {e}") from e
+  restored = restore_checkpoint(mngr, step, abstract, config)
   return net, restored.params, step
+
+
+def read_json_file(path: str, what: str):
+  """A JSON file of a run; a corrupt one is a ValueError naming it and what to do."""
+  try:
+    with open(path) as f:
+      return json.load(f)
+  except (json.JSONDecodeError, UnicodeDecodeError) as e:
+    raise ValueError(f"{path}: {what} is corrupt or truncated ({e}); restore it (e.g. from git "
+                     "or a copy of the run)") from e
+
+
+def restore_checkpoint(mngr, step: int, target, config):
+  """`mngr.restore(step)` onto `target`'s structure; an error names the checkpoint and what to
+  do (another config: use the run's own; damaged: delete it to fall back on the one before)."""
+  try:
+    return mngr.restore(step, args=ocp.args.StandardRestore(target))
+  except Exception as e:  # Orbax raises several types for mismatches and damaged files.
+    others = [s for s in mngr.all_steps() if s != step]
+    fallback = (f"if it is damaged (a run killed while saving, a truncated copy), delete "
+                f"{mngr.directory}/{step} and the run resumes from step {max(others)}"
+                if others else "it is the run's only checkpoint: restore it from a copy")
+    model = config.model.to_dict() if hasattr(config.model, "to_dict") else config.model
+    raise ValueError(f"checkpoint {mngr.directory}/{step} could not be restored: either it was "
+                     f"saved by another model config (this one: {model}) or it is damaged; "
+                     f"{fallback} ({type(e).__name__}: {str(e)[:300]})") from e
 
 
 def _initialised_from(state, source: str, tx, mesh) -> state_lib.TrainState:
@@ -320,7 +362,7 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, mesh=None, progres
   mngr = checkpoint_manager(workdir, config)
   state = jax.device_put(init_state(net, tx, k_init), state_lib.replicated(mesh))
   if mngr.latest_step() is not None:
-    state = mngr.restore(mngr.latest_step(), args=ocp.args.StandardRestore(state))
+    state = restore_checkpoint(mngr, mngr.latest_step(), state, config)
     logging.info("resumed from step %d", int(state.step))
   elif tc.get("init_from", ""):
     state = _initialised_from(state, tc.init_from, tx, mesh)

@@ -74,8 +74,13 @@ def check_resumable(workdir: str, config) -> dict | None:
   path = os.path.join(workdir, CONFIG_FILE)
   if not os.path.exists(path):
     return None
-  with open(path) as f:
-    saved = upgrade_saved_config(json.load(f))
+  try:
+    with open(path) as f:
+      saved = upgrade_saved_config(json.load(f))
+  except (json.JSONDecodeError, UnicodeDecodeError) as e:
+    raise ValueError(f"{path}: the run's config is corrupt or truncated ({e}); restore it (e.g. "
+                     "from git or a copy of the run): it pins what the checkpoints were made "
+                     "with") from e
   current = json.loads(config.to_json_best_effort())
   strip = lambda c: {k: ({kk: vv for kk, vv in v.items() if kk not in _RESUMABLE_CHANGES}
                          if isinstance(v, dict) else v) for k, v in c.items()}
