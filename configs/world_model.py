@@ -73,8 +73,8 @@ def get_config(preset: str = "smoke") -> ml_collections.ConfigDict:
       c.model.update(belief_head=True, belief_frame="perceived", belief_inputs="memory",
                      value_hidden=512)
       c.train.update(init_from="artifacts/cpu_world_model_icl", trainable="heads",
-                     batch_size=16, num_steps=6_000, learning_rate=1e-3, warmup_steps=100,
-                     decay_steps=1_000, eval_every=1_000, checkpoint_every=250,
+                     batch_size=16, num_steps=2_500, learning_rate=1e-3, warmup_steps=100,
+                     decay_steps=500, eval_every=500, checkpoint_every=250,
                      keep_checkpoints=1)
   elif preset == "smoke":
     # Seconds: for tests and the demo pipeline.
