@@ -27,8 +27,9 @@ BUILD.md has the commands and the paired deltas):
 * `best_oracle`: the trial horizon, revealed leaf values and the Bellman backup: 288.5 ± 1.5 at
   500 on all 1,000 (2026-12-15), the exact oracle's return on 99.6 % of the episodes.
 * `best_learned`: the trial horizon, revealed leaf values drawn from the belief head, T = 0 (a
-  checkpoint with `ModelConfig.belief_head`, e.g. `artifacts/cpu_world_model_icl_value`):
-  232.5 ± 12.4 at 500 on the first 20 (2026-12-16; +17.2 ± 5.4 paired over cash-in).
+  checkpoint with `ModelConfig.belief_head`: `artifacts/cpu_world_model_icl_belief`, or the
+  earlier `artifacts/cpu_world_model_icl_value`): with the earlier head 232.5 ± 12.4 at 500 on
+  the first 20 (2026-12-16; +17.2 ± 5.4 paired over cash-in).
 """
 
 from __future__ import annotations
