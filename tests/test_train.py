@@ -77,7 +77,7 @@ def test_resume_equals_uninterrupted(tmp_path):
   bad.model.d_model = 48
   with pytest.raises(ValueError, match="incompatible config"):
     train.train(bad, str(tmp_path / "a"), progress=False)
-  with pytest.raises(ValueError, match="incompatible with the model config"):
+  with pytest.raises(ValueError, match="saved by another model config"):
     train.restore_params(str(tmp_path / "a"), bad)
   with pytest.raises(FileNotFoundError, match="no checkpoints"):
     train.restore_params(str(tmp_path / "nothing"), bad)
