@@ -34,6 +34,8 @@ BUILD.md has the commands and the paired deltas):
 
 from __future__ import annotations
 
+import dataclasses
+
 import ml_collections
 
 from mbalchemy.search.config import SearchConfig
@@ -42,9 +44,8 @@ PRESETS = ("paper", "default", "main_job", "best_bayes", "best_oracle", "best_le
 
 # The SearchConfig fields a preset sets (the episode and trial lengths are the level's, and
 # max_depth is each model's: 16 for the learned model, the horizon for the others).
-SEARCH_FIELDS = ("num_samples", "discount", "c1", "c2", "temperature", "q_transform", "horizon",
-                 "leaf_value", "root_selection", "gumbel_actions", "gumbel_c_visit",
-                 "gumbel_c_scale", "backup")
+SEARCH_FIELDS = tuple(f.name for f in dataclasses.fields(SearchConfig)
+                      if f.name not in ("episode_length", "trial_length", "max_depth"))
 PLANNER_FIELDS = ("distinct_actions", "reuse_subtree")
 
 

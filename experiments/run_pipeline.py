@@ -64,11 +64,7 @@ def _budgets(flag, values) -> list[int]:
 
 
 def _search_config():
-  setup = search_flags.read(_SEARCH)
-  if not setup.distinct_actions or setup.reuse_subtree:
-    raise app.UsageError("the main job's planners search distinct actions without subtree "
-                         "reuse: --search.distinct_actions=True --search.reuse_subtree=False")
-  return setup.config
+  return search_flags.read(_SEARCH, switches=False).config
 
 
 def _validation(net, params, spec, step, config, model_dir) -> dict:

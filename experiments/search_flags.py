@@ -13,6 +13,7 @@ import os
 import sys
 from typing import NamedTuple
 
+from absl import app
 from ml_collections import config_flags
 
 import cli  # one-line errors for bad input (experiments/cli.py)
@@ -45,8 +46,14 @@ def define(default: str = "default", name: str = "search"):
       lock_config=True)
 
 
-def read(holder) -> Search:
+def read(holder, switches: bool = True) -> Search:
+  """The selection of `--search`; with `switches=False` the binary's planners have no
+  distinct-actions or subtree-reuse switch, and a preset that changes them is refused."""
   c = holder.value
+  if not switches and (not c.distinct_actions or c.reuse_subtree):
+    raise app.UsageError(f"{os.path.basename(sys.argv[0])} searches distinct actions without "
+                         "subtree reuse: --search.distinct_actions=True "
+                         "--search.reuse_subtree=False")
   return Search(config=presets.search_config(c), distinct_actions=bool(c.distinct_actions),
                 reuse_subtree=bool(c.reuse_subtree), preset=str(c.get("preset", "custom")),
                 label=presets.describe(c))

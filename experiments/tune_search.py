@@ -140,10 +140,7 @@ def main(argv):
                               storage=f"sqlite:///{os.path.abspath(study_dir)}/study.db",
                               sampler=optuna.samplers.TPESampler(seed=_SEED.value),
                               load_if_exists=True)
-  setup = search_flags.read(_SEARCH)
-  if not setup.distinct_actions or setup.reuse_subtree:
-    raise app.UsageError("tune_search.py searches distinct actions without subtree reuse: "
-                         "--search.distinct_actions=True --search.reuse_subtree=False")
+  setup = search_flags.read(_SEARCH, switches=False)
   settings = pinned_settings(setup)
   saved = study.user_attrs.get("settings")
   if saved is None:
