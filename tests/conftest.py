@@ -5,7 +5,17 @@ from __future__ import annotations
 import json
 import os
 
-import jax
+# The suite compiles many small programs and runs each briefly, so XLA's backend optimisations
+# cost more than they save: off, a smoke-model training step compiles in 9 s instead of 20 s,
+# and the suite's searches run about as fast. Set here, before JAX starts, for every test process
+# and the binaries they start (which inherit the environment). MBALCHEMY_TEST_XLA_OPTIMIZE=1 keeps
+# XLA's defaults, e.g. to check a figure made under them.
+if os.environ.get("MBALCHEMY_TEST_XLA_OPTIMIZE") != "1":
+  _FLAG = "--xla_backend_optimization_level=0"
+  if _FLAG not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + _FLAG).strip()
+
+import jax  # pylint: disable=wrong-import-position
 import numpy as np
 import pytest
 
@@ -24,12 +34,20 @@ def pytest_collection_modifyitems(config, items):
   items.sort(key=lambda item: item.get_closest_marker("slow") is None)
 
 
-def fast_compile_env(**overrides) -> dict:
-  """`os.environ` for a subprocess that runs a binary on a few episodes, whose time goes to
-  compiling: XLA's backend optimisations off (the run ~20 % shorter here). For tests that check
-  the plumbing, or compare runs made under the same flags, never figures made under others."""
+def fast_compile_env(num_devices: int | None = None, **overrides) -> dict:
+  """`os.environ` for a subprocess that runs a binary or a script on a few episodes, whose time
+  goes to compiling: XLA's backend optimisations off, as in the test processes (for tests that
+  check the plumbing, or compare runs made under the same flags, never figures made under
+  others); with `num_devices`, that many XLA CPU devices."""
   env = dict(os.environ, **overrides)
-  env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
+  flags = [f for f in env.get("XLA_FLAGS", "").split()
+           if not f.startswith(("--xla_backend_optimization_level",
+                                "--xla_force_host_platform_device_count"))]
+  flags.append("--xla_backend_optimization_level=0")
+  if num_devices is not None:
+    flags.append(f"--xla_force_host_platform_device_count={num_devices}")
+    env["JAX_PLATFORMS"] = "cpu"
+  env["XLA_FLAGS"] = " ".join(flags)
   return env
 
 

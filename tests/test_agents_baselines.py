@@ -40,6 +40,7 @@ def test_shipped_evaluation_set_equals_fixture():
     es.first(0)
 
 
+@pytest.mark.slow
 def test_oracle_equals_released_search_oracle_on_every_episode():
   es = evaluation_set.load()
   res = agents.evaluate_fixed(agents.oracle, jax.random.key(0), PARAMS, es.chemistry, es.items)
@@ -49,6 +50,7 @@ def test_oracle_equals_released_search_oracle_on_every_episode():
   assert (res.trial_returns >= es.ideal_observer).all()
 
 
+@pytest.mark.slow
 def test_trial_plan_hand_case():
   """Full cube, identity maps, stones at (-,-,-), (-,-,-), (-,+,+), potions +x, +y, +z and 9 x -x.
 
@@ -71,6 +73,7 @@ def test_trial_plan_hand_case():
   assert total == 16.0
 
 
+@pytest.mark.slow
 def test_random_heuristic_on_evaluation_set():
   """dm_alchemy's RandomActionBot: 147.34 +- 1.56 on this set (spec §11), paper 145.7 +- 1.5."""
   es = evaluation_set.load()
@@ -93,6 +96,7 @@ def test_random_heuristic_uses_only_the_observation():
   assert not agents.random_heuristic.privileged and agents.oracle.privileged
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("level,target,seed", [(L_EVAL, 17.75, 11), (L_ROT, 17.05, 12)])
 def test_uniform_random_policy(level, target, seed):
   res = agents.evaluate_random(agents.uniform_random, jax.random.key(seed), aenv.make_params(level), 2000)
@@ -101,6 +105,7 @@ def test_uniform_random_policy(level, target, seed):
   assert abs(s["mean"] - target) <= 3 * np.hypot(s["se"], 0.6), s
 
 
+@pytest.mark.slow
 def test_evaluate_baselines_cli(tmp_path):
   out = tmp_path / "r.json"
   cmd = [sys.executable, os.path.join(ROOT, "experiments", "evaluate_baselines.py"), "--agent=oracle",

@@ -104,6 +104,7 @@ def test_learned_planner_plays_episodes_on_the_real_history():
   assert not np.array_equal(np.asarray(act_other), act)
 
 
+@pytest.mark.slow
 def test_one_model_call_per_expansion_for_the_batch():
   """In the vmapped act of B episodes, the expansion loop embeds ONE batch of B tokens
   per iteration (the model runs once per expansion for all B x K samples), and the
@@ -141,6 +142,7 @@ def test_one_model_call_per_expansion_for_the_batch():
   assert sorted(found) == expected, found
 
 
+@pytest.mark.slow
 def test_root_buckets_do_not_change_play():
   """Searching on the history cut to its bucket's capacity plays exactly as searching on
   the full 200-slot context (1 bucket), episode after episode."""
@@ -157,6 +159,7 @@ def test_root_buckets_do_not_change_play():
     planner.learned_planner(NET, S.SearchConfig(max_depth=3), 4, root_buckets=0)
 
 
+@pytest.mark.slow
 def test_oracle_planner_beats_uniform_random():
   """On the first 4 evaluation episodes, 40 expansions per step score far above
   uniform random play (measured with seed 0: planner 58.25, uniform 10.75; the

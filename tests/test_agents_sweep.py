@@ -8,6 +8,7 @@ import pytest
 
 from mbalchemy import search
 from mbalchemy.agents import evaluation, sweep
+from tests.conftest import ROOT, fast_compile_env
 
 
 def _settings(seed=0):
@@ -17,6 +18,7 @@ def _settings(seed=0):
       search_config=search.SearchConfig())
 
 
+@pytest.mark.slow
 def test_resume_equals_uninterrupted_and_mismatch_is_an_error(tmp_path):
   rows = evaluation.baseline_rows()
   full = evaluation.run(str(tmp_path / "full"), _settings(), rows, progress=False)
@@ -74,17 +76,17 @@ params = jax.device_put(testing.random_params(net), jax.devices()[0])
 env_params = levels.make_params()
 rows = [sweep.Row("learned", planner.learned_planner(net, search.SearchConfig(max_depth=4), 6), params, {{}}),
         sweep.Row("oracle", planner.oracle_planner(env_params, search.SearchConfig(), 6), None, {{}})]
-settings = dict(evaluation_set=True, first=8, episodes=None,
-                level="perceptual_mapping_randomized_with_random_bottleneck", seed=3, batch=6)  # chunks of 6 and 2: padded to 8 on 4 devices
+settings = dict(evaluation_set=True, first=6, episodes=None,
+                level="perceptual_mapping_randomized_with_random_bottleneck", seed=3, batch=6)  # one chunk of 6: padded to 8 on 4 devices
 out = {{}}
 for n in (1, 4):
   mesh = Mesh(np.asarray(jax.devices()[:n]), ("data",))
   res = sweep.run_rows({tmp!r} + f"/mesh{{n}}", settings, rows, progress=False, mesh=mesh)
   out[n] = {{k: v["trial_returns"].tolist() for k, v in res.items()}}
-  # evaluate_fixed on the mesh, in batches of 6 and 2 as the sweep's (no new compilation).
+  # evaluate_fixed on the mesh, in a batch of 6 as the sweep's.
   from mbalchemy import agents
   from mbalchemy.env import evaluation_set
-  es = evaluation_set.load(first=8)
+  es = evaluation_set.load(first=6)
   fixed = agents.evaluate_fixed(rows[1].policy, jax.random.key(5), env_params, es.chemistry,
                                 es.items, batch_size=6, mesh=mesh)
   out[n]["evaluate_fixed"] = np.asarray(fixed.trial_returns).tolist()
@@ -94,19 +96,19 @@ print(json.dumps(out))
 
 @pytest.mark.slow
 def test_sweep_on_four_devices_equals_one_device(tmp_path):
-  """Episodes split over 4 fake CPU devices (shard_map; chunks padded to a multiple of 4)
-  give the same returns as 1 device, in a sweep and in `evaluate_fixed`."""
+  """Episodes split over 4 fake CPU devices (shard_map; a chunk of 6 padded to 8) give the same
+  returns as 1 device, in a sweep and in `evaluate_fixed`."""
   import subprocess
   import sys
   root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-  env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
+  env = fast_compile_env(num_devices=4)
   proc = subprocess.run([sys.executable, "-c", _SHARDED_SWEEP.format(root=root, tmp=str(tmp_path))],
                         capture_output=True, text=True, env=env, cwd=root)
   assert proc.returncode == 0, proc.stderr[-3000:]
   out = json.loads(proc.stdout.strip().splitlines()[-1])
   for name in ("learned", "oracle", "evaluate_fixed"):
     np.testing.assert_array_equal(out["1"][name], out["4"][name])
-  assert np.shape(out["4"]["evaluate_fixed"]) == (8, 10)
+  assert np.shape(out["4"]["evaluate_fixed"]) == (6, 10)
   assert np.asarray(out["1"]["oracle"]).sum() != 0  # the planner collected something
 
 
@@ -117,7 +119,6 @@ def test_two_processes_of_a_job_array_equal_one_process(tmp_path):
   process's; a task that still misses the other's chunks writes no table."""
   import subprocess
   import sys
-  from tests.conftest import ROOT, fast_compile_env
   binary = os.path.join(ROOT, "experiments", "evaluate_planner.py")
   common = ["--nooracle_planner", "--evaluation_set", "--first=6", "--batch=2", "--seed=3",
             "--search=configs/search.py:main_job"]

@@ -46,6 +46,7 @@ def test_hypothesis_counts_and_prior():
     np.testing.assert_allclose(jax.nn.logsumexp(_hypotheses(level).log_prior), 0.0, atol=1e-5)
 
 
+@pytest.mark.slow
 def test_fixed_level_floor_is_the_fresh_items_entropy():
   """A level with one chemistry: every step is certain except the 9 trial starts' fresh items."""
   obs, actions, _ = _episode("all_fixed", jax.random.key(0))
@@ -81,6 +82,7 @@ def _replay_consistent(level, obs, actions, idx):
   return np.cumprod(same & decodable, axis=1).astype(bool)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("level,seed", [(aenv.DEFAULT_LEVEL, 1), (ROTATION_LEVEL, 2)])
 def test_posterior_support_is_exactly_the_chemistries_the_simulator_agrees_with(level, seed):
   """After T steps a chemistry keeps weight iff the simulator, run with it (and the items it
@@ -105,6 +107,7 @@ def test_posterior_support_is_exactly_the_chemistries_the_simulator_agrees_with(
   assert alive_at[200].size < hyp.size / 100
 
 
+@pytest.mark.slow
 def test_floor_on_validation_episodes_is_below_the_model_targets():
   """Statistical (10 episodes, seed-fixed stream): the chemistry part of the exact predictor falls
   over the trials and the total sits between the fresh items' floor and the paper's 1.31."""

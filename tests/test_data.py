@@ -12,6 +12,7 @@ from mbalchemy.env import constants as C
 SPEC = data.DatasetSpec(seed=3, num_episodes=50)
 
 
+@pytest.mark.slow
 def test_episode_is_a_pure_function_of_seed_and_index():
   gen = jax.jit(data.generate, static_argnums=2)
   key = SPEC.split_key(data.TRAIN)
@@ -23,6 +24,7 @@ def test_episode_is_a_pure_function_of_seed_and_index():
   assert not np.array_equal(a.obs[0], other.obs[0])
 
 
+@pytest.mark.slow
 def test_generated_episodes_replay_in_the_simulator():
   batch = jax.jit(data.validation_batch, static_argnums=(0, 1, 2))(SPEC, 0, 4)
   assert batch.obs.shape == (4, 201, 39) and batch.rewards.shape == (4, 201)
@@ -38,6 +40,7 @@ def test_generated_episodes_replay_in_the_simulator():
     assert float(r) == float(batch.rewards[2, t + 1])
 
 
+@pytest.mark.slow
 def test_train_indices_respect_the_finite_dataset_and_differ_from_validation():
   idx = np.concatenate([np.asarray(data.train_indices(SPEC, s, 64)) for s in range(20)])
   assert idx.min() >= 0 and idx.max() < 50 and len(set(idx.tolist())) == 50
@@ -53,6 +56,7 @@ def test_train_indices_respect_the_finite_dataset_and_differ_from_validation():
     data.DatasetSpec(level="nope")
 
 
+@pytest.mark.slow
 def test_export_and_read_back(tmp_path):
   out = tmp_path / "ds"
   paths = data.export(SPEC, str(out), num_episodes=25, shard_size=10, progress=False)
@@ -79,6 +83,7 @@ def test_export_and_read_back(tmp_path):
   assert C.OBS_DIM == back.obs.shape[-1]
 
 
+@pytest.mark.slow
 def test_generated_batches_carry_the_reset_chemistry():
   spec = data.DatasetSpec(seed=5, num_episodes=100)
   batch = jax.jit(data.validation_batch, static_argnums=(0, 1, 2))(spec, 7, 3)

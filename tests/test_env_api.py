@@ -69,6 +69,7 @@ def test_malformed_chemistry_and_items_raise():
     aenv.edges_from_cube_edge_flags([1] * 11)
 
 
+@pytest.mark.slow
 def test_jit_equals_no_jit_and_vmap_equals_single():
   keys = jax.random.split(jax.random.key(5), 4)
   actions = jax.random.randint(jax.random.key(6), (30, 4), 0, 40)

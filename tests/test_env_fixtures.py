@@ -29,6 +29,7 @@ def _replay(level, episode):
   return np.concatenate([np.asarray(obs0)[None], obs]), rewards, dones, step_types, discounts
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("level", [L_EVAL, L_ROT])
 def test_replay_matches_dm_alchemy(level):
   data = load_fixture(f"trajectories_{level}.json")

@@ -25,6 +25,7 @@ def decode(action):
   return a < 0, np.clip(a // 13, 0, 2), a % 13  # noop, stone, q (0 = cauldron, else potion q-1)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("level", [L_EVAL, L_ROT])
 def test_episode_structure_and_trial_starts(level):
   states, obs, actions, rewards, dones, infos = history(level)
@@ -146,6 +147,7 @@ def test_observation_consistency_and_value_sets(level):
     np.testing.assert_allclose(aenv.obs_value_sets(level == L_ROT)[d], ref[str(d)], atol=1e-5)
 
 
+@pytest.mark.slow
 def test_graph_prior_chi_square():
   """§12.9: 10^4 sampled graphs are valid, constraint-shaped and follow the §3.3 prior."""
   params = aenv.make_params(L_ROT)
@@ -182,6 +184,7 @@ def test_graph_table_matches_spec():
   np.testing.assert_allclose((aenv.GRAPH_PRIOR * num_edges).sum(), 9.3125)
 
 
+@pytest.mark.slow
 def test_trial_start_marginals():
   """§12.10: stone indicators (1,3,3,1)/8 and colours uniform at trial start (chi-square)."""
   params = aenv.make_params(L_EVAL)

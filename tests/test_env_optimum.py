@@ -6,6 +6,7 @@ import functools
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from mbalchemy import agents
 from mbalchemy import env as aenv
@@ -28,6 +29,7 @@ def _hand_state():
   return aenv.reset_fixed(chem, items, PARAMS)[1]
 
 
+@pytest.mark.slow
 def test_trial_value_by_hand():
   state = _hand_state()
   g = 0.99
@@ -61,6 +63,7 @@ def _along_the_plan(chemistry, items):
   return best, v, r, jnp.sum(actions != PARAMS.end_trial_action)
 
 
+@pytest.mark.slow
 def test_trial_value_is_the_value_function_along_the_optimal_plan():
   """With discount 1, at every state of the oracle's plan, the value is what the plan still
   collects: value(s_i) = sum_{j >= i} r_j, and value(s_0) = the trial's optimum; the states

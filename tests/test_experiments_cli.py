@@ -45,6 +45,7 @@ def test_bench_search_names_the_missing_mctx_extra(monkeypatch, capsys):
     (["combine_sweeps.py", "--part=nodir", "--output_dir=/tmp/never"], "expected NAME=SWEEP_DIR"),
     (["compare_sweeps.py", "--baseline=a=/nonexistent"], "/nonexistent/results.json not found"),
 ])
+@pytest.mark.slow
 def test_binaries_report_bad_input_in_one_line_with_status_2(args, expected):
   """A bad argument gives `<binary>: error: <message naming the value>` on stderr, no
   traceback, exit status 2 (experiments/cli.py)."""

@@ -48,6 +48,7 @@ def test_perceived_factors_are_what_the_stones_show(h):
     np.testing.assert_array_equal(seen[w], edges[v])
 
 
+@pytest.mark.slow
 def test_draw_returns_the_chemistry_of_a_peaked_head_in_either_frame():
   h = 12_345
   for frame, f in (("latent", LATENT), ("perceived", PERCEIVED)):
@@ -62,6 +63,7 @@ def test_draw_returns_the_chemistry_of_a_peaked_head_in_either_frame():
     assert float(belief.cross_entropy(logits, target)) < 1e-6
 
 
+@pytest.mark.slow
 def test_a_memory_only_head_ignores_e_and_the_loss_uses_its_frame():
   net = wm.WorldModel(testing.tiny_config(outcome_memory=True, belief_head=True,
                                           belief_frame="perceived", belief_inputs="memory",

@@ -33,6 +33,7 @@ def _prefill(net, params, obs, rew, act, max_len):
                                      action_features=True),
                                 dict(outcome_memory=True),
                                 dict(backbone="gru", outcome_memory=True, copy_edit_head=True)])
+@pytest.mark.slow
 def test_cached_decoding_equals_full_forward(kw):
   """Appending T tokens one at a time (scanned) from an empty cache, and `prefill`, give the
   encodings and K/V of one full causal forward; the heads on the cached encodings (with the
@@ -66,6 +67,7 @@ def test_cached_decoding_equals_full_forward(kw):
     assert (np.asarray(cache.kv[:, T:]) == 0).all()
 
 
+@pytest.mark.slow
 def test_step_with_gathered_tree_context_equals_full_forward():
   """The planner's layout: root cache + ancestors' token_kvs gathered from a node array.
 

@@ -30,6 +30,7 @@ def _assert_causal(jac):
     (dict(layer_norm="pre"), False),
     (dict(backbone="gru"), False),
 ])
+@pytest.mark.slow
 def test_gradient_causality_of_the_backbone(kw, train):
   """d e_t / d x_s is 0 exactly for s > t and nonzero for s <= t (x: input tokens)."""
   net = wm.WorldModel(testing.tiny_config(**kw))
@@ -60,6 +61,7 @@ def test_gradient_causality_of_the_predictions():
 
 @pytest.mark.parametrize("kw", [dict(), dict(outcome_memory=True, copy_edit_head=True,
                                               action_features=True)])
+@pytest.mark.slow
 def test_perturbing_future_tokens_leaves_past_outputs_unchanged(kw):
   """Changing (o_s, r_s, a_s) for s >= 3 keeps the logits of steps < 3 and changes the rest
   (with the outcome memory too: its table after token t reads tokens <= t only)."""
@@ -75,6 +77,7 @@ def test_perturbing_future_tokens_leaves_past_outputs_unchanged(kw):
   assert (np.abs(nll[:, 3:] - nll2[:, 3:]) > 1e-3).all()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("obs_head", ["gru+linear", "gru", "linear", "memory"])
 def test_teacher_forcing_dimension_i_sees_only_true_dimensions_below_i(obs_head):
   """For every i: replacing the true o_{t+1}[i:] keeps the logits of dims <= i unchanged

@@ -25,6 +25,7 @@ def _inputs(shape, hidden=8, seed=0):
   return h0, x_gates, w_h, b_h
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("shape", [(5, 3), (7, 2, 3)])  # [T, ...]: extra batch axes as in the head
 def test_gru_scan_matches_autodiff_of_plain_scan(shape):
   args = _inputs(shape)
@@ -38,6 +39,7 @@ def test_gru_scan_matches_autodiff_of_plain_scan(shape):
     np.testing.assert_allclose(g, w, rtol=1e-5, atol=1e-5)
 
 
+@pytest.mark.slow
 def test_gru_scan_gradient_numerically():
   """Finite differences (float64) on the custom VJP itself, in every argument."""
   with jax.enable_x64(True):
@@ -45,6 +47,7 @@ def test_gru_scan_gradient_numerically():
     jax.test_util.check_grads(gru_scan, args, order=1, modes=("rev",), atol=1e-6, rtol=1e-6)
 
 
+@pytest.mark.slow
 def test_gru_layer_step_matches_full_sequence():
   layer = GRULayer(6)
   x = jax.random.normal(jax.random.key(0), (2, 5, 4))

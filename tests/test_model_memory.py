@@ -47,6 +47,7 @@ def _reference(obs, actions):
   return np.stack(tables)
 
 
+@pytest.mark.slow
 def test_sequence_memory_equals_hand_written_loop(episodes):
   obs, actions = episodes
   onehot = jax.nn.one_hot(obs[:, :-1], enc.MAX_VOCAB)
@@ -56,6 +57,7 @@ def test_sequence_memory_equals_hand_written_loop(episodes):
   assert got[:, -1, :M.OUTCOME_SIZE].sum() > 0  # something was recorded
 
 
+@pytest.mark.slow
 def test_update_chain_equals_sequence_memory_and_packing_round_trips(episodes):
   obs, actions = episodes
   onehot = jax.nn.one_hot(obs[:, :-1], enc.MAX_VOCAB)
@@ -124,6 +126,7 @@ def test_token_features_reads_the_colour_and_its_pair():
   assert float(jnp.abs(feats[M.MEMORY_SIZE:]).sum()) == 0 and float(exact.sum()) == 0
 
 
+@pytest.mark.slow
 def test_memory_head_sampling_is_the_inverse_cdf_of_its_teacher_forced_logits():
   """With the copy-and-edit head and the memory (whose indicator lookup reads the features
   drawn just before), each drawn id is the inverse-CDF draw of the teacher-forced logits of

@@ -43,6 +43,7 @@ def rollouts():
   return _rollouts(LEVEL, seed=0)
 
 
+@pytest.mark.slow
 def test_vocabularies_cover_simulated_data(rollouts):
   """Every simulated observation and reward encodes; ids decode back to the same floats."""
   obs, rewards, _ = rollouts

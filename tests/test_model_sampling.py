@@ -60,6 +60,7 @@ def _z_scores(obs, probs):
   return z, jnp.where(normal, 0.0, hits).sum(), jnp.where(normal, 0.0, expected).sum()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("obs_head", ["gru+linear", "linear"])
 def test_sampled_frequencies_match_model_probabilities(obs_head):
   net = wm.WorldModel(testing.tiny_config(obs_head=obs_head))

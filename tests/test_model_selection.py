@@ -57,6 +57,7 @@ def test_action_features_match_hand_indexing():
 
 @pytest.mark.parametrize("name,embed", [("action_features", "select_embed"),
                                         ("outcome_memory", "memory_embed")])
+@pytest.mark.slow
 def test_zeroed_feature_weights_give_the_plain_model(name, embed):
   """With the switch's kernel zeroed the model is the plain one bit for bit; with it random the
   encodings move (from token 0 for the action features; the memory is empty, hence zero, until

@@ -16,6 +16,7 @@ from mbalchemy.model import testing
 UNIFORM_NLL = float(np.log(enc.OBS_VOCAB_SIZES).sum() + np.log(enc.NUM_REWARDS))  # 52.66
 
 
+@pytest.mark.slow
 def test_overfits_a_tiny_batch_from_the_real_init():
   """From init_params the loss starts near uniform and drops > 20x in 200 Adam steps."""
   net = wm.WorldModel(testing.tiny_config(dropout_rate=0.0, num_layers=1))
@@ -61,6 +62,7 @@ def dropout_model_outputs():
   return net, params, (obs, rew, act), outs
 
 
+@pytest.mark.slow
 def test_jit_equals_no_jit_and_batched_equals_single(dropout_model_outputs):
   """Eager apply on the first sequence alone == row 0 of the jitted batched apply."""
   net, params, (obs, rew, act), outs = dropout_model_outputs

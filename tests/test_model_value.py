@@ -31,6 +31,7 @@ CONFIG = S.SearchConfig(max_depth=4, c1=0.0, c2=1e6, leaf_value="learned")
 _search = testing.fast_jit(S.search, static_argnames=("model", "config", "num_expansions"))
 
 
+@pytest.mark.slow
 def test_value_targets_are_the_trial_value_of_each_next_state():
   """`generate(..., value_discount)` entry t is `trial_value` of the state after a_t (replayed
   with the simulator), and on a trial's last step it is the best stone cashed now."""
@@ -132,6 +133,7 @@ def test_learned_leaf_values_in_the_tree_equal_the_full_forward():
   assert np.std(got) > 1e-3  # The children's values differ: the head reads the sample.
 
 
+@pytest.mark.slow
 def test_belief_factors_index_every_chemistry_and_states_show_their_observation():
   """`chemistry_factors` and `chemistry_of` are inverse on every hypothesis of the level (in
   the order of `bayes.hypotheses`), and `state_showing` under the true chemistry rebuilds a

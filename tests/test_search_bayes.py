@@ -54,6 +54,7 @@ def _posteriors(bp, obs, actions):
   return jnp.concatenate([first[None], masks])
 
 
+@pytest.mark.slow
 def test_dip_table_is_the_simulator():
   """Every (hypothesis, colour, perceived stone) entry of the dip table is the stone the
   simulator shows after that dip (300 random hypotheses, all 162 dips)."""
@@ -82,6 +83,7 @@ def test_dip_table_is_the_simulator():
   assert (got >= 0).mean() == pytest.approx(8 / 27)  # Only the 8 images of vertices exist.
 
 
+@pytest.mark.slow
 def test_posterior_mask_is_the_bayesian_posterior():
   """`prior_mask` then `update_mask` along real episodes give exactly the support of
   `bayes.episode_nll`'s posterior, at every prefix checked, and keep the true chemistry."""
@@ -96,6 +98,7 @@ def test_posterior_mask_is_the_bayesian_posterior():
       np.testing.assert_array_equal(masks[t], np.isfinite(np.asarray(log_post)), err_msg=f"t={t}")
 
 
+@pytest.mark.slow
 def test_state_under_shows_the_observation_and_steps_like_the_real_episode():
   """Under the true chemistry `state_under` reproduces o_t, and stepping it gives o_{t+1}
   inside a trial; under any other hypothesis of the posterior it reproduces o_t too."""
@@ -181,6 +184,7 @@ def _expand(num_samples):
   return _fast(run)
 
 
+@pytest.mark.slow
 def test_expansion_samples_the_exact_posterior_predictive():
   """At a real history whose posterior fits in the particles, a dip with several possible
   outcomes: the particles' predictive equals the exact one (to 1e-5), the sample frequencies
@@ -231,6 +235,7 @@ def test_expansion_samples_the_exact_posterior_predictive():
     np.testing.assert_array_equal(child_masks[k], filled & full[index])
 
 
+@pytest.mark.slow
 def test_trial_start_draws_fresh_items_from_the_posterior():
   """From the last step of a trial, the next observation shows fresh items: the stone 0
   code frequencies (20,000 draws) match the exact predictive, a mixture over the posterior
@@ -270,6 +275,7 @@ def _search_from(i, t, num_expansions=60):
   return mask, root, jax.tree.map(lambda x: np.asarray(x[0]), out)
 
 
+@pytest.mark.slow
 def test_every_tree_node_holds_the_posterior_of_its_path():
   """For every decision node of two searches (from step 5 and from the end of trial 1): its
   particle mask is the exact posterior after the real history and the node's path."""
@@ -299,6 +305,7 @@ def test_every_tree_node_holds_the_posterior_of_its_path():
   assert checked > 100
 
 
+@pytest.mark.slow
 def test_batched_search_equals_single_searches():
   """Search b of a batch of 3 gives what it gives alone with the same key."""
   bp = _bp()
@@ -319,6 +326,7 @@ def test_batched_search_equals_single_searches():
                                   batched.tree.decision_payload.mask[b])
 
 
+@pytest.mark.slow
 def test_resampled_particles_approximate_the_predictive_at_the_first_step():
   """At t = 0 the posterior (thousands of chemistries) exceeds the 2,048 particles: their
   predictive of every dip of stone 0 is within 0.02 of the exact one on each outcome."""
@@ -339,6 +347,7 @@ def test_resampled_particles_approximate_the_predictive_at_the_first_step():
       assert abs(approx - p) < 0.02, (action, approx, p)
 
 
+@pytest.mark.slow
 def test_bayes_model_revealed_values_equal_the_oracles_when_the_chemistry_is_known():
   """A Bayes model whose posterior is the true chemistry alone gives, for every action, the
   oracle model's rewards and values (mid-trial, after random steps)."""

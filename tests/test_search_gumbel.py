@@ -42,6 +42,7 @@ def _bandit(num_actions, best, pay=1.0):
   return S.TabularMDP(p, r)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("m", [4, 8])
 def test_root_visits_follow_sequential_halving(m):
   """8 actions, E = 48: only m actions are visited, with exactly the schedule's counts, and
@@ -58,6 +59,7 @@ def test_root_visits_follow_sequential_halving(m):
     np.testing.assert_array_equal(out.action_probs[b], np.eye(8)[int(out.action[b])])
 
 
+@pytest.mark.slow
 def test_gumbel_root_plays_the_best_arm_when_it_is_considered():
   """A one-step bandit (normalised Q: 1 for the paying arm, 0 for the others) with
   c_scale = 1, so sigma(q) separates the arm by >= 50, far beyond any Gumbel gap: with every

@@ -11,6 +11,7 @@ from mbalchemy import model as wm
 from mbalchemy import search as S
 from mbalchemy.model import testing
 from mbalchemy.search import learned
+from tests.conftest import fast_compile_env
 
 TOL = 1e-5
 NET = wm.WorldModel(testing.tiny_config())
@@ -98,6 +99,7 @@ def _full_sequences(history, paths):
 _encode = testing.fast_jit(functools.partial(wm.encode, NET))
 
 
+@pytest.mark.slow
 def test_tree_kv_cache_equals_full_forward():
   """Every chance node's cached token KV equals the KV of the same token in one
   causal forward over (root history + the node's path), for both roots."""
@@ -117,6 +119,7 @@ def test_tree_kv_cache_equals_full_forward():
   np.testing.assert_allclose(np.stack(stored), expected, rtol=0, atol=TOL)
 
 
+@pytest.mark.slow
 def test_children_are_merged_model_samples():
   """Kept children carry valid ids and the reward of their id; weights count samples."""
   _, _, _, tree = _setup()
@@ -141,6 +144,7 @@ def test_children_are_merged_model_samples():
   assert (weights.max(-1) > 1).any() and (kept.sum(-1) > 1).any()  # Merges and branches occur.
 
 
+@pytest.mark.slow
 def test_expand_samples_the_model_at_the_node():
   """`expand` at the deepest node == `sample_next` with the same key on the full
   forward's encoding of that token; horizon flags at the last step."""
@@ -209,6 +213,7 @@ def test_merge_codes_are_injective():
   assert not (changed == codes[0]).all(-1).any()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("layer_norm", ["post", "pre"])
 def test_appended_root_context_equals_prefill(layer_norm):
   """`append_token` one token at a time (`tree_step` with no ancestor) gives the
@@ -290,7 +295,7 @@ def test_sharded_search_on_four_devices_equals_search():
   import subprocess
   import sys
   root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-  env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
+  env = fast_compile_env(num_devices=4)
   proc = subprocess.run([sys.executable, "-c", _SHARDED_SEARCH.format(root=root)],
                         capture_output=True, text=True, env=env, cwd=root)
   assert proc.returncode == 0, proc.stderr[-3000:]

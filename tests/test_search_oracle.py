@@ -5,6 +5,7 @@ import functools
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from mbalchemy import env as aenv
 from mbalchemy import search as S
@@ -38,6 +39,7 @@ def _roots_and_search():
   return states, out
 
 
+@pytest.mark.slow
 def test_tree_children_are_env_steps():
   """For every chance node (parent d, action a) and every kept sample k:
   child_k = env.step(d, a) up to the items of trials after d's (resampled)."""
@@ -82,6 +84,7 @@ def test_tree_children_are_env_steps():
     np.testing.assert_array_equal(child.stones[fresh], next_stones[fresh])
 
 
+@pytest.mark.slow
 def test_boundary_root_children_see_resampled_trials():
   """From t = 19 every root action starts trial 1 with items the real episode
   does not have (the oracle does not peek at the future)."""

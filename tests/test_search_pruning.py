@@ -68,6 +68,7 @@ def test_distinct_actions_by_hand():
     env_actions.distinct_actions(_obs([0, 1, 0], colours, used), 39)
 
 
+@pytest.mark.slow
 def test_pruned_actions_are_duplicates_or_no_ops_in_the_simulator():
   """Every masked-out action leads to the same next observation as its kept
   representative, up to which same-coloured potion slot is marked used."""
@@ -97,6 +98,7 @@ def pruned_search():
   return states, jax.tree.map(np.asarray, out)
 
 
+@pytest.mark.slow
 def test_search_never_expands_illegal_actions(pruned_search):
   states, out = pruned_search
   tree = out.tree
@@ -116,6 +118,7 @@ def test_search_never_expands_illegal_actions(pruned_search):
   np.testing.assert_array_equal(tree.decision_legal[b, child], np.asarray(expected))
 
 
+@pytest.mark.slow
 def test_value_range_covers_every_backed_up_q(pruned_search):
   _, out = pruned_search
   tree = out.tree

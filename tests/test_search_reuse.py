@@ -48,6 +48,7 @@ def _subtree(tree, node):
   return sorted(found)
 
 
+@pytest.mark.slow
 def test_reroot_keeps_exactly_the_subtree_relabelled():
   _, out = _grown()
   old = jax.tree.map(lambda x: np.asarray(x[0]), out.tree)
@@ -90,6 +91,7 @@ def test_reroot_keeps_exactly_the_subtree_relabelled():
     assert parent == 0 or few.decision_parent[parent] < j
 
 
+@pytest.mark.slow
 def test_continued_search_adds_its_expansions_after_the_subtree():
   root, out = _grown()
   old = jax.tree.map(lambda x: x[0], out.tree)

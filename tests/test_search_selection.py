@@ -111,6 +111,7 @@ def test_root_action_probs():
   np.testing.assert_allclose(probs[1] / probs[0], 0.9 ** (1 / 0.55), rtol=1e-5)
 
 
+@pytest.mark.slow
 def test_small_functions_jit_equals_no_jit():
   visits = jnp.array([0, 2, 7, 1])
   values = jnp.array([0.0, -0.3, 0.4, 1.1])

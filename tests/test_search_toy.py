@@ -32,6 +32,7 @@ def test_exact_q_values_by_hand():
   np.testing.assert_allclose(q2[0, 1], 0.25 + 0.9 * (0.5 * v1[1] + 0.5 * v1[2]))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("q_transform, tolerance", [("none", 0.06), ("minmax", 0.11)])
 def test_root_q_approaches_exact_q(q_transform, tolerance):
   """Systematic K = 4 samples make the merged weights exactly 4 P, so the tree
@@ -67,6 +68,7 @@ def test_root_q_approaches_exact_q(q_transform, tolerance):
     np.testing.assert_array_equal(w, 4 * p[0, a])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("steps", [2, 3])
 def test_max_backup_gives_the_exact_q_once_the_tree_is_full(steps):
   """backup="max" with systematic K = 4 samples (the exact expectation at every chance node):

@@ -47,6 +47,7 @@ def _row(tree, b):
   return jax.tree.map(lambda x: np.asarray(x[b]), tree)
 
 
+@pytest.mark.slow
 def test_chain_backup_equals_algorithm_1_by_hand():
   t = _row(_hand_search(0).tree, 0)
   # Expansion 1: c0 at the root, r = 1.          Q0 = 1
@@ -156,12 +157,14 @@ def _assert_trees_equal(a, b, exact=True):
       np.testing.assert_allclose(x, y, rtol=1e-6, atol=1e-6)
 
 
+@pytest.mark.slow
 def test_fixed_key_gives_identical_search():
   _assert_trees_equal(_random_search(0), _random_search.__wrapped__(0))
   a, b = _random_search(0).tree, _random_search(1).tree
   assert not np.array_equal(a.decision_children, b.decision_children)
 
 
+@pytest.mark.slow
 def test_batched_search_equals_single_searches():
   batched = _random_search(0)
   keys = jax.random.split(jax.random.key(0), 3)
@@ -173,6 +176,7 @@ def test_batched_search_equals_single_searches():
                         exact=False)
 
 
+@pytest.mark.slow
 def test_jit_equals_no_jit():
   root = S.Root(payload=jnp.array([0, 4, 0]), step=jnp.array([0, 0, 8]), context=())
   eager = S.search(_hand_mdp(), jax.random.key(0), root, S.toy_model(1, True),
@@ -198,6 +202,7 @@ def test_horizon_respected(b):
     assert cha.sum() < RANDOM_E  # Some expansions hit the horizon.
 
 
+@pytest.mark.slow
 def test_trial_horizon_ends_the_lookahead_at_the_root_trial():
   """horizon="trial" (trials of 20 steps): from steps 15, 198 and 190 nothing is expanded at
   or beyond steps 20, 200 and 200, and the first tree reaches that cut (depth 5)."""
@@ -310,6 +315,7 @@ PATH_MODEL = S.SearchModel(
     init_chance_payload=lambda params, ctx: jnp.int32(0))
 
 
+@pytest.mark.slow
 def test_expand_sees_its_ancestors_chance_payloads_and_root_context():
   d = PATH_MODEL_DEPTH
   empty = -jnp.ones((2, d), jnp.int32)

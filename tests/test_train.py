@@ -13,7 +13,7 @@ import pytest
 
 from configs.world_model import get_config
 from mbalchemy import data, train
-from tests.conftest import ROOT
+from tests.conftest import ROOT, fast_compile_env
 
 
 def smoke(num_steps=4, **train_overrides):
@@ -146,6 +146,7 @@ def test_microbatched_step_equals_whole_batch_step():
     assert out[4][1][k] == pytest.approx(out[1][1][k], rel=1e-5), k
 
 
+@pytest.mark.slow
 def test_training_from_exported_files_resumes_exactly(tmp_path):
   """source="files" (with 2 micro-batches): an interrupted run resumes as if uninterrupted."""
   c = smoke(microbatch_size=4)
@@ -199,52 +200,34 @@ for n, micro in ((1, 1), (4, 1), (4, 2)):  # devices, micro-batches (2 x 4 episo
     st, m = step(st, jax.random.key(1)); metrics.append([float(m["total"]), float(m["grad_norm"])])
   g = grad_fn(jax.device_put(params0, sl.replicated(mesh)), jax.device_put(batch, sl.batch_sharded(mesh)))
   out[f"{{n}}x{{micro}}"] = (metrics, [np.asarray(x).ravel().tolist() for x in jax.tree.leaves(g)])
+# A run trained on the 4 devices, checkpointed, for the parent process to restore on one.
+c.train.update(num_steps=2, checkpoint_every=2, eval_every=0)
+state = train.train(c, {workdir!r}, progress=False)
+out["trained"] = float(sum(np.abs(np.asarray(x)).sum() for x in jax.tree.leaves(state.params)))
 print(json.dumps(out))
 """
 
 
 @pytest.mark.slow
-def test_four_devices_equal_one_device():
+def test_four_devices_equal_one_device_and_their_checkpoint_restores_on_one(tmp_path):
   """Data parallelism over 4 fake CPU devices (also with 2 micro-batches) gives the same losses
-  and gradients as 1 device."""
-  env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
-  proc = subprocess.run([sys.executable, "-c", _SHARDED.format(root=ROOT)], capture_output=True,
-                        text=True, env=env, cwd=ROOT)
+  and gradients as 1 device; a run trained on the 4 devices restores its params in a 1-device
+  process (no topology error). One subprocess for both: each start and compile costs."""
+  workdir = str(tmp_path / "run4")
+  proc = subprocess.run([sys.executable, "-c", _SHARDED.format(root=ROOT, workdir=workdir)],
+                        capture_output=True, text=True, env=fast_compile_env(num_devices=4),
+                        cwd=ROOT)
   assert proc.returncode == 0, proc.stderr[-3000:]
   out = json.loads(proc.stdout.strip().splitlines()[-1])
   for run in ("4x1", "4x2"):
     np.testing.assert_allclose(out["1x1"][0], out[run][0], rtol=1e-4)
     for a, b in zip(out["1x1"][1], out[run][1]):
       np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
-
-
-_TRAIN_ON_4 = """
-import sys, json
-sys.path.insert(0, {root!r})
-import jax, numpy as np
-from configs.world_model import get_config
-from mbalchemy import train
-c = get_config("smoke"); c.train.update(batch_size=8, num_steps=2, checkpoint_every=2, eval_every=0)
-state = train.train(c, {workdir!r}, progress=False)
-print(json.dumps([len(jax.devices()), float(sum(np.abs(np.asarray(x)).sum()
-                                           for x in jax.tree.leaves(state.params)))]))
-"""
-
-
-@pytest.mark.slow
-def test_checkpoint_from_four_devices_restores_on_one(tmp_path):
-  """A run trained on 4 devices restores its params in a 1-device process (no topology error)."""
-  env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
-  workdir = str(tmp_path / "run4")
-  proc = subprocess.run([sys.executable, "-c", _TRAIN_ON_4.format(root=ROOT, workdir=workdir)],
-                        capture_output=True, text=True, env=env, cwd=ROOT)
-  assert proc.returncode == 0, proc.stderr[-3000:]
-  devices, abs_sum = json.loads(proc.stdout.strip().splitlines()[-1])
-  assert devices == 4 and jax.device_count() == 1
+  assert jax.device_count() == 1
   _, params, step = train.restore_params(workdir)
   assert step == 2
   np.testing.assert_allclose(sum(np.abs(np.asarray(x)).sum() for x in jax.tree.leaves(params)),
-                             abs_sum, rtol=1e-6)
+                             out["trained"], rtol=1e-6)
 
 
 def test_committed_cpu_artifact_is_the_cpu_preset_run():

@@ -23,6 +23,7 @@ def run(tmp_path_factory):
   return workdir
 
 
+@pytest.mark.slow
 def test_a_cut_short_last_metrics_line_is_dropped_on_resume_and_a_bad_line_is_named(run, tmp_path):
   import shutil
   work = tmp_path / "run"
@@ -38,6 +39,7 @@ def test_a_cut_short_last_metrics_line_is_dropped_on_resume_and_a_bad_line_is_na
     train.read_metrics(str(work))
 
 
+@pytest.mark.slow
 def test_a_truncated_config_is_named(run, tmp_path):
   import shutil
   work = tmp_path / "run"
@@ -50,6 +52,7 @@ def test_a_truncated_config_is_named(run, tmp_path):
     train.train(_smoke(), str(work), progress=False)
 
 
+@pytest.mark.slow
 def test_a_damaged_checkpoint_is_named_with_the_one_to_fall_back_on(run, tmp_path):
   import shutil
   work = tmp_path / "run"

@@ -25,7 +25,7 @@ def _free_port() -> int:
 
 
 def _train(workdir, devices: int, *extra):
-  env = fast_compile_env(XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}")
+  env = fast_compile_env(num_devices=devices)
   return subprocess.Popen([sys.executable, os.path.join(ROOT, "experiments", "train_world_model.py"),
                            *_STEPS, f"--workdir={workdir}", *extra], cwd=ROOT, env=env,
                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -62,6 +62,7 @@ def test_two_processes_train_the_same_steps_as_one(tmp_path):
                                                        atol=1e-6), p_one, p_two)
 
 
+@pytest.mark.slow
 def test_the_process_flags_go_together():
   proc = subprocess.run([sys.executable, os.path.join(ROOT, "experiments", "train_world_model.py"),
                          "--num_processes=2", "--workdir=/tmp/never"], capture_output=True,
@@ -69,6 +70,7 @@ def test_the_process_flags_go_together():
   assert proc.returncode == 2 and "go together, with --distributed" in proc.stderr, proc.stderr
 
 
+@pytest.mark.slow
 def test_importing_the_package_starts_no_jax_backend():
   """`jax.distributed.initialize` must come before any backend: no module may build a device
   array at import (a module-level `jnp.asarray` did, and broke `--distributed`)."""

@@ -13,6 +13,7 @@ from mbalchemy.env import evaluation_set
 from tests.conftest import ROOT, fast_compile_env
 
 
+@pytest.mark.slow
 def test_tuning_episodes_avoid_the_evaluation_chemistries():
   params, chem, items = tuning.tuning_episodes(seed=3, num=300)
   keys = tuning.chemistry_keys(chem)
