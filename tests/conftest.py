@@ -35,15 +35,13 @@ def pytest_collection_modifyitems(config, items):
 
 
 def fast_compile_env(num_devices: int | None = None, **overrides) -> dict:
-  """`os.environ` for a subprocess that runs a binary or a script on a few episodes, whose time
-  goes to compiling: XLA's backend optimisations off, as in the test processes (for tests that
-  check the plumbing, or compare runs made under the same flags, never figures made under
-  others); with `num_devices`, that many XLA CPU devices."""
+  """`os.environ` for a subprocess that runs a binary or a script on a few episodes: the test
+  processes' XLA flags (backend optimisations off, set above; for tests that check the plumbing,
+  or compare runs made under the same flags, never figures made under others); with
+  `num_devices`, that many XLA CPU devices."""
   env = dict(os.environ, **overrides)
   flags = [f for f in env.get("XLA_FLAGS", "").split()
-           if not f.startswith(("--xla_backend_optimization_level",
-                                "--xla_force_host_platform_device_count"))]
-  flags.append("--xla_backend_optimization_level=0")
+           if not f.startswith("--xla_force_host_platform_device_count")]
   if num_devices is not None:
     flags.append(f"--xla_force_host_platform_device_count={num_devices}")
     env["JAX_PLATFORMS"] = "cpu"

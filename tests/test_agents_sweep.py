@@ -100,10 +100,8 @@ def test_sweep_on_four_devices_equals_one_device(tmp_path):
   returns as 1 device, in a sweep and in `evaluate_fixed`."""
   import subprocess
   import sys
-  root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-  env = fast_compile_env(num_devices=4)
-  proc = subprocess.run([sys.executable, "-c", _SHARDED_SWEEP.format(root=root, tmp=str(tmp_path))],
-                        capture_output=True, text=True, env=env, cwd=root)
+  proc = subprocess.run([sys.executable, "-c", _SHARDED_SWEEP.format(root=ROOT, tmp=str(tmp_path))],
+                        capture_output=True, text=True, env=fast_compile_env(num_devices=4), cwd=ROOT)
   assert proc.returncode == 0, proc.stderr[-3000:]
   out = json.loads(proc.stdout.strip().splitlines()[-1])
   for name in ("learned", "oracle", "evaluate_fixed"):
