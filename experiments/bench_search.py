@@ -24,8 +24,8 @@ searches are split over the local devices (`--devices`; on CPU,
   state and afterstate embeddings). Each mctx simulation runs the model once
   (its wrapper evaluates both recurrent functions at every simulation).
 
-* bayes / oracle (`--models`): `search.bayes_model` (2,048 particles, `--bayes_capacity`) and
-  `search.oracle_model` on B fresh episodes of the default level (t = 0: the Bayes model's
+* bayes / oracle (`--models`): `search.models.bayes_model` (2,048 particles, `--bayes_capacity`) and
+  `search.models.true_chemistry_model` on B fresh episodes of the default level (t = 0: the Bayes model's
   largest posterior), reported as a second table with their speed relative to ours.
 
 Reports expansions (mctx: simulations) per second = B * E / wall, the time of one
@@ -61,7 +61,8 @@ from mbalchemy import search as S
 from mbalchemy.env import constants
 from mbalchemy.model import testing
 from mbalchemy.search import action_selection
-from mbalchemy.search import learned
+from mbalchemy.search.models import learned
+from mbalchemy.search import models as M
 
 _BATCH_SIZES = flags.DEFINE_list("batch_sizes", ["1", "16", "64"], "Batch sizes B.")
 _EXPANSIONS = flags.DEFINE_list("expansions", ["100", "1250"], "Expansions per search E.")
@@ -69,7 +70,7 @@ _ROOT_LENGTH = flags.DEFINE_integer("root_length", 100, "Tokens in the root hist
                                     lower_bound=0, upper_bound=constants.EPISODE_LENGTH - 1)
 _ROOT_CAPACITY = flags.DEFINE_integer(
     "root_capacity", constants.EPISODE_LENGTH, "Slots of the root context the attention reads "
-    "(`search.truncate_root`); the planner's 4 root buckets read 125 on average over an "
+    "(`search.models.truncate_root`); the planner's 4 root buckets read 125 on average over an "
     "episode, 1 bucket reads 200.", lower_bound=1, upper_bound=constants.EPISODE_LENGTH)
 _MAX_DEPTH = flags.DEFINE_integer("max_depth", learned.DEFAULT_MAX_DEPTH, "Path length D.")
 _MCTX = flags.DEFINE_bool("mctx", True, "Also run mctx.stochastic_muzero_policy.")
@@ -167,13 +168,13 @@ def bench_simulator_models(name, batch, num_expansions, repeats, mesh, capacity)
     config = dataclasses.replace(config, leaf_value="revealed")
   discount = S.values.model_value_discount(config)
   if name == "bayes":
-    params = S.bayes_params(env_params)
-    masks = jax.vmap(lambda o: S.bayes.prior_mask(params, o))(obs)
-    root = S.bayes_root(params, jax.random.key(1), masks, obs, jnp.zeros((batch,), jnp.int32),
+    params = M.bayes_params(env_params)
+    masks = jax.vmap(lambda o: M.posterior.prior_mask(params, o))(obs)
+    root = M.bayes_root(params, jax.random.key(1), masks, obs, jnp.zeros((batch,), jnp.int32),
                         capacity)
-    model = S.bayes_model(env_params, True, discount)
+    model = M.bayes_model(env_params, True, discount)
   else:
-    params, root, model = (), S.oracle_root(states), S.oracle_model(env_params, True, discount)
+    params, root, model = (), M.true_chemistry_root(states), M.true_chemistry_model(env_params, True, discount)
   fn = jax.jit(S.sharded_search, static_argnames=("model", "config", "num_expansions", "mesh"))
   args = (params, jax.random.key(0), root)
   compiled = fn.lower(*args, model=model, config=config, num_expansions=num_expansions,

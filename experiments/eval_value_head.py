@@ -11,10 +11,10 @@ target), and is scored by the mean squared error (`train.losses.value_errors`):
 * the belief head's estimate (`mbalchemy.model.belief`): the mean trial optimum over --draws
   chemistries drawn from it (what its revealed leaf values estimate one draw at a time);
 * the floor: the exact posterior mean of that value given the history, E[trial_value | o_0..o_t+1,
-  a_0..a_t], over the chemistries consistent with it (`mbalchemy.search.bayes` particles: the
+  a_0..a_t], over the chemistries consistent with it (`mbalchemy.search.models.posterior` particles: the
   whole support when it holds <= --particles, else that many systematic draws);
 * history-blind baselines: the mean target at each step of a trial (fitted on these episodes),
-  and the cash-in value of the observation (`search.values.cash_in_value`, the leaf value the
+  and the cash-in value of the observation (`search.models.cash_in_value`, the leaf value the
   learned planner used before it had a head).
 
 The belief head's cross-entropy of the true chemistry is reported beside the exact posterior's.
@@ -38,9 +38,10 @@ from mbalchemy import data, train
 from mbalchemy.env import constants as C
 from mbalchemy.env import optimum
 from mbalchemy.model import belief, inference
-from mbalchemy.search import bayes as bayes_search
+from mbalchemy.search.models import posterior as bayes_search
 from mbalchemy.search import values as values_lib
 from mbalchemy.train import losses
+from mbalchemy.search.models import alchemy
 
 _CHECKPOINT = flags.DEFINE_string("checkpoint", None, "Workdir of a world model with a value head.",
                                   required=True)
@@ -119,7 +120,7 @@ def main(argv):
   belief_values = jax.jit(jax.vmap(lambda lg, o, k: belief_mean_values(
       lg, o, gamma, _DRAWS.value, k, frame)))
   sizes = belief.FACTOR_SIZES
-  cash = jax.jit(jax.vmap(jax.vmap(lambda o, t: values_lib.cash_in_value(o, t, gamma))))
+  cash = jax.jit(jax.vmap(jax.vmap(lambda o, t: alchemy.cash_in_value(o, t, gamma))))
   batch = min(_BATCH.value, _EPISODES.value)
   rows = {k: [] for k in ("targets", "head", "belief", "floor", "cash_in")}
   ces = {"belief": [], "floor": []}

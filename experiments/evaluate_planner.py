@@ -46,7 +46,7 @@ _OUTPUT_DIR = flags.DEFINE_string("output_dir", None, "Sweep directory (resumed 
 _ORACLE = flags.DEFINE_bool("oracle_planner", False, "Also run the oracle-model planner (the true "
                             "chemistry: an upper bound; as slow as the Bayes model).")
 _BAYES = flags.DEFINE_bool("bayes_planner", False, "Also run the planner with the exact Bayesian "
-                           "model (posterior predictive; mbalchemy.search.bayes).")
+                           "model (posterior predictive; mbalchemy.search.models.posterior).")
 _CAPACITY = flags.DEFINE_integer("bayes_capacity", 2048, "Particles per search of the Bayes "
                                  "model (a multiple of 32).", lower_bound=32)
 _BASELINES = flags.DEFINE_bool("baselines", True, "Also run the random heuristic and exact oracle.")

@@ -11,7 +11,7 @@ trained from scratch with --config (the `smoke` preset by default: 60 steps, a d
 the chain, whose planner is far below the baselines); [3/4] the learned-model planner with that
 model at --expansions; [4/4] the learned-model planner with the committed trained model --model
 (default `artifacts/cpu_world_model_icl`, the `cpu_icl` preset's run) at --model_expansions, the
-Bayes-model planner (the exact posterior predictive, `mbalchemy.search.bayes`; --nobayes_planner
+Bayes-model planner (the exact posterior predictive, `mbalchemy.search.models.posterior`; --nobayes_planner
 to skip) and the oracle-model planner at the same budgets, the random heuristic and the exact oracle, all on the
 first --first evaluation-set episodes. The table (`<workdir>/evaluation/results.md`) labels each
 planner row with its model. Every stage resumes: rerunning with the same --workdir continues

@@ -43,7 +43,7 @@ def test_shipped_evaluation_set_equals_fixture():
 @pytest.mark.slow
 def test_oracle_equals_released_search_oracle_on_every_episode():
   es = evaluation_set.load()
-  res = agents.evaluate_fixed(agents.oracle, jax.random.key(0), PARAMS, es.chemistry, es.items)
+  res = agents.evaluate_fixed(agents.exact_oracle, jax.random.key(0), PARAMS, es.chemistry, es.items)
   np.testing.assert_array_equal(res.trial_returns, es.search_oracle)
   assert round(float(res.returns.mean()), 3) == 288.529
   # The oracle is an upper bound on the released ideal observer, trial by trial.
@@ -93,7 +93,7 @@ def test_random_heuristic_uses_only_the_observation():
   a1, _ = act(None, k, (), obs, 0.0, 5, state, PARAMS)
   a2, _ = act(None, k, (), obs, 0.0, 5, other, PARAMS)
   assert int(a1) == int(a2)
-  assert not agents.random_heuristic.privileged and agents.oracle.privileged
+  assert not agents.random_heuristic.privileged and agents.exact_oracle.privileged
 
 
 @pytest.mark.slow

@@ -15,7 +15,8 @@ from mbalchemy import search as S
 from mbalchemy.agents import planner
 from mbalchemy.env import evaluation_set
 from mbalchemy.model import testing
-from mbalchemy.search import learned
+from mbalchemy.search.models import learned
+from mbalchemy.search import models as M
 
 NET = wm.WorldModel(testing.tiny_config())
 ENV = aenv.make_params(evaluation_set.LEVEL)
@@ -181,7 +182,7 @@ def test_bayes_planner_keeps_the_exact_posterior_of_the_real_history():
   posterior mask is the support of `bayes.episode_nll`'s posterior on the real o_0..o_199,
   it holds the true chemistry, and each episode plays the same in either batch slot."""
   from mbalchemy.model import bayes
-  tables = S.bayes_params(ENV)
+  tables = M.bayes_params(ENV)
   policy = planner.bayes_planner(ENV, S.SearchConfig(), 8)
   assert not policy.privileged and policy.name == "bayes_planner_8"
   states = _states(2)

@@ -77,7 +77,7 @@ def test_zeroed_feature_weights_give_the_plain_model(name, embed):
 
 
 def test_switches_are_checked_and_the_planner_accepts_them():
-  from mbalchemy.search import learned
+  from mbalchemy.search.models import learned
   learned.learned_model(wm.WorldModel(testing.tiny_config(
       action_features=True, outcome_memory=True, copy_edit_head=True)))
   with pytest.raises(ValueError, match="action_features"):

@@ -18,9 +18,10 @@ from mbalchemy.agents import planner
 from mbalchemy.env import constants as C
 from mbalchemy.env import optimum
 from mbalchemy.model import belief, inference, memory as M, testing
-from mbalchemy.search import learned
+from mbalchemy.search.models import learned
 from mbalchemy.search import values as values_lib
 from mbalchemy.train import losses
+from mbalchemy.search.models import alchemy
 
 GAMMA = 0.99
 NET = wm.WorldModel(testing.tiny_config(outcome_memory=True, copy_edit_head=True,
@@ -46,7 +47,7 @@ def test_value_targets_are_the_trial_value_of_each_next_state():
   for t in range(45):
     state = step(state, batch.actions[1, t])
     np.testing.assert_allclose(batch.values[1, t], value(state), rtol=1e-6)
-  cash = jax.vmap(jax.vmap(lambda o, s: values_lib.cash_in_value(o, s, GAMMA)))(
+  cash = jax.vmap(jax.vmap(lambda o, s: alchemy.cash_in_value(o, s, GAMMA)))(
       jnp.asarray(batch.obs[:, 1:]), jnp.broadcast_to(jnp.arange(1, 201), (2, 200)))
   cash = np.asarray(cash)
   within = (np.arange(1, 201) % C.STEPS_PER_TRIAL) != 0

@@ -12,7 +12,8 @@ from mbalchemy import env as aenv
 from mbalchemy import search as S
 from mbalchemy.env import constants as C
 from mbalchemy.model import bayes
-from mbalchemy.search import bayes as B
+from mbalchemy.search.models import posterior as B
+from mbalchemy.search import models as M
 
 PARAMS = aenv.make_params()
 _fast = functools.partial(jax.jit, compiler_options={"xla_backend_optimization_level": 0})
@@ -366,7 +367,7 @@ def test_bayes_model_revealed_values_equal_the_oracles_when_the_chemistry_is_kno
       lambda a: B.bayes_model(PARAMS, True, 0.99).expand(bp, jax.random.key(2), root.context,
                                                           node(root.payload), a, 2)))
   oracle_expand = _fast(jax.vmap(
-      lambda a: S.oracle_model(PARAMS, True, 0.99).expand((), jax.random.key(2), (),
+      lambda a: M.true_chemistry_model(PARAMS, True, 0.99).expand((), jax.random.key(2), (),
                                                            node(state), a, 2)))
   actions = jnp.arange(C.NUM_ACTIONS)
   got, want = bayes_expand(actions), oracle_expand(actions)

@@ -10,6 +10,7 @@ import pytest
 
 from mbalchemy import search as S
 from mbalchemy.search import gumbel
+from mbalchemy.search import testing as toy
 
 _search = jax.jit(S.search, static_argnames=("model", "config", "num_expansions"),
                   compiler_options={"xla_backend_optimization_level": 0})
@@ -39,7 +40,7 @@ def _bandit(num_actions, best, pay=1.0):
   """One state; action `best` pays `pay`, the others 0; the state loops."""
   p = jnp.ones((1, num_actions, 1))
   r = jnp.zeros((1, num_actions, 1)).at[0, best, 0].set(pay)
-  return S.TabularMDP(p, r)
+  return toy.TabularMDP(p, r)
 
 
 @pytest.mark.slow
@@ -50,7 +51,7 @@ def test_root_visits_follow_sequential_halving(m):
   config = S.SearchConfig(root_selection="gumbel", gumbel_actions=m, episode_length=5,
                           discount=0.9)
   root = S.Root(payload=jnp.zeros((4,), jnp.int32), step=jnp.zeros((4,), jnp.int32), context=())
-  out = _search(_bandit(8, 3), jax.random.key(0), root, S.toy_model(8), config, 48)
+  out = _search(_bandit(8, 3), jax.random.key(0), root, toy.toy_model(8), config, 48)
   visits = np.asarray(out.root_visits)
   expected = _counts_from_schedule(gumbel.considered_visits(m, 48), m)
   for b in range(4):
@@ -68,9 +69,9 @@ def test_gumbel_root_plays_the_best_arm_when_it_is_considered():
   root = S.Root(payload=jnp.zeros((8,), jnp.int32), step=jnp.zeros((8,), jnp.int32), context=())
   config = S.SearchConfig(root_selection="gumbel", gumbel_actions=6, gumbel_c_scale=1.0,
                           episode_length=1)
-  out = _search(_bandit(6, 2), jax.random.key(1), root, S.toy_model(6), config, 30)
+  out = _search(_bandit(6, 2), jax.random.key(1), root, toy.toy_model(6), config, 30)
   np.testing.assert_array_equal(out.action, 2)
   one = S.SearchConfig(root_selection="gumbel", gumbel_actions=1, episode_length=1)
-  out = _search(_bandit(6, 2), jax.random.key(1), root, S.toy_model(6), one, 30)
+  out = _search(_bandit(6, 2), jax.random.key(1), root, toy.toy_model(6), one, 30)
   assert len(set(np.asarray(out.action).tolist())) > 1  # Not always the best arm: no search.
   assert (np.asarray(out.root_visits).max(1) == 30).all()

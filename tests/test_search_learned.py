@@ -10,7 +10,7 @@ import pytest
 from mbalchemy import model as wm
 from mbalchemy import search as S
 from mbalchemy.model import testing
-from mbalchemy.search import learned
+from mbalchemy.search.models import learned
 from tests.conftest import fast_compile_env
 
 TOL = 1e-5
@@ -266,7 +266,7 @@ import numpy as np, jax
 from jax.sharding import Mesh
 from mbalchemy import model as wm, search as S
 from mbalchemy.model import testing
-from mbalchemy.search import learned
+from mbalchemy.search.models import learned
 assert jax.device_count() == 4
 net = wm.WorldModel(testing.tiny_config())
 params = testing.random_params(net)

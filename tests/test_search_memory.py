@@ -15,7 +15,7 @@ from mbalchemy import search as S
 from mbalchemy.agents import planner
 from mbalchemy.env import evaluation_set
 from mbalchemy.model import inference, memory as M, testing
-from mbalchemy.search import learned
+from mbalchemy.search.models import learned
 
 NET = wm.WorldModel(testing.tiny_config(outcome_memory=True, copy_edit_head=True,
                                         action_features=True))

@@ -9,6 +9,7 @@ import pytest
 
 from mbalchemy import env as aenv
 from mbalchemy import search as S
+from mbalchemy.search import models as M
 
 PARAMS = aenv.make_params()
 NUM_EXPANSIONS = 40
@@ -34,7 +35,7 @@ def _real_states():
 @functools.lru_cache(maxsize=None)
 def _roots_and_search():
   states = _real_states()
-  out = _search((), jax.random.key(3), S.oracle_root(states), S.oracle_model(PARAMS),
+  out = _search((), jax.random.key(3), M.true_chemistry_root(states), M.true_chemistry_model(PARAMS),
                 S.SearchConfig(), NUM_EXPANSIONS)
   return states, out
 

@@ -12,6 +12,7 @@ from mbalchemy import search as S
 from mbalchemy.env import actions as env_actions
 from mbalchemy.env import constants as C
 from mbalchemy.search import action_selection as sel
+from mbalchemy.search import models as M
 
 PARAMS = aenv.make_params()
 _search = jax.jit(S.search, static_argnames=("model", "config", "num_expansions"),
@@ -93,8 +94,8 @@ def test_pruned_actions_are_duplicates_or_no_ops_in_the_simulator():
 def pruned_search():
   _, states = jax.vmap(aenv.reset, in_axes=(0, None))(jax.random.split(jax.random.key(1), 2),
                                                       PARAMS)
-  model = S.oracle_model(PARAMS, distinct_only=True)
-  out = _search((), jax.random.key(2), S.oracle_root(states), model, S.SearchConfig(), 60)
+  model = M.true_chemistry_model(PARAMS, distinct_only=True)
+  out = _search((), jax.random.key(2), M.true_chemistry_root(states), model, S.SearchConfig(), 60)
   return states, jax.tree.map(np.asarray, out)
 
 

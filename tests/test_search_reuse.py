@@ -14,6 +14,7 @@ from mbalchemy import search as S
 from mbalchemy.agents import planner
 from mbalchemy.env import evaluation_set
 from mbalchemy.search import reuse
+from mbalchemy.search import models as M
 
 PARAMS = aenv.make_params()
 E = 60
@@ -26,8 +27,8 @@ def _grown():
   """An oracle-model tree of capacity 2E after E expansions from a real state at step 3."""
   _, state = aenv.reset(jax.random.key(5), PARAMS)
   state = state.replace(t=jnp.int32(3))
-  root = S.oracle_root(jax.tree.map(lambda x: x[None], state))
-  model, config = S.oracle_model(PARAMS, True), S.SearchConfig()
+  root = M.true_chemistry_root(jax.tree.map(lambda x: x[None], state))
+  model, config = M.true_chemistry_model(PARAMS, True), S.SearchConfig()
   tree = S.init_trees((), root, model, config, 2 * E)
   out = _search((), jax.random.key(0), root, model, config, E, tree=tree)
   return root, out
@@ -99,8 +100,8 @@ def test_continued_search_adds_its_expansions_after_the_subtree():
   _, state = aenv.reset(jax.random.key(5), PARAMS)
   state = state.replace(t=jnp.int32(3))
   obs, next_state, _, _, _ = aenv.step(None, state, action, PARAMS)
-  model, config = S.oracle_model(PARAMS, True), S.SearchConfig()
-  next_root = S.oracle_root(jax.tree.map(lambda x: x[None], next_state))
+  model, config = M.true_chemistry_model(PARAMS, True), S.SearchConfig()
+  next_root = M.true_chemistry_root(jax.tree.map(lambda x: x[None], next_state))
   fresh = jax.tree.map(lambda x: x[0], S.init_trees(
       (), next_root, model, config, 2 * E))
   tree, reused = reuse.next_tree(old, jnp.int32(action), obs, model.observation, fresh, E)
@@ -123,7 +124,7 @@ def test_reusing_planners_play_whole_episodes():
   play, and the Bayes planner's posterior is the same exact posterior as without reuse."""
   es = evaluation_set.load(2)
   env = aenv.make_params(evaluation_set.LEVEL)
-  tables = S.bayes_params(env)
+  tables = M.bayes_params(env)
   for policy, params in ((planner.bayes_planner(env, S.SearchConfig(), 20, reuse_subtree=True),
                           tables),
                          (planner.oracle_planner(env, S.SearchConfig(), 20, reuse_subtree=True),

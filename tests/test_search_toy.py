@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from mbalchemy import search as S
+from mbalchemy.search import testing as toy
 
 # LLVM -O0 makes compiles ~4x faster on CPU; the HLO (what is tested) is the same.
 _search = jax.jit(S.search, static_argnames=("model", "config", "num_expansions"),
@@ -21,13 +22,13 @@ def _mdp():
   r = np.zeros((3, 3, 3), np.float32)
   r[:, :, 1], r[:, :, 2] = 1.0, -0.5  # Reward of arriving in state 1 / 2.
   r[0, 2, 0], r[2, 1, 2] = 0.8, 2.0
-  return S.TabularMDP(jnp.asarray(p), jnp.asarray(r))
+  return toy.TabularMDP(jnp.asarray(p), jnp.asarray(r))
 
 
 def test_exact_q_values_by_hand():
-  q = S.exact_q_values(_mdp(), steps_left=1, discount=0.9)
+  q = toy.exact_q_values(_mdp(), steps_left=1, discount=0.9)
   np.testing.assert_allclose(q[0], [0.75, 0.25, 0.8])
-  q2 = S.exact_q_values(_mdp(), steps_left=2, discount=0.9)
+  q2 = toy.exact_q_values(_mdp(), steps_left=2, discount=0.9)
   v1 = q.max(1)
   np.testing.assert_allclose(q2[0, 1], 0.25 + 0.9 * (0.5 * v1[1] + 0.5 * v1[2]))
 
@@ -44,13 +45,13 @@ def test_root_q_approaches_exact_q(q_transform, tolerance):
   """
   config = S.SearchConfig(num_samples=4, discount=0.9, episode_length=2,
                           q_transform=q_transform)
-  exact = S.exact_q_values(_mdp(), steps_left=2, discount=0.9)[0]
+  exact = toy.exact_q_values(_mdp(), steps_left=2, discount=0.9)[0]
   best = int(np.argmax(exact))
   root = S.Root(payload=jnp.zeros(8, jnp.int32), step=jnp.zeros(8, jnp.int32),
                 context=())
   errors = {}
   for num_expansions in (30, 3000):
-    out = _search(_mdp(), jax.random.key(0), root, S.toy_model(3, systematic=True),
+    out = _search(_mdp(), jax.random.key(0), root, toy.toy_model(3, systematic=True),
                   config, num_expansions)
     errors[num_expansions] = np.mean(np.abs(np.asarray(out.root_values[:, best])
                                             - exact[best]))
@@ -75,9 +76,9 @@ def test_max_backup_gives_the_exact_q_once_the_tree_is_full(steps):
   once every node within the horizon is expanded, every root Q equals Q* exactly, where the
   mean backup is still 0.05 away at 3,000 expansions (above)."""
   config = S.SearchConfig(num_samples=4, discount=0.9, episode_length=steps, backup="max")
-  exact = S.exact_q_values(_mdp(), steps_left=steps, discount=0.9)[0]
+  exact = toy.exact_q_values(_mdp(), steps_left=steps, discount=0.9)[0]
   root = S.Root(payload=jnp.zeros(4, jnp.int32), step=jnp.zeros(4, jnp.int32), context=())
-  out = _search(_mdp(), jax.random.key(1), root, S.toy_model(3, systematic=True), config, 400)
+  out = _search(_mdp(), jax.random.key(1), root, toy.toy_model(3, systematic=True), config, 400)
   np.testing.assert_allclose(out.root_values, np.broadcast_to(exact, (4, 3)), atol=1e-5)
   # V of the root is the best Q; of every node, max over its expanded actions (leaf value 0).
   t = jax.tree.map(lambda x: np.asarray(x[0]), out.tree)

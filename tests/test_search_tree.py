@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from mbalchemy import search as S
+from mbalchemy.search import testing as toy
 
 Tree = S.Tree
 # LLVM -O0 makes compiles ~4x faster on CPU; the HLO (what is tested) is the same.
@@ -29,7 +30,7 @@ def _hand_mdp():
     p[s, 0, t], r[s, 0, t] = 1.0, rew
   p[4, 0, 5], p[4, 0, 6] = 2 / 3, 1 / 3
   r[4, 0, 5], r[4, 0, 6] = 3.0, -3.0
-  return S.TabularMDP(jnp.asarray(p), jnp.asarray(r))
+  return toy.TabularMDP(jnp.asarray(p), jnp.asarray(r))
 
 
 HAND_CONFIG = S.SearchConfig(num_samples=3, discount=GAMMA, episode_length=10)
@@ -39,7 +40,7 @@ HAND_CONFIG = S.SearchConfig(num_samples=3, discount=GAMMA, episode_length=10)
 def _hand_search(seed):
   """Roots: chain from step 0, branch from step 0, chain from step 8 (of 10)."""
   root = S.Root(payload=jnp.array([0, 4, 0]), step=jnp.array([0, 0, 8]), context=())
-  return _search(_hand_mdp(), jax.random.key(seed), root, S.toy_model(1, True),
+  return _search(_hand_mdp(), jax.random.key(seed), root, toy.toy_model(1, True),
                  HAND_CONFIG, 3)
 
 
@@ -131,7 +132,7 @@ def _random_mdp(seed=0, num_states=5):
   rng = np.random.default_rng(seed)
   p = rng.dirichlet(np.ones(num_states), size=(num_states, NUM_ACTIONS))
   r = rng.choice([-1.0, 0.0, 0.5, 1.0], size=(num_states, NUM_ACTIONS, num_states))
-  return S.TabularMDP(jnp.asarray(p, jnp.float32), jnp.asarray(r, jnp.float32))
+  return toy.TabularMDP(jnp.asarray(p, jnp.float32), jnp.asarray(r, jnp.float32))
 
 
 def _random_root(states, steps):
@@ -145,7 +146,7 @@ ROOT_STATES, ROOT_STEPS = [0, 3, 1], [0, 198, 190]
 @functools.lru_cache(maxsize=None)
 def _random_search(seed):
   return _search(_random_mdp(), jax.random.split(jax.random.key(seed), 3),
-                 _random_root(ROOT_STATES, ROOT_STEPS), S.toy_model(NUM_ACTIONS),
+                 _random_root(ROOT_STATES, ROOT_STEPS), toy.toy_model(NUM_ACTIONS),
                  RANDOM_CONFIG, RANDOM_E)
 
 
@@ -171,7 +172,7 @@ def test_batched_search_equals_single_searches():
   for b in range(3):
     single = _search(_random_mdp(), keys[b:b + 1],
                      _random_root(ROOT_STATES[b:b + 1], ROOT_STEPS[b:b + 1]),
-                     S.toy_model(NUM_ACTIONS), RANDOM_CONFIG, RANDOM_E)
+                     toy.toy_model(NUM_ACTIONS), RANDOM_CONFIG, RANDOM_E)
     _assert_trees_equal(jax.tree.map(lambda x: x[b:b + 1], batched), single,
                         exact=False)
 
@@ -179,7 +180,7 @@ def test_batched_search_equals_single_searches():
 @pytest.mark.slow
 def test_jit_equals_no_jit():
   root = S.Root(payload=jnp.array([0, 4, 0]), step=jnp.array([0, 0, 8]), context=())
-  eager = S.search(_hand_mdp(), jax.random.key(0), root, S.toy_model(1, True),
+  eager = S.search(_hand_mdp(), jax.random.key(0), root, toy.toy_model(1, True),
                    HAND_CONFIG, 3)
   _assert_trees_equal(_hand_search(0), eager, exact=False)
 
@@ -210,7 +211,7 @@ def test_trial_horizon_ends_the_lookahead_at_the_root_trial():
   config = dataclasses.replace(RANDOM_CONFIG, horizon="trial", trial_length=20)
   roots = [15, 198, 190]
   out = _search(_random_mdp(), jax.random.split(jax.random.key(0), 3),
-                _random_root(ROOT_STATES, roots), S.toy_model(NUM_ACTIONS), config, RANDOM_E)
+                _random_root(ROOT_STATES, roots), toy.toy_model(NUM_ACTIONS), config, RANDOM_E)
   for b, (root_step, end) in enumerate(zip(roots, [20, 200, 200])):
     t = _row(out.tree, b)
     dec, cha = _valid_nodes(t)
@@ -272,7 +273,7 @@ def test_visits_and_values_satisfy_the_backup_recursion():
 
 
 def test_bad_inputs_raise_clear_errors():
-  mdp, model = _random_mdp(), S.toy_model(NUM_ACTIONS)
+  mdp, model = _random_mdp(), toy.toy_model(NUM_ACTIONS)
   root = _random_root(ROOT_STATES, ROOT_STEPS)
   with pytest.raises(ValueError, match="num_expansions"):
     S.search(mdp, jax.random.key(0), root, model, RANDOM_CONFIG, 0)

@@ -2,18 +2,18 @@
 
 from mbalchemy.agents.base import Policy
 from mbalchemy.agents.baselines import random_heuristic, stone_action, uniform_random
-from mbalchemy.agents.oracle import oracle, trial_plan
+from mbalchemy.agents.exact_oracle import exact_oracle, trial_plan
 from mbalchemy.agents.planner import (BayesPlannerState, PlannerState, bayes_planner,
                                       learned_planner, oracle_planner)
 from mbalchemy.agents.report import summarize
 from mbalchemy.agents.rollout import (EpisodeResults, evaluate_fixed, evaluate_random, rollout,
                                       rollout_on_mesh)
 
-BASELINES = {p.name: p for p in (uniform_random, random_heuristic, oracle)}
+BASELINES = {p.name: p for p in (uniform_random, random_heuristic, exact_oracle)}
 
 __all__ = [
     "BASELINES", "bayes_planner", "BayesPlannerState", "EpisodeResults", "evaluate_fixed",
-    "evaluate_random", "learned_planner", "oracle", "oracle_planner", "PlannerState", "Policy",
+    "evaluate_random", "exact_oracle", "learned_planner", "oracle_planner", "PlannerState", "Policy",
     "random_heuristic", "rollout", "rollout_on_mesh", "stone_action", "summarize", "trial_plan",
     "uniform_random",
 ]

@@ -11,7 +11,7 @@ import numpy as np
 from mbalchemy import env as aenv
 from mbalchemy import prng
 from mbalchemy.agents.baselines import random_heuristic
-from mbalchemy.agents.oracle import oracle as exact_oracle
+from mbalchemy.agents.exact_oracle import exact_oracle
 from mbalchemy.agents import report
 from mbalchemy.agents import sweep
 
@@ -47,7 +47,7 @@ def planner_rows(expansions, search_config, *, checkpoint: str | None, checkpoin
   rows = []
   if checkpoint:
     from mbalchemy import train
-    from mbalchemy.search import learned
+    from mbalchemy.search.models import learned
     net, params, step = train.restore_params(checkpoint, step=checkpoint_step)
     learned_config = (search_config if search_config.max_depth is not None
                       else dataclasses.replace(search_config, max_depth=learned.DEFAULT_MAX_DEPTH))
@@ -59,9 +59,9 @@ def planner_rows(expansions, search_config, *, checkpoint: str | None, checkpoin
                              "checkpoint": f"{portable_path(checkpoint)}@{step}",
                              "max_depth": learned_config.max_depth}))
   if bayes_planner:
-    from mbalchemy.search import bayes as bayes_search
-    capacity = bayes_capacity or bayes_search.DEFAULT_CAPACITY
-    tables = bayes_search.bayes_params(env_params)
+    from mbalchemy.search.models import posterior as bayes_lib
+    capacity = bayes_capacity or bayes_lib.DEFAULT_CAPACITY
+    tables = bayes_lib.bayes_params(env_params)
     for e in expansions:
       rows.append(sweep.Row(f"bayes_planner_{e}",
                             planner.bayes_planner(env_params, reference_config, e, distinct_only,

@@ -9,11 +9,11 @@
   searches from the root (o_t, r_t) with the history's cache as root context:
   the cache grows by one token per real step and the search never recomputes it.
 * `bayes_planner`: searches with the exact Bayesian model
-  (`mbalchemy.search.bayes`). Its `params` are the level's hypothesis tables
-  (`search.bayes_params(env_params)`); the agent state holds the exact posterior of the real
+  (`mbalchemy.search.models.posterior`). Its `params` are the level's hypothesis tables
+  (`search.models.bayes_params(env_params)`); the agent state holds the exact posterior of the real
   history, a mask over the level's hypotheses, cut by every real step.
-* `oracle_planner`: privileged; searches with the oracle model
-  (`mbalchemy.search.oracle_model`) from the true simulator state.
+* `oracle_planner`: privileged; searches with the true-chemistry model
+  (`mbalchemy.search.models.true_chemistry_model`) from the true simulator state.
 
 Batching. The rollout vmaps `act` over the B episodes; `act` runs `search` on
 a batch of one, so the vmapped act is a batch of B searches exactly as
@@ -42,15 +42,15 @@ from mbalchemy.env.levels import EnvParams
 from mbalchemy.model import encoding as enc
 from mbalchemy.model import memory as memory_lib
 from mbalchemy.model.world_model import WorldModel
-from mbalchemy.search import bayes as bayes_search
-from mbalchemy.search import learned
-from mbalchemy.search import oracle
 from mbalchemy.search import reuse as reuse_lib
 from mbalchemy.search import values as values_lib
+from mbalchemy.search.config import SearchConfig
+from mbalchemy.search.models import learned
+from mbalchemy.search.models import posterior as bayes_lib
+from mbalchemy.search.models import true_chemistry
 from mbalchemy.search.search import init_trees
 from mbalchemy.search.search import search as run_search
 from mbalchemy.search.tree import Tree
-from mbalchemy.search.config import SearchConfig
 
 
 @struct.dataclass
@@ -186,7 +186,7 @@ class BayesPlannerState:
   prev_obs: chex.Array  # [39] float32
   prev_action: chex.Array  # [] int32
   tree: Tree | None = None  # With reuse_subtree: the last search's tree (capacity 2 E).
-  particles: bayes_search.Particles | None = None  # ... and the particles it used,
+  particles: bayes_lib.Particles | None = None  # ... and the particles it used,
   exact: chex.Array | None = None  # ... and whether they were the whole posterior.
 
 
@@ -198,7 +198,7 @@ def _capacity_check(reuse_subtree, search_config, who):
 @functools.lru_cache(maxsize=None)
 def bayes_planner(env_params: EnvParams, search_config: SearchConfig = SearchConfig(),
                   num_expansions: int = 100, distinct_only: bool = True,
-                  capacity: int = bayes_search.DEFAULT_CAPACITY,
+                  capacity: int = bayes_lib.DEFAULT_CAPACITY,
                   reuse_subtree: bool = False) -> Policy:
   """The tree-search agent with the exact Bayesian model (posterior predictive).
 
@@ -210,22 +210,22 @@ def bayes_planner(env_params: EnvParams, search_config: SearchConfig = SearchCon
     search_config: `SearchConfig` (static).
     num_expansions: expansions per real step (static).
     distinct_only: search only `mbalchemy.env.actions.distinct_actions`.
-    capacity: N, the particles of each search (`mbalchemy.search.bayes`).
+    capacity: N, the particles of each search (`mbalchemy.search.models.posterior`).
     reuse_subtree: start each search from the subtree of the last one under the action
       played and the observation seen (`mbalchemy.search.reuse`), with its particles, when
       they were the whole posterior; the trees then hold 2 E expansions.
 
   Returns:
     A `Policy` named "bayes_planner_{num_expansions}" whose params are
-    `search.bayes_params(env_params)`.
+    `search.models.bayes_params(env_params)`.
   """
   _check(search_config, num_expansions, "bayes_planner")
   _capacity_check(reuse_subtree, search_config, "bayes_planner")
-  model = bayes_search.bayes_model(env_params, distinct_only,
+  model = bayes_lib.bayes_model(env_params, distinct_only,
                                    values_lib.model_value_discount(search_config))
 
   def fresh_root(params, key, posterior, obs, t):
-    return bayes_search.bayes_root(params, key, posterior[None], obs[None], jnp.reshape(t, (1,)),
+    return bayes_lib.bayes_root(params, key, posterior[None], obs[None], jnp.reshape(t, (1,)),
                                    capacity)
 
   def init(params, key, env_params_):
@@ -243,8 +243,8 @@ def bayes_planner(env_params: EnvParams, search_config: SearchConfig = SearchCon
 
   def act(params, key, state: BayesPlannerState, obs, reward, t, env_state, env_params_):
     del reward, env_state, env_params_
-    first = bayes_search.prior_mask(params, obs)
-    later = bayes_search.update_mask(params, state.posterior, state.prev_obs, state.prev_action,
+    first = bayes_lib.prior_mask(params, obs)
+    later = bayes_lib.update_mask(params, state.posterior, state.prev_obs, state.prev_action,
                                     obs, t)
     posterior = jnp.where(t > 0, later, state.posterior & first)
     k_root, k_search = jax.random.split(key)
@@ -282,9 +282,9 @@ class OraclePlannerState:
 def oracle_planner(env_params: EnvParams, search_config: SearchConfig = SearchConfig(),
                    num_expansions: int = 100, distinct_only: bool = True,
                    reuse_subtree: bool = False) -> Policy:
-  """The tree-search agent with the oracle model (true chemistry): an upper bound.
+  """The tree-search agent with the true-chemistry model: an upper bound.
 
-  Privileged: reads the true simulator state. The oracle model redraws the
+  Privileged: reads the true simulator state. The true-chemistry model redraws the
   items of later trials at every sample, so it never sees the future.
   Cached: equal arguments give the same `Policy`.
 
@@ -302,7 +302,7 @@ def oracle_planner(env_params: EnvParams, search_config: SearchConfig = SearchCo
   """
   _check(search_config, num_expansions, "oracle_planner")
   _capacity_check(reuse_subtree, search_config, "oracle_planner")
-  model = oracle.oracle_model(env_params, distinct_only,
+  model = true_chemistry.true_chemistry_model(env_params, distinct_only,
                               values_lib.model_value_discount(search_config))
 
   def init(params, key, env_params_):
@@ -310,13 +310,13 @@ def oracle_planner(env_params: EnvParams, search_config: SearchConfig = SearchCo
     if not reuse_subtree:
       return ()
     _, state = aenv.reset(key, env_params_)
-    tree = init_trees((), oracle.oracle_root(jax.tree.map(lambda x: x[None], state)), model,
+    tree = init_trees((), true_chemistry.true_chemistry_root(jax.tree.map(lambda x: x[None], state)), model,
                       search_config, 2 * num_expansions)
     return OraclePlannerState(tree=jax.tree.map(lambda x: x[0], tree), prev_action=jnp.int32(0))
 
   def act(params, key, agent_state, obs, reward, t, env_state, env_params_):
     del params, reward, env_params_
-    root = oracle.oracle_root(jax.tree.map(lambda x: x[None], env_state))
+    root = true_chemistry.true_chemistry_root(jax.tree.map(lambda x: x[None], env_state))
     if not reuse_subtree:
       out = run_search((), key, root, model, search_config, num_expansions)
       return out.action[0], agent_state

@@ -67,9 +67,9 @@ def score(model: str, config: SearchConfig, num_expansions: int, episodes, seed:
     raise ValueError(f"model={model!r}; expected one of {MODELS}.")
   env_params, chemistry, items = episodes
   if model == "bayes":
-    from mbalchemy.search import bayes as bayes_search  # pylint: disable=import-outside-toplevel
+    from mbalchemy.search.models import posterior  # pylint: disable=import-outside-toplevel
     policy = planner.bayes_planner(env_params, config, num_expansions)
-    policy_params = bayes_search.bayes_params(env_params)
+    policy_params = posterior.bayes_params(env_params)
   else:
     policy, policy_params = planner.oracle_planner(env_params, config, num_expansions), None
   res = evaluate_fixed(policy, jax.random.key(seed), env_params, chemistry, items,

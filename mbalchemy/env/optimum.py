@@ -14,7 +14,7 @@ potions it is given:
   third looked up in V2.
 
 `allocate` solves it for any present items (a fresh trial, or the middle of one: used stones
-and potions are left out); the exact oracle (`mbalchemy.agents.oracle`) replays its plan, and
+and potions are left out); the exact oracle (`mbalchemy.agents.exact_oracle`) replays its plan, and
 the search's "revealed" leaf values (`trial_value`) price a node by it.
 """
 

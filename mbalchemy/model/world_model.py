@@ -249,7 +249,7 @@ class WorldModel(nn.Module):
                  ancestor_kv, ancestor_mask, position, memory=None):
     """`step` with a two-part context: a head-major root plus token-major ancestors.
 
-    The tree search's layout (`mbalchemy.search.learned`): the real history's
+    The tree search's layout (`mbalchemy.search.models.learned`): the real history's
     cache is read in place and the node's ancestors are gathered per expansion.
 
     Args:

@@ -7,7 +7,10 @@ from typing import Any, Mapping
 
 import jax.numpy as jnp
 
-from mbalchemy.env import constants
+# Symbolic Alchemy's episode: 10 trials of 20 steps (`mbalchemy.env.constants`; a test holds them
+# equal). The core imports no environment, so the defaults are plain numbers.
+EPISODE_LENGTH = 200
+TRIAL_LENGTH = 20
 
 
 @dataclasses.dataclass(frozen=True)
@@ -37,11 +40,11 @@ class SearchConfig:
       items).
     trial_length: steps per trial (for `horizon="trial"` and the leaf values).
     leaf_value: the value of a new leaf: "zero" (Algorithm 1) or "cash_in"
-      (`mbalchemy.search.values.cash_in_value`: the return of putting the
-      positive stones into the cauldron now; needs a model with `observation`)
+      (the model's `heuristic_value`; the Alchemy adapters': the return of
+      putting the positive stones into the cauldron now)
       or "revealed" (the model's own value of the sample, `Expansion.values`:
       the rest of the trial's optimum under the chemistry that produced it;
-      oracle and Bayes models built with `value_discount`; the learned model
+      true-chemistry and Bayes models built with `value_discount`; the learned model
       draws the chemistry from its belief head) or "learned" (the
       learned model's value head: its estimate of the posterior mean of the
       revealed value, `learned_model(values=True)`). A leaf at or beyond
@@ -67,11 +70,11 @@ class SearchConfig:
   c1: float = 0.57
   c2: float = 16.15
   temperature: float = 0.55
-  episode_length: int = constants.EPISODE_LENGTH
+  episode_length: int = EPISODE_LENGTH
   max_depth: int | None = None
   q_transform: str = "minmax"
   horizon: str = "episode"
-  trial_length: int = constants.STEPS_PER_TRIAL
+  trial_length: int = TRIAL_LENGTH
 
   Q_TRANSFORMS = ("none", "minmax")
   leaf_value: str = "zero"
@@ -117,7 +120,7 @@ class SearchConfig:
 
   # What a search ran with before each of these fields existed (sweep settings saved then lack
   # them; `agents.sweep.check_settings` fills them in): fixed, whatever the defaults become.
-  LEGACY_VALUES = {"horizon": "episode", "trial_length": constants.STEPS_PER_TRIAL,
+  LEGACY_VALUES = {"horizon": "episode", "trial_length": TRIAL_LENGTH,
                    "leaf_value": "zero", "root_selection": "uct", "gumbel_actions": 16,
                    "gumbel_c_visit": 50.0, "gumbel_c_scale": 0.1, "backup": "mean"}
 

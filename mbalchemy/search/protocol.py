@@ -3,25 +3,27 @@
 The search (`mbalchemy.search.search`) never looks inside a model. Everything it
 knows about the world goes through one pure function, `SearchModel.expand`,
 called once per expansion for a whole batch of searches. A model is any
-`SearchModel`; this package ships two (`oracle_model`, `toy_model`) and the
-learned Transformer world model plugs in the same way.
+`SearchModel`: the core imports no model and no environment. The Symbolic Alchemy
+adapters (the learned world model, the exact Bayesian posterior predictive, the true
+chemistry) are in `mbalchemy.search.models`; a tabular MDP for tests is in
+`mbalchemy.search.testing`.
 
 Vocabulary (paper §2.4). A *decision node* is a history; a *chance node* is a
 history plus an action. Every node carries a *payload*, a pytree the model
 defines and the search stores in fixed-capacity arrays:
 
 * decision payload (one per decision node): what the model needs to continue
-  from that history. Oracle: the simulator's `EnvState`. Toy MDP: the state id.
+  from that history. True-chemistry model: the simulator's `EnvState`. Toy MDP: the state id.
   Learned model: the node's last observation and reward (the inputs of the next
   token).
 * chance payload (one per chance node): what the model wants to remember about
-  the step (history, action) for later expansions below it. Oracle and toy: `()`
+  the step (history, action) for later expansions below it. True chemistry and toy: `()`
   (nothing is stored, nothing is gathered). Learned model with a tree KV cache:
   the keys/values of the single token (obs, reward, action) of this chance node,
   e.g. `[layers, 2, heads, head_dim]`.
 * root context (one per search, not per node): what is shared by every node of
   one search. Learned model: the KV cache of the real history up to the root.
-  Oracle and toy: `()`.
+  True chemistry and toy: `()`.
 
 An expansion at leaf decision node `d` (depth `L`) with action `a*` receives the
 chance payloads of the `L` chance nodes on the path root -> d, root first, in a
@@ -148,10 +150,15 @@ InitChanceFn = Callable[[Any, Any], Payload]
 #   observation). Pure, unbatched; if no action is legal, all are.
 LegalActionsFn = Callable[[Payload], chex.Array]
 
-# observation(decision_payload) -> float32 [39]: the symbolic observation the payload shows
-#   (pure, unbatched). Lets the search compute observation-based leaf values
-#   (`SearchConfig.leaf_value`, `mbalchemy.search.values`).
+# observation(decision_payload) -> array: what the payload shows of its history (pure,
+#   unbatched), e.g. Alchemy's 39-float observation. Subtree reuse (`mbalchemy.search.reuse`)
+#   finds the child of the played action whose observation equals the real one.
 ObservationFn = Callable[[Payload], chex.Array]
+
+# heuristic_value(decision_payload, step, discount, trial_length) -> float32 []: a closed-form
+#   value of a payload at episode step `step` (pure, unbatched), the leaf value of
+#   `SearchConfig.leaf_value="cash_in"` (`mbalchemy.search.values`).
+HeuristicValueFn = Callable[[Payload, chex.Array, float, int], chex.Array]
 
 
 class SearchModel(NamedTuple):
@@ -163,14 +170,15 @@ class SearchModel(NamedTuple):
     init_chance_payload: `InitChanceFn`, a template chance payload.
     legal_actions: optional `LegalActionsFn`; None means every action is
       legal (Algorithm 1 as printed).
-    observation: optional `ObservationFn`, needed by `SearchConfig.leaf_value`
-      other than "zero".
+    observation: optional `ObservationFn`, needed by subtree reuse.
+    heuristic_value: optional `HeuristicValueFn`, needed by `SearchConfig.leaf_value="cash_in"`.
   """
   num_actions: int
   expand: ExpandFn
   init_chance_payload: InitChanceFn
   legal_actions: LegalActionsFn | None = None
   observation: ObservationFn | None = None
+  heuristic_value: HeuristicValueFn | None = None
 
 
 def no_chance_payload(params: Any, root_context: Any) -> Payload:

@@ -1,7 +1,7 @@
-"""The oracle `SearchModel`: the real simulator with the episode's true chemistry.
+"""The true-chemistry `SearchModel`: the real simulator with the episode's chemistry.
 
 The decision payload is the full `mbalchemy.env.EnvState` of the history. The
-oracle knows the chemistry and the items of the current trial (both visible or
+model knows the chemistry and the items of the current trial (both visible or
 fixed for the episode) but must not know the items of later trials: before
 every sample it redraws them with `resample_future_items`, so at a trial
 boundary the K samples show K independent draws of the next trial's items,
@@ -18,13 +18,13 @@ import jax
 import jax.numpy as jnp
 
 from mbalchemy import env as aenv
-from mbalchemy.env import actions as env_actions
 from mbalchemy.env import optimum
 from mbalchemy.search import protocol
+from mbalchemy.search.models import alchemy
 
 
 @functools.lru_cache(maxsize=None)
-def oracle_model(env_params: aenv.EnvParams, distinct_only: bool = False,
+def true_chemistry_model(env_params: aenv.EnvParams, distinct_only: bool = False,
                  value_discount: float | None = None) -> protocol.SearchModel:
   """A `SearchModel` that simulates with `mbalchemy.env.step`.
 
@@ -62,17 +62,11 @@ def oracle_model(env_params: aenv.EnvParams, distinct_only: bool = False,
                               rewards=rewards.astype(jnp.float32),
                               chance_payload=(), merge_keys=obs, terminal=done, values=values)
 
-  def legal_actions(state: aenv.EnvState):
-    return env_actions.distinct_actions(aenv.observation(state, env_params),
-                                        env_params.num_actions)
+  return alchemy.search_model(expand, protocol.no_chance_payload,
+                              lambda state: aenv.observation(state, env_params), distinct_only,
+                              env_params.num_actions)
 
-  return protocol.SearchModel(num_actions=env_params.num_actions, expand=expand,
-                              init_chance_payload=protocol.no_chance_payload,
-                              legal_actions=legal_actions if distinct_only else None,
-                              observation=lambda state: aenv.observation(state, env_params))
-
-
-def oracle_root(states: aenv.EnvState) -> protocol.Root:
+def true_chemistry_root(states: aenv.EnvState) -> protocol.Root:
   """`Root` of a batch of real episode states (leading axis B)."""
   return protocol.Root(payload=states, step=jnp.asarray(states.t, jnp.int32),
                        context=())

@@ -36,11 +36,11 @@ import jax
 import jax.numpy as jnp
 
 from mbalchemy import env as aenv
-from mbalchemy.env import actions as env_actions
 from mbalchemy.env import constants as C
 from mbalchemy.env import optimum
 from mbalchemy.model import bayes
 from mbalchemy.search import protocol
+from mbalchemy.search.models import alchemy
 
 DEFAULT_CAPACITY = 2048
 _WORD = 32
@@ -212,10 +212,5 @@ def bayes_model(env_params: aenv.EnvParams, distinct_only: bool = True,
                               merge_keys=next_obs, terminal=done,
                               values=None if value_discount is None else values)
 
-  def legal_actions(node: BayesNode):
-    return env_actions.distinct_actions(node.obs, env_params.num_actions)
-
-  return protocol.SearchModel(num_actions=env_params.num_actions, expand=expand,
-                              init_chance_payload=protocol.no_chance_payload,
-                              legal_actions=legal_actions if distinct_only else None,
-                              observation=lambda node: node.obs)
+  return alchemy.search_model(expand, protocol.no_chance_payload, lambda node: node.obs,
+                              distinct_only, env_params.num_actions)

@@ -72,4 +72,5 @@ def _act(params, key, agent_state, obs, reward, t, env_state, env_params):
   return agent_state.actions[step_in_trial], agent_state
 
 
-oracle = Policy(name="oracle", init=_init, act=_act, privileged=True)
+# The row keeps its committed name, "oracle".
+exact_oracle = Policy(name="oracle", init=_init, act=_act, privileged=True)

@@ -39,7 +39,6 @@ import chex
 import jax
 import jax.numpy as jnp
 
-from mbalchemy.env import actions as env_actions
 from mbalchemy.env import constants
 from mbalchemy.env import optimum
 from mbalchemy.model import belief as belief_lib
@@ -48,6 +47,7 @@ from mbalchemy.model import inference
 from mbalchemy.model import memory as memory_lib
 from mbalchemy.model.world_model import WorldModel
 from mbalchemy.search import protocol
+from mbalchemy.search.models import alchemy
 
 # Default path length D for searches with the learned model: the search helper
 # observed depths 6-13 at 1,250 expansions; each expansion gathers D token KVs.
@@ -335,10 +335,5 @@ def learned_model(net: WorldModel, episode_length: int = constants.EPISODE_LENGT
         merge_keys=merge_codes(obs_ids, reward_ids),
         terminal=terminal, values=child_values)
 
-  def legal_actions(payload: Token):
-    return env_actions.distinct_actions(enc.decode_obs(payload.obs))
-
-  return protocol.SearchModel(num_actions=constants.NUM_ACTIONS, expand=expand,
-                              init_chance_payload=init_chance_payload,
-                              legal_actions=legal_actions if distinct_only else None,
-                              observation=lambda payload: enc.decode_obs(payload.obs))
+  return alchemy.search_model(expand, init_chance_payload,
+                              lambda payload: enc.decode_obs(payload.obs), distinct_only)
