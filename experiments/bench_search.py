@@ -146,7 +146,7 @@ def bench_ours(net, params, context, obs, rew, config, num_expansions, repeats, 
                memory=None):
   root = learned.learned_root(context, obs, rew, memory)
   leaf = config.leaf_value if config.leaf_value in ("learned", "revealed") else None
-  model = learned.learned_model(net, leaf_values=leaf)
+  model = learned.learned_model(net, distinct_only=False, leaf_values=leaf)  # All 40 actions.
   fn = jax.jit(S.sharded_search, static_argnames=("model", "config", "num_expansions", "mesh"))
   args = (params, jax.random.key(0), root)
   compiled = fn.lower(*args, model=model, config=config, num_expansions=num_expansions,
@@ -174,7 +174,8 @@ def bench_simulator_models(name, batch, num_expansions, repeats, mesh, capacity)
                         capacity)
     model = M.bayes_model(env_params, True, discount)
   else:
-    params, root, model = (), M.true_chemistry_root(states), M.true_chemistry_model(env_params, True, discount)
+    params, root = (), M.true_chemistry_root(states)
+    model = M.true_chemistry_model(env_params, True, discount)
   fn = jax.jit(S.sharded_search, static_argnames=("model", "config", "num_expansions", "mesh"))
   args = (params, jax.random.key(0), root)
   compiled = fn.lower(*args, model=model, config=config, num_expansions=num_expansions,

@@ -23,8 +23,8 @@ import cli  # one-line errors for bad input (experiments/cli.py)
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # For configs/.
 from configs.world_model import get_config  # noqa: E402
+from mbalchemy import sharding
 from mbalchemy import data, train
-from mbalchemy.train import state as sl
 
 _PRESETS = flags.DEFINE_list("presets", ["paper", "cpu"], "Config presets to measure.")
 _REPEATS = flags.DEFINE_integer("repeats", 3, "Timed steps per preset (best reported).")
@@ -70,8 +70,8 @@ def main(argv):
       config.train.batch_size = _BATCH.value
     b = config.train.batch_size
     net, tx, spec = train.build(config)
-    mesh = sl.data_mesh()
-    state = jax.device_put(train.init_state(net, tx, jax.random.key(0)), sl.replicated(mesh))
+    mesh = sharding.data_mesh()
+    state = jax.device_put(train.init_state(net, tx, jax.random.key(0)), sharding.replicated(mesh))
     key = jax.random.key(1)
     gen = jax.jit(lambda s: data.train_batch(spec, s, b).obs.sum())
     # Model FLOPs: cost analysis of the whole-batch step minus the data generation (XLA counts

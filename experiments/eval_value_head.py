@@ -39,7 +39,6 @@ from mbalchemy.env import constants as C
 from mbalchemy.env import optimum
 from mbalchemy.model import belief, inference
 from mbalchemy.search.models import posterior as bayes_search
-from mbalchemy.search import values as values_lib
 from mbalchemy.train import losses
 from mbalchemy.search.models import alchemy
 

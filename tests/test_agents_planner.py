@@ -12,7 +12,7 @@ from mbalchemy import agents
 from mbalchemy import env as aenv
 from mbalchemy import model as wm
 from mbalchemy import search as S
-from mbalchemy.agents import planner
+from mbalchemy.agents import adapters
 from mbalchemy.env import evaluation_set
 from mbalchemy.model import testing
 from mbalchemy.search.models import learned
@@ -20,7 +20,7 @@ from mbalchemy.search import models as M
 
 NET = wm.WorldModel(testing.tiny_config())
 ENV = aenv.make_params(evaluation_set.LEVEL)
-POLICY = planner.learned_planner(NET, S.SearchConfig(max_depth=3), 4)
+POLICY = adapters.learned_planner(NET, S.SearchConfig(max_depth=3), 4)
 EMBED_IN = 39 * wm.MAX_VOCAB + wm.NUM_REWARDS + aenv.NUM_ACTIONS  # Token one-hot width.
 
 
@@ -81,21 +81,21 @@ def test_learned_planner_plays_episodes_on_the_real_history():
   assert (trial_returns >= -9).all() and (trial_returns <= 45).all()  # 3 stones of -3..15.
 
   last = aenv.EPISODE_LENGTH - 1
-  history = agent.history
+  history = agent.belief.history
   np.testing.assert_array_equal(history.length, [last, last])
   _, cache = testing.fast_jit(functools.partial(wm.prefill, NET, max_len=aenv.EPISODE_LENGTH))(
       params, obs[:, :last], rew[:, :last], act[:, :last])
   expected = learned.root_context(cache)
   for got, want in zip(history.keys + history.values, expected.keys + expected.values):
     np.testing.assert_allclose(got, want, rtol=0, atol=1e-5)
-  np.testing.assert_array_equal(agent.prev_obs, wm.encode_obs_checked(obs[:, last]))
-  np.testing.assert_array_equal(agent.prev_reward, wm.encode_reward_checked(rew[:, last]))
+  np.testing.assert_array_equal(agent.belief.prev_obs, wm.encode_obs_checked(obs[:, last]))
+  np.testing.assert_array_equal(agent.belief.prev_reward, wm.encode_reward_checked(rew[:, last]))
   np.testing.assert_array_equal(agent.prev_action, act[:, last])
 
   swapped = jax.tree.map(lambda x: x[::-1], states)
   _, _, act_swapped, agent_swapped = _play_jit(POLICY, params, key, swapped, jnp.arange(2)[::-1])
   np.testing.assert_array_equal(np.asarray(act_swapped)[::-1], act)
-  for got, want in zip(agent_swapped.history.keys, history.keys):
+  for got, want in zip(agent_swapped.belief.history.keys, history.keys):
     np.testing.assert_allclose(np.asarray(got)[::-1], want, rtol=0, atol=1e-6)
 
   compiled = _play_jit._cache_size()  # pylint: disable=protected-access
@@ -148,16 +148,16 @@ def test_root_buckets_do_not_change_play():
   """Searching on the history cut to its bucket's capacity plays exactly as searching on
   the full 200-slot context (1 bucket), episode after episode."""
   params = testing.random_params(NET, seed=5)
-  one_bucket = planner.learned_planner(NET, S.SearchConfig(max_depth=3), 4, root_buckets=1)
+  one_bucket = adapters.learned_planner(NET, S.SearchConfig(max_depth=3), 4, root_buckets=1)
   states = _states(2)
   _, rew4, act4, _ = _play_jit(POLICY, params, jax.random.key(2), states, jnp.arange(2))
   _, rew1, act1, _ = _play_jit(one_bucket, params, jax.random.key(2), states, jnp.arange(2))
   np.testing.assert_array_equal(act4, act1)
   np.testing.assert_array_equal(rew4, rew1)
-  assert planner.root_capacities(4) == (50, 100, 150, 200)
-  assert planner.root_capacities(3) == (67, 134, 200)
+  assert adapters.root_capacities(4) == (50, 100, 150, 200)
+  assert adapters.root_capacities(3) == (67, 134, 200)
   with pytest.raises(ValueError, match="root_buckets=0"):
-    planner.learned_planner(NET, S.SearchConfig(max_depth=3), 4, root_buckets=0)
+    adapters.learned_planner(NET, S.SearchConfig(max_depth=3), 4, root_buckets=0)
 
 
 @pytest.mark.slow
@@ -166,7 +166,7 @@ def test_oracle_planner_beats_uniform_random():
   uniform random play (measured with seed 0: planner 58.25, uniform 10.75; the
   random heuristic gets 105.75 here, see the sweep in experiments/ for larger budgets)."""
   es = evaluation_set.load(4)
-  policy = planner.oracle_planner(ENV, S.SearchConfig(), 40)
+  policy = adapters.oracle_planner(ENV, S.SearchConfig(), 40)
   assert policy.privileged
   res = agents.evaluate_fixed(policy, jax.random.key(0), ENV, es.chemistry, es.items)
   uniform = agents.evaluate_fixed(agents.uniform_random, jax.random.key(0), ENV, es.chemistry,
@@ -183,7 +183,7 @@ def test_bayes_planner_keeps_the_exact_posterior_of_the_real_history():
   it holds the true chemistry, and each episode plays the same in either batch slot."""
   from mbalchemy.model import bayes
   tables = M.bayes_params(ENV)
-  policy = planner.bayes_planner(ENV, S.SearchConfig(), 8)
+  policy = adapters.bayes_planner(ENV, S.SearchConfig(), 8)
   assert not policy.privileged and policy.name == "bayes_planner_8"
   states = _states(2)
   key = jax.random.key(6)
@@ -192,11 +192,11 @@ def test_bayes_planner_keeps_the_exact_posterior_of_the_real_history():
   last = aenv.EPISODE_LENGTH - 1
   for b in range(2):
     _, log_post = bayes.episode_nll(tables.hypotheses, obs[b, :last + 1], act[b, :last])
-    np.testing.assert_array_equal(np.asarray(agent.posterior[b]), np.isfinite(log_post))
+    np.testing.assert_array_equal(np.asarray(agent.belief.posterior[b]), np.isfinite(log_post))
     truth = bayes.chemistry_index(tables.hypotheses,
                                   jax.tree.map(lambda x: x[b], states.chemistry))
-    assert bool(agent.posterior[b, truth])
-  np.testing.assert_array_equal(agent.prev_obs, obs[:, last])
+    assert bool(agent.belief.posterior[b, truth])
+  np.testing.assert_array_equal(agent.belief.prev_obs, obs[:, last])
   trial_returns = np.asarray(rew)[:, 1:].reshape(2, aenv.NUM_TRIALS, aenv.STEPS_PER_TRIAL).sum(-1)
   assert (trial_returns >= -9).all() and (trial_returns <= 45).all()
   swapped = jax.tree.map(lambda x: x[::-1], states)

@@ -65,7 +65,7 @@ sys.path.insert(0, {root!r})
 import numpy as np, jax
 from jax.sharding import Mesh
 from mbalchemy import search
-from mbalchemy.agents import planner, sweep
+from mbalchemy.agents import adapters, sweep
 from mbalchemy.env import levels
 from mbalchemy.model import testing
 from mbalchemy import model as wm
@@ -74,8 +74,8 @@ net = wm.WorldModel(testing.tiny_config())
 # Committed to one device, as restored checkpoints are.
 params = jax.device_put(testing.random_params(net), jax.devices()[0])
 env_params = levels.make_params()
-rows = [sweep.Row("learned", planner.learned_planner(net, search.SearchConfig(max_depth=4), 6), params, {{}}),
-        sweep.Row("oracle", planner.oracle_planner(env_params, search.SearchConfig(), 6), None, {{}})]
+rows = [sweep.Row("learned", adapters.learned_planner(net, search.SearchConfig(max_depth=4), 6), params, {{}}),
+        sweep.Row("oracle", adapters.oracle_planner(env_params, search.SearchConfig(), 6), None, {{}})]
 settings = dict(evaluation_set=True, first=6, episodes=None,
                 level="perceptual_mapping_randomized_with_random_bottleneck", seed=3, batch=6)  # one chunk of 6: padded to 8 on 4 devices
 out = {{}}

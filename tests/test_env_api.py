@@ -163,3 +163,19 @@ def test_end_trial_action_variant():
   for _ in range(9):
     _, s2, r, done, info = step(None, s2, 0, params)
   assert bool(done) and int(s2.t) == 200
+
+
+def test_split_observation_inverts_the_layout_of_observation():
+  params = aenv.make_params()
+  _, states = jax.vmap(aenv.reset, in_axes=(0, None))(jax.random.split(jax.random.key(5), 2), params)
+  obs = jax.vmap(lambda s: aenv.observation(s, params))(states)
+  stones, potions = aenv.split_observation(obs)
+  assert stones.shape == (2, aenv.NUM_STONES, 5) and potions.shape == (2, aenv.NUM_POTIONS, 2)
+  # Per stone: 3 coordinates in {-1, 1}, its reward indicator and "used" (0 at reset).
+  np.testing.assert_array_equal(np.abs(stones[..., :3]), 1.0)
+  np.testing.assert_array_equal(stones[..., 4], 0.0)
+  np.testing.assert_array_equal(potions[..., 1], 0.0)
+  one_stones, one_potions = aenv.split_observation(obs[1])
+  np.testing.assert_array_equal(one_stones, stones[1])
+  np.testing.assert_array_equal(np.concatenate([one_stones.reshape(-1), one_potions.reshape(-1)]),
+                                obs[1])

@@ -14,7 +14,7 @@ from mbalchemy import env as aenv
 from mbalchemy import model as wm
 from mbalchemy import search as S
 from mbalchemy import train
-from mbalchemy.agents import planner
+from mbalchemy.agents import adapters
 from mbalchemy.env import constants as C
 from mbalchemy.env import optimum
 from mbalchemy.model import belief, inference, memory as M, testing
@@ -88,7 +88,7 @@ def _setup():
   table = M.sequence_memory(jax.nn.one_hot(obs[:, :HIST + 1], wm.MAX_VOCAB), act[:, :HIST + 1])
   b = np.arange(2)
   root = learned.learned_root(cache, obs[b, lengths], rew[b, lengths], table[b, lengths])
-  model = learned.learned_model(NET, leaf_values="learned")
+  model = learned.learned_model(NET, distinct_only=False, leaf_values="learned")
   out = _search(params, jax.random.key(0), root, model, CONFIG, 24)
   return params, (obs, rew, act, lengths), jax.tree.map(np.asarray, out.tree)
 
@@ -193,7 +193,7 @@ def test_belief_leaf_values_are_the_trial_optimum_under_its_draws():
   b = np.arange(2)
   root = learned.learned_root(cache, obs[b, lengths], rew[b, lengths], table[b, lengths])
   out = _search(params, jax.random.key(0), root, learned.learned_model(
-      NET, leaf_values="revealed"), S.SearchConfig(max_depth=4, c1=0.0, c2=1e6,
+      NET, distinct_only=False, leaf_values="revealed"), S.SearchConfig(max_depth=4, c1=0.0, c2=1e6,
                                                    leaf_value="revealed"), 24)
   tree = jax.tree.map(np.asarray, out.tree)
   value = jax.jit(lambda o, t: optimum.trial_value(belief.state_showing(
@@ -218,11 +218,11 @@ def _prefilled(params, obs, rew, act, lengths):
 def test_learned_leaf_values_need_a_value_head_and_its_discount():
   plain = wm.WorldModel(testing.tiny_config())
   with pytest.raises(ValueError, match="needs a world model with a value head"):
-    planner.learned_planner(plain, S.SearchConfig(max_depth=2, leaf_value="learned"), 2)
+    adapters.learned_planner(plain, S.SearchConfig(max_depth=2, leaf_value="learned"), 2)
   with pytest.raises(ValueError, match="needs a world model with a belief head"):
-    planner.learned_planner(plain, S.SearchConfig(max_depth=2, leaf_value="revealed"), 2)
+    adapters.learned_planner(plain, S.SearchConfig(max_depth=2, leaf_value="revealed"), 2)
   with pytest.raises(ValueError, match="value_discount=0.99"):
-    planner.learned_planner(NET, S.SearchConfig(max_depth=2, leaf_value="learned",
+    adapters.learned_planner(NET, S.SearchConfig(max_depth=2, leaf_value="learned",
                                                 discount=0.9), 2)
   with pytest.raises(ValueError, match="value head"):
     learned.learned_model(plain, leaf_values="learned")

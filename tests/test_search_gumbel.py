@@ -1,8 +1,6 @@
 """The Gumbel root (`SearchConfig.root_selection="gumbel"`): the sequential-halving schedule by
 hand, the visit counts it gives in a real search, and its choice on a bandit."""
 
-import functools
-
 import jax
 import jax.numpy as jnp
 import numpy as np

@@ -58,7 +58,7 @@ def _setup():
   cache = wm.KVCache(kv=cache.kv, length=jnp.asarray(lengths, jnp.int32))
   b = np.arange(2)
   root = learned.learned_root(cache, obs[b, lengths], rew[b, lengths])
-  model = learned.learned_model(NET)
+  model = learned.learned_model(NET, distinct_only=False)
   out = _search(params, jax.random.key(0), root, model, CONFIG, NUM_EXPANSIONS)
   history = (obs, rew, act, lengths)
   return params, history, root, jax.tree.map(np.asarray, out.tree)
@@ -165,7 +165,7 @@ def test_expand_samples_the_model_at_the_node():
   num_samples = 16
   key = jax.random.key(11)
   context = jax.tree.map(lambda x: x[b], root.context)
-  model = learned.learned_model(NET)
+  model = learned.learned_model(NET, distinct_only=False)
 
   @testing.fast_jit
   def expand(params, step):
@@ -275,7 +275,7 @@ prefill = jax.jit(lambda p, o, r, a: wm.prefill(net, p, o, r, a, max_len=12))
 _, cache = prefill(params, obs[:, :5], rew[:, :5], act[:, :5])
 root = learned.learned_root(cache, obs[:, 5], rew[:, 5])
 cfg = S.SearchConfig(max_depth=4, episode_length=12)
-model = learned.learned_model(net, 12)
+model = learned.learned_model(net, 12, distinct_only=False)
 mesh = Mesh(np.asarray(jax.devices()), ("data",))
 static = ("model", "config", "num_expansions")
 plain = jax.jit(S.search, static_argnames=static)(params, jax.random.key(5), root, model=model,

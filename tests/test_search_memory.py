@@ -12,7 +12,7 @@ from mbalchemy import data
 from mbalchemy import env as aenv
 from mbalchemy import model as wm
 from mbalchemy import search as S
-from mbalchemy.agents import planner
+from mbalchemy.agents import adapters
 from mbalchemy.env import evaluation_set
 from mbalchemy.model import inference, memory as M, testing
 from mbalchemy.search.models import learned
@@ -48,7 +48,8 @@ def _setup():
   _, cache_0 = wm.prefill(NET, params, obs[:1, :HIST], rew[:1, :HIST], act[:1, :HIST], MAX_LEN)
   auto = learned.learned_root(cache_0, obs[:1, HIST], rew[:1, HIST])
   np.testing.assert_array_equal(auto.payload.memory, M.pack(table[:1, HIST]))
-  out = _search(params, jax.random.key(0), root, learned.learned_model(NET), CONFIG,
+  out = _search(params, jax.random.key(0), root, learned.learned_model(NET, distinct_only=False),
+                CONFIG,
                 NUM_EXPANSIONS)
   return params, (obs, rew, act, lengths), jax.tree.map(np.asarray, out.tree)
 
@@ -102,7 +103,7 @@ def test_planner_with_memory_tracks_the_real_history():
   """A whole episode with the memory model: the agent's history cache equals `prefill` and
   its table equals `sequence_memory` of the real trajectory."""
   env = aenv.make_params(evaluation_set.LEVEL)
-  policy = planner.learned_planner(NET, S.SearchConfig(max_depth=2), 2)
+  policy = adapters.learned_planner(NET, S.SearchConfig(max_depth=2), 2)
   params = _params()
   _, states = jax.vmap(aenv.reset, in_axes=(0, None))(jax.random.split(jax.random.key(2), 1), env)
 
@@ -129,9 +130,9 @@ def test_planner_with_memory_tracks_the_real_history():
   n = 44  # the cache holds tokens 0..43; the table is the one after o_44
   _, cache = wm.prefill(NET, params, obs[:, :n], rew[:, :n], act[:, :n], max_len=aenv.EPISODE_LENGTH)
   expected = learned.root_context(cache)
-  for got, want in zip(agent.history.keys + agent.history.values, expected.keys + expected.values):
+  for got, want in zip(agent.belief.history.keys + agent.belief.history.values, expected.keys + expected.values):
     np.testing.assert_allclose(got, want, rtol=0, atol=1e-5)
   ids = inference.as_obs_ids(obs)
   table = M.sequence_memory(jax.nn.one_hot(ids, wm.MAX_VOCAB), act)
-  np.testing.assert_array_equal(agent.memory, M.pack(table[:, n]))
-  assert float(M.unpack(agent.memory)[:, :M.OUTCOME_SIZE].sum()) > 0
+  np.testing.assert_array_equal(agent.belief.memory, M.pack(table[:, n]))
+  assert float(M.unpack(agent.belief.memory)[:, :M.OUTCOME_SIZE].sum()) > 0

@@ -35,8 +35,8 @@ def _real_states():
 @functools.lru_cache(maxsize=None)
 def _roots_and_search():
   states = _real_states()
-  out = _search((), jax.random.key(3), M.true_chemistry_root(states), M.true_chemistry_model(PARAMS),
-                S.SearchConfig(), NUM_EXPANSIONS)
+  out = _search((), jax.random.key(3), M.true_chemistry_root(states),
+                M.true_chemistry_model(PARAMS, False), S.SearchConfig(), NUM_EXPANSIONS)
   return states, out
 
 

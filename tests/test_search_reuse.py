@@ -11,7 +11,7 @@ import pytest
 from mbalchemy import agents
 from mbalchemy import env as aenv
 from mbalchemy import search as S
-from mbalchemy.agents import planner
+from mbalchemy.agents import adapters
 from mbalchemy.env import evaluation_set
 from mbalchemy.search import reuse
 from mbalchemy.search import models as M
@@ -125,9 +125,9 @@ def test_reusing_planners_play_whole_episodes():
   es = evaluation_set.load(2)
   env = aenv.make_params(evaluation_set.LEVEL)
   tables = M.bayes_params(env)
-  for policy, params in ((planner.bayes_planner(env, S.SearchConfig(), 20, reuse_subtree=True),
+  for policy, params in ((adapters.bayes_planner(env, S.SearchConfig(), 20, reuse_subtree=True),
                           tables),
-                         (planner.oracle_planner(env, S.SearchConfig(), 20, reuse_subtree=True),
+                         (adapters.oracle_planner(env, S.SearchConfig(), 20, reuse_subtree=True),
                           None)):
     assert policy.name.endswith("_reuse")
     res = agents.evaluate_fixed(policy, jax.random.key(0), env, es.chemistry, es.items,

@@ -183,7 +183,7 @@ import sys, json, numpy as np, jax
 sys.path.insert(0, {root!r})
 from configs.world_model import get_config
 from mbalchemy import data, train
-from mbalchemy.train import state as sl
+from mbalchemy import sharding
 assert len(jax.devices()) == 4, jax.devices()
 c = get_config("smoke"); c.train.batch_size = 8
 net, tx, spec = train.build(c)
@@ -192,13 +192,13 @@ batch = data.train_batch(spec, 0, 8)
 grad_fn = jax.jit(jax.grad(lambda p, b: train.loss_parts(net, p, b)[0]))
 out = {{}}
 for n, micro in ((1, 1), (4, 1), (4, 2)):  # devices, micro-batches (2 x 4 episodes, 1 per device)
-  mesh = sl.data_mesh(jax.devices()[:n])
-  st = jax.device_put(train.init_state(net, tx, jax.random.key(0)), sl.replicated(mesh))
+  mesh = sharding.data_mesh(jax.devices()[:n])
+  st = jax.device_put(train.init_state(net, tx, jax.random.key(0)), sharding.replicated(mesh))
   step = train.make_train_step(net, tx, spec, 8, mesh, micro)
   metrics = []
   for _ in range(3):
     st, m = step(st, jax.random.key(1)); metrics.append([float(m["total"]), float(m["grad_norm"])])
-  g = grad_fn(jax.device_put(params0, sl.replicated(mesh)), jax.device_put(batch, sl.batch_sharded(mesh)))
+  g = grad_fn(jax.device_put(params0, sharding.replicated(mesh)), jax.device_put(batch, sharding.batch_sharded(mesh)))
   out[f"{{n}}x{{micro}}"] = (metrics, [np.asarray(x).ravel().tolist() for x in jax.tree.leaves(g)])
 # A run trained on the 4 devices, checkpointed, for the parent process to restore on one.
 c.train.update(num_steps=2, checkpoint_every=2, eval_every=0)

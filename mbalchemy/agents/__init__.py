@@ -3,8 +3,9 @@
 from mbalchemy.agents.base import Policy
 from mbalchemy.agents.baselines import random_heuristic, stone_action, uniform_random
 from mbalchemy.agents.exact_oracle import exact_oracle, trial_plan
-from mbalchemy.agents.planner import (BayesPlannerState, PlannerState, bayes_planner,
-                                      learned_planner, oracle_planner)
+from mbalchemy.agents.adapters import (BayesBelief, LearnedBelief, bayes_planner,
+                                       learned_planner, oracle_planner)
+from mbalchemy.agents.planner import ModelAdapter, PlannerState, model_planner
 from mbalchemy.agents.report import summarize
 from mbalchemy.agents.rollout import (EpisodeResults, evaluate_fixed, evaluate_random, rollout,
                                       rollout_on_mesh)
@@ -12,8 +13,9 @@ from mbalchemy.agents.rollout import (EpisodeResults, evaluate_fixed, evaluate_r
 BASELINES = {p.name: p for p in (uniform_random, random_heuristic, exact_oracle)}
 
 __all__ = [
-    "BASELINES", "bayes_planner", "BayesPlannerState", "EpisodeResults", "evaluate_fixed",
-    "evaluate_random", "exact_oracle", "learned_planner", "oracle_planner", "PlannerState", "Policy",
+    "BASELINES", "BayesBelief", "bayes_planner", "EpisodeResults", "evaluate_fixed",
+    "evaluate_random", "exact_oracle", "LearnedBelief", "learned_planner", "ModelAdapter",
+    "model_planner", "oracle_planner", "PlannerState", "Policy",
     "random_heuristic", "rollout", "rollout_on_mesh", "stone_action", "summarize", "trial_plan",
     "uniform_random",
 ]

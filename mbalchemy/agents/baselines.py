@@ -7,6 +7,7 @@ import jax.numpy as jnp
 
 from mbalchemy.agents.base import Policy
 from mbalchemy.env import constants as C
+from mbalchemy.env.alchemy import split_observation
 
 _EMPTY = ()
 
@@ -39,8 +40,7 @@ def _heuristic_act(params, key, agent_state, obs, reward, t, env_state, env_para
   potion; otherwise cash one remaining positive stone per step, then no-op.
   """
   del params, reward, t, env_state
-  stones = obs[:C.NUM_STONES * C.STONE_FEATURES].reshape(C.NUM_STONES, C.STONE_FEATURES)
-  potions = obs[C.NUM_STONES * C.STONE_FEATURES:].reshape(C.NUM_POTIONS, C.POTION_FEATURES)
+  stones, potions = split_observation(obs)
   stone_left = stones[:, 4] == 0
   indicator = stones[:, 3]
   candidate_stone = stone_left & (indicator < 1 - 1e-3)

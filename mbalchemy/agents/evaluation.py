@@ -43,7 +43,7 @@ def planner_rows(expansions, search_config, *, checkpoint: str | None, checkpoin
   """
   reference_config = (dataclasses.replace(search_config, leaf_value="revealed")
                       if search_config.leaf_value == "learned" else search_config)
-  from mbalchemy.agents import planner  # Imported lazily: pulls in the model and the search.
+  from mbalchemy.agents import adapters  # Imported lazily: pulls in the model and the search.
   rows = []
   if checkpoint:
     from mbalchemy import train
@@ -52,7 +52,7 @@ def planner_rows(expansions, search_config, *, checkpoint: str | None, checkpoin
     learned_config = (search_config if search_config.max_depth is not None
                       else dataclasses.replace(search_config, max_depth=learned.DEFAULT_MAX_DEPTH))
     for e in expansions:
-      rows.append(sweep.Row(f"planner_{e}", planner.learned_planner(net, learned_config, e, distinct_only),
+      rows.append(sweep.Row(f"planner_{e}", adapters.learned_planner(net, learned_config, e, distinct_only),
                             params,
                             {"label": f"{model_name} (# expansions {e:,})", "expansions": e,
                              "paper_row": True, "kind": "planner", "series": model_name,
@@ -64,14 +64,14 @@ def planner_rows(expansions, search_config, *, checkpoint: str | None, checkpoin
     tables = bayes_lib.bayes_params(env_params)
     for e in expansions:
       rows.append(sweep.Row(f"bayes_planner_{e}",
-                            planner.bayes_planner(env_params, reference_config, e, distinct_only,
+                            adapters.bayes_planner(env_params, reference_config, e, distinct_only,
                                                   capacity, reuse_subtree),
                             tables, {"label": f"Bayes-model planner (# expansions {e:,})",
                                      "expansions": e, "kind": "bayes_planner", "paper_row": True,
                                      "series": "Bayes-model planner", "capacity": capacity}))
   if oracle_planner:
     for e in expansions:
-      rows.append(sweep.Row(f"oracle_planner_{e}", planner.oracle_planner(env_params, reference_config, e,
+      rows.append(sweep.Row(f"oracle_planner_{e}", adapters.oracle_planner(env_params, reference_config, e,
                                                                       distinct_only, reuse_subtree),
                             None, {"label": f"Oracle-model planner (# expansions {e:,})",
                                    "expansions": e, "kind": "oracle_planner",

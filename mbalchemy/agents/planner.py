@@ -1,78 +1,97 @@
-"""Planning agents: the stochastic tree search (paper Algorithm 1) as `Policy`s.
+"""One planning agent over a model adapter: the stochastic tree search (paper Algorithm 1) as a
+`Policy`.
 
-* `learned_planner`: searches with the learned Transformer world model. Its
-  `params` are the world-model parameters (pass them as `policy_params` to
-  `rollout` / `evaluate_fixed` / `evaluate_random`; they are never closed over).
-  The agent state holds the KV cache of the real history (a `RootContext`,
-  head-major, 200 tokens) and the last token's inputs. At step t the agent
-  appends token t-1 = (o_{t-1}, r_{t-1}, a_{t-1}) (nothing at t = 0), then
-  searches from the root (o_t, r_t) with the history's cache as root context:
-  the cache grows by one token per real step and the search never recomputes it.
-* `bayes_planner`: searches with the exact Bayesian model
-  (`mbalchemy.search.models.posterior`). Its `params` are the level's hypothesis tables
-  (`search.models.bayes_params(env_params)`); the agent state holds the exact posterior of the real
-  history, a mask over the level's hypotheses, cut by every real step.
-* `oracle_planner`: privileged; searches with the true-chemistry model
-  (`mbalchemy.search.models.true_chemistry_model`) from the true simulator state.
+A planner is the same loop whatever the model: at real step t, update what the agent knows of the
+real history with o_t (the adapter's *belief*), search from the root that belief gives, play the
+search's action. With `reuse_subtree`, the search continues the subtree of the last search under
+the action played and the observation seen (`mbalchemy.search.reuse`), in trees of 2 E
+expansions. The three models differ only in their `ModelAdapter` (`mbalchemy.agents.adapters`):
 
-Batching. The rollout vmaps `act` over the B episodes; `act` runs `search` on
-a batch of one, so the vmapped act is a batch of B searches exactly as
-`search` itself vmaps one search over B roots: one model call per expansion
-for all B x K samples, inside one `fori_loop` over expansions (verified on the
-jaxpr in `tests/test_agents_planner.py`).
+* the learned Transformer world model (`learned_planner`): the belief is the KV cache of the real
+  history; its `params` are the world-model parameters;
+* the exact Bayesian model (`bayes_planner`): the belief is the exact posterior, a mask over the
+  level's hypotheses; its `params` are the hypothesis tables;
+* the true-chemistry model (`oracle_planner`): privileged, the root is the true simulator state.
 
-Use: `agents.evaluate_fixed(learned_planner(net, config, 100), key, env_params,
-es.chemistry, es.items, policy_params=params)` returns per-episode and
-per-trial returns.
+Batching. The rollout vmaps `act` over the B episodes; `act` runs `search` on a batch of one, so
+the vmapped act is a batch of B searches exactly as `search` itself vmaps one search over B
+roots: one model call per expansion for all B x K samples, inside one `fori_loop` over
+expansions (verified on the jaxpr in `tests/test_agents_planner.py`).
+
+Use: `agents.evaluate_fixed(learned_planner(net, config, 100), key, env_params, es.chemistry,
+es.items, policy_params=params)` returns per-episode and per-trial returns.
 """
 
 from __future__ import annotations
 
-import functools
+from typing import Any, Callable, NamedTuple
 
 import chex
 import jax
 import jax.numpy as jnp
 from flax import struct
 
-from mbalchemy import env as aenv
 from mbalchemy.agents.base import Policy
 from mbalchemy.env import constants as C
-from mbalchemy.env.levels import EnvParams
-from mbalchemy.model import encoding as enc
-from mbalchemy.model import memory as memory_lib
-from mbalchemy.model.world_model import WorldModel
+from mbalchemy.search import protocol
 from mbalchemy.search import reuse as reuse_lib
-from mbalchemy.search import values as values_lib
 from mbalchemy.search.config import SearchConfig
-from mbalchemy.search.models import learned
-from mbalchemy.search.models import posterior as bayes_lib
-from mbalchemy.search.models import true_chemistry
+from mbalchemy.search.search import SearchOutput
 from mbalchemy.search.search import init_trees
 from mbalchemy.search.search import search as run_search
 from mbalchemy.search.tree import Tree
 
 
-@struct.dataclass
-class PlannerState:
-  """Agent state of `learned_planner` (one episode; the rollout adds [B]).
+class ModelAdapter(NamedTuple):
+  """What a planner needs of one world model (pure, unbatched functions; roots have B = 1).
 
   Attributes:
-    history: the real history's KV cache, tokens 0..t-1 after `act` at step t.
-    prev_obs: ids of o_{t-1} (zeros before the first step).
-    prev_reward: id of r_{t-1}.
-    prev_action: a_{t-1}.
-    memory: with `outcome_memory`, the packed outcome memory after prev_obs (zeros before
-      the first step), else None.
+    name: the policy's name stem, e.g. "bayes_planner".
+    model: the `SearchModel`.
+    init: `(params, key, env_params) -> belief`, the belief before the first observation.
+    observe: `(params, key, belief, prev_action, obs, reward, t, env_state) -> (belief, root,
+      search_key)`: the belief after o_t (a_{t-1} = `prev_action`, ignored at t = 0), the root of
+      the search from it, and the key the search draws from.
+    search: optional `(params, key, root, tree, t) -> SearchOutput`; None: `search.search` with
+      the planner's settings (`tree` None or the tree to continue; `t` the rollout's shared,
+      unbatched step counter, which may choose a `lax.switch` branch).
+    template_root: with reuse only, `(params, key, env_params) -> Root`, any root of the right
+      shapes (the first step never reuses).
+    reusable: with reuse only, `(belief, root) -> bool []`: whether a tree searched from `root`
+      may be continued later (the Bayes model: only when its particles were the whole posterior).
+      A continued tree keeps the root context it was searched with.
+    privileged: the adapter reads the true env state.
   """
-  history: learned.RootContext  # per layer [H, 200, Dh]; length [] int32
-  prev_obs: chex.Array  # [39] int8
-  prev_reward: chex.Array  # [] int8
+  name: str
+  model: protocol.SearchModel
+  init: Callable[..., Any]
+  observe: Callable[..., tuple[Any, protocol.Root, chex.PRNGKey]]
+  search: Callable[..., SearchOutput] | None = None
+  template_root: Callable[..., protocol.Root] | None = None
+  reusable: Callable[[Any, protocol.Root], chex.Array] | None = None
+  privileged: bool = False
+
+
+@struct.dataclass
+class PlannerState:
+  """Agent state of a planner (one episode; the rollout adds [B]).
+
+  Attributes:
+    belief: the adapter's knowledge of the real history up to o_{t-1}.
+    prev_action: a_{t-1} (0 before the first step).
+    tree: with `reuse_subtree`, the last search's tree (capacity 2 E), else None.
+    context: ... and the root context it was searched with,
+    reusable: ... and whether it may be continued.
+  """
+  belief: Any
   prev_action: chex.Array  # [] int32
-  memory: chex.Array | None = None  # [WORDS] uint32
+  tree: Tree | None = None
+  context: Any = None
+  reusable: chex.Array | None = None  # [] bool
 
 
-def _check(search_config, num_expansions, who):
+def check_settings(search_config, num_expansions, who):
+  """Refuses settings a planner cannot run, with one message naming the value."""
   if not isinstance(search_config, SearchConfig):
     raise TypeError(f"{who}: search_config is a {type(search_config).__name__}; "
                     "expected a SearchConfig.")
@@ -83,253 +102,61 @@ def _check(search_config, num_expansions, who):
                      f"expected the episode length {C.EPISODE_LENGTH}.")
 
 
-def root_capacities(num_buckets: int, episode_length: int = C.EPISODE_LENGTH) -> tuple[int, ...]:
-  """Root-context capacities of `learned_planner`'s buckets: ceil(i L / n), i = 1..n."""
-  if not isinstance(num_buckets, int) or not 1 <= num_buckets <= episode_length:
-    raise ValueError(f"root_buckets={num_buckets!r}; expected an int in 1..{episode_length}.")
-  return tuple(-(-i * episode_length // num_buckets) for i in range(1, num_buckets + 1))
+def batch_of_one(tree):
+  """A leading batch axis of size 1 on every leaf (the search runs on batches)."""
+  return jax.tree.map(lambda x: x[None], tree)
 
 
-@functools.lru_cache(maxsize=None)
-def learned_planner(net: WorldModel, search_config: SearchConfig = SearchConfig(
-    max_depth=learned.DEFAULT_MAX_DEPTH), num_expansions: int = 100,
-                    distinct_only: bool = True, root_buckets: int = 4) -> Policy:
-  """The tree-search agent with the learned world model (paper §2.4).
+def only_of_batch(tree):
+  """The one element of a batch of one."""
+  return jax.tree.map(lambda x: x[0], tree)
 
-  Cached: equal arguments give the same `Policy`, so rollouts compile once.
 
-  Args:
-    net: the (unbound) Transformer `WorldModel`; its parameters are the
-      policy's `params`.
-    search_config: `SearchConfig` (static; paper defaults, and a bounded
-      `max_depth`: each expansion gathers D ancestor KVs).
-    num_expansions: expansions per real step (static).
-    distinct_only: search only `mbalchemy.env.actions.distinct_actions` (default;
-      False searches all 40 actions, as the paper's Algorithm 1 is printed).
-    root_buckets: n (static). Every expansion's attention reads the whole root
-      context, so at step t the search runs on the history cut to the smallest
-      of n capacities ceil(i * 200 / n) that holds its t tokens (one
-      `lax.switch` branch per capacity, chosen by the step counter, which the
-      rollout shares across episodes: a real branch, not a select). n = 4
-      reads 125 of 200 slots on average; 1 reads all 200 at every step. The
-      results do not depend on n (up to float rounding); compilation grows
-      with n.
+def model_planner(adapter: ModelAdapter, search_config: SearchConfig, num_expansions: int,
+            reuse_subtree: bool = False) -> Policy:
+  """The tree-search `Policy` over `adapter`, named "{adapter.name}_{E}[_reuse]"."""
+  check_settings(search_config, num_expansions, adapter.name)
+  if reuse_subtree and search_config.root_selection == "gumbel":
+    raise ValueError(f"{adapter.name}: reuse_subtree and root_selection='gumbel' do not combine.")
+  if reuse_subtree and (adapter.reusable is None or adapter.template_root is None):
+    raise ValueError(f"{adapter.name}: reuse_subtree=True, but this model's planner cannot "
+                     "continue a tree; expected reuse_subtree=False.")
+  model, capacity = adapter.model, 2 * num_expansions
 
-  Returns:
-    A `Policy` named "learned_planner_{num_expansions}".
-  """
-  _check(search_config, num_expansions, "learned_planner")
-  leaf_values = (search_config.leaf_value if search_config.leaf_value in ("learned", "revealed")
-                 else None)
-  head = {"learned": ("value", net.config.value_head),
-          "revealed": ("belief", net.config.belief_head)}.get(leaf_values)
-  if head is not None and not head[1]:
-    raise ValueError(f"learned_planner: search_config.leaf_value={leaf_values!r} needs a world "
-                     f"model with a {head[0]} head (ModelConfig.{head[0]}_head=True, the "
-                     "cpu_icl_value preset); use 'zero' or 'cash_in' without one.")
-  if head is not None and search_config.discount != net.config.value_discount:
-    raise ValueError(f"learned_planner: search_config.discount={search_config.discount} but the "
-                     f"{head[0]} head prices leaves at value_discount={net.config.value_discount}; "
-                     "expected them equal.")
-  model = learned.learned_model(net, search_config.episode_length, distinct_only, leaf_values)
-  capacities = root_capacities(root_buckets)
+  def search(params, key, root, t, tree=None):
+    if adapter.search is not None:
+      return adapter.search(params, key, root, tree, t)
+    return run_search(params, key, root, model, search_config, num_expansions, tree=tree)
 
   def init(params, key, env_params):
-    del params, key, env_params
-    return PlannerState(history=learned.init_root_context(net, C.EPISODE_LENGTH),
-                        prev_obs=jnp.zeros((enc.OBS_DIM,), jnp.int8),
-                        prev_reward=jnp.int8(enc.ZERO_REWARD_ID),
-                        prev_action=jnp.int32(0),
-                        memory=(jnp.zeros((memory_lib.WORDS,), jnp.uint32)
-                                if net.config.outcome_memory else None))
-
-  def act(params, key, state: PlannerState, obs, reward, t, env_state, env_params):
-    del env_state, env_params
-    # Token t-1 (dropped at t = 0, where prev_* are placeholders).
-    grown = learned.append_token(net, params, state.history, state.prev_obs,
-                                 state.prev_reward, state.prev_action, state.memory)
-    history = jax.tree.map(lambda new, old: jnp.where(t > 0, new, old), grown, state.history)
-    obs_ids = enc.encode_obs(obs)[0].astype(jnp.int8)
-    reward_id = enc.encode_reward(reward)[0].astype(jnp.int8)
-    memory = None
-    if net.config.outcome_memory:  # The table after o_t (at t = 0: o_0's indicators only).
-      memory = memory_lib.pack(memory_lib.update_ids(state.memory, state.prev_obs,
-                                                     state.prev_action, obs_ids, t))
-
-    def plan(capacity, history):
-      context = learned.truncate_root(jax.tree.map(lambda x: x[None], history), capacity)
-      root = learned.learned_root(context, obs_ids[None], reward_id[None],
-                                  None if memory is None else memory[None])
-      return run_search(params, key, root, model, search_config, num_expansions).action[0]
-
-    if len(capacities) == 1:
-      action = plan(capacities[0], history)
-    else:  # The history holds t tokens: the first capacity >= t.
-      bucket = jnp.sum(jnp.asarray(capacities) < t)
-      action = jax.lax.switch(bucket, [functools.partial(plan, c) for c in capacities], history)
-    return action, PlannerState(history=history, prev_obs=obs_ids, prev_reward=reward_id,
-                                prev_action=action, memory=memory)
-
-  return Policy(name=f"learned_planner_{num_expansions}", init=init, act=act)
-
-
-@struct.dataclass
-class BayesPlannerState:
-  """Agent state of `bayes_planner` (one episode; the rollout adds [B]).
-
-  Attributes:
-    posterior: bool[H], the hypotheses that explain the real history up to o_{t-1}.
-    prev_obs: o_{t-1} (zeros before the first step).
-    prev_action: a_{t-1}.
-  """
-  posterior: chex.Array  # [H] bool
-  prev_obs: chex.Array  # [39] float32
-  prev_action: chex.Array  # [] int32
-  tree: Tree | None = None  # With reuse_subtree: the last search's tree (capacity 2 E).
-  particles: bayes_lib.Particles | None = None  # ... and the particles it used,
-  exact: chex.Array | None = None  # ... and whether they were the whole posterior.
-
-
-def _capacity_check(reuse_subtree, search_config, who):
-  if reuse_subtree and search_config.root_selection == "gumbel":
-    raise ValueError(f"{who}: reuse_subtree and root_selection='gumbel' do not combine.")
-
-
-@functools.lru_cache(maxsize=None)
-def bayes_planner(env_params: EnvParams, search_config: SearchConfig = SearchConfig(),
-                  num_expansions: int = 100, distinct_only: bool = True,
-                  capacity: int = bayes_lib.DEFAULT_CAPACITY,
-                  reuse_subtree: bool = False) -> Policy:
-  """The tree-search agent with the exact Bayesian model (posterior predictive).
-
-  Not privileged: it sees only the observations and its own actions. Cached: equal arguments
-  give the same `Policy`.
-
-  Args:
-    env_params: the level's static `EnvParams` (must equal the rollout's).
-    search_config: `SearchConfig` (static).
-    num_expansions: expansions per real step (static).
-    distinct_only: search only `mbalchemy.env.actions.distinct_actions`.
-    capacity: N, the particles of each search (`mbalchemy.search.models.posterior`).
-    reuse_subtree: start each search from the subtree of the last one under the action
-      played and the observation seen (`mbalchemy.search.reuse`), with its particles, when
-      they were the whole posterior; the trees then hold 2 E expansions.
-
-  Returns:
-    A `Policy` named "bayes_planner_{num_expansions}" whose params are
-    `search.models.bayes_params(env_params)`.
-  """
-  _check(search_config, num_expansions, "bayes_planner")
-  _capacity_check(reuse_subtree, search_config, "bayes_planner")
-  model = bayes_lib.bayes_model(env_params, distinct_only,
-                                   values_lib.model_value_discount(search_config))
-
-  def fresh_root(params, key, posterior, obs, t):
-    return bayes_lib.bayes_root(params, key, posterior[None], obs[None], jnp.reshape(t, (1,)),
-                                   capacity)
-
-  def init(params, key, env_params_):
-    del env_params_
-    posterior = jnp.ones(params.hypotheses.log_prior.shape, bool)
-    state = BayesPlannerState(posterior=posterior, prev_obs=jnp.zeros((C.OBS_DIM,), jnp.float32),
-                              prev_action=jnp.int32(0))
+    state = PlannerState(belief=adapter.init(params, key, env_params), prev_action=jnp.int32(0))
     if not reuse_subtree:
       return state
-    root = fresh_root(params, key, posterior, state.prev_obs, jnp.int32(0))
-    tree = init_trees(params, root, model, search_config, 2 * num_expansions)
-    return state.replace(tree=jax.tree.map(lambda x: x[0], tree),
-                         particles=jax.tree.map(lambda x: x[0], root.context),
-                         exact=jnp.bool_(False))
+    root = adapter.template_root(params, key, env_params)
+    tree = init_trees(params, root, model, search_config, capacity)
+    return state.replace(tree=only_of_batch(tree), context=only_of_batch(root.context),
+                         reusable=jnp.bool_(False))
 
-  def act(params, key, state: BayesPlannerState, obs, reward, t, env_state, env_params_):
-    del reward, env_state, env_params_
-    first = bayes_lib.prior_mask(params, obs)
-    later = bayes_lib.update_mask(params, state.posterior, state.prev_obs, state.prev_action,
-                                    obs, t)
-    posterior = jnp.where(t > 0, later, state.posterior & first)
-    k_root, k_search = jax.random.split(key)
-    root = fresh_root(params, k_root, posterior, obs, t)
+  def act(params, key, state: PlannerState, obs, reward, t, env_state, env_params):
+    del env_params
+    belief, root, key = adapter.observe(params, key, state.belief, state.prev_action, obs, reward,
+                                        t, env_state)
     if not reuse_subtree:
-      action = run_search(params, k_search, root, model, search_config, num_expansions).action[0]
-      return action, BayesPlannerState(posterior=posterior, prev_obs=obs, prev_action=action)
-    fresh = jax.tree.map(lambda x: x[0],
-                         init_trees(params, root, model, search_config, 2 * num_expansions))
+      action = search(params, key, root, t).action[0]
+      return action, PlannerState(belief=belief, prev_action=action)
+    fresh = only_of_batch(init_trees(params, root, model, search_config, capacity))
     tree, reused = reuse_lib.next_tree(state.tree, state.prev_action, obs, model.observation,
-                                       fresh, num_expansions, (t > 0) & state.exact)
-    particles = jax.tree.map(lambda old, new: jnp.where(reused, old, new[0]), state.particles,
-                             root.context)
-    root = root._replace(context=jax.tree.map(lambda x: x[None], particles))
-    out = run_search(params, k_search, root, model, search_config, num_expansions,
-                     tree=jax.tree.map(lambda x: x[None], tree))
-    exact = jnp.where(reused, state.exact, jnp.sum(posterior) <= capacity)
+                                       fresh, num_expansions, (t > 0) & state.reusable)
+    context = jax.tree.map(lambda old, new: jnp.where(reused, old, new[0]), state.context,
+                           root.context)
+    root = root._replace(context=batch_of_one(context))
+    out = search(params, key, root, t, batch_of_one(tree))
     action = out.action[0]
-    return action, BayesPlannerState(posterior=posterior, prev_obs=obs, prev_action=action,
-                                     tree=jax.tree.map(lambda x: x[0], out.tree),
-                                     particles=particles, exact=exact)
+    return action, PlannerState(belief=belief, prev_action=action, tree=only_of_batch(out.tree),
+                                context=context,
+                                reusable=jnp.where(reused, state.reusable,
+                                                   adapter.reusable(belief, root)))
 
   suffix = "_reuse" if reuse_subtree else ""
-  return Policy(name=f"bayes_planner_{num_expansions}{suffix}", init=init, act=act)
-
-
-@struct.dataclass
-class OraclePlannerState:
-  """Agent state of `oracle_planner` with `reuse_subtree` (one episode)."""
-  tree: Tree  # The last search's tree (capacity 2 E).
-  prev_action: chex.Array  # [] int32
-
-
-@functools.lru_cache(maxsize=None)
-def oracle_planner(env_params: EnvParams, search_config: SearchConfig = SearchConfig(),
-                   num_expansions: int = 100, distinct_only: bool = True,
-                   reuse_subtree: bool = False) -> Policy:
-  """The tree-search agent with the true-chemistry model: an upper bound.
-
-  Privileged: reads the true simulator state. The true-chemistry model redraws the
-  items of later trials at every sample, so it never sees the future.
-  Cached: equal arguments give the same `Policy`.
-
-  Args:
-    env_params: the level's static `EnvParams` (must equal the rollout's).
-    search_config: `SearchConfig` (static).
-    num_expansions: expansions per real step (static).
-    distinct_only: search only `mbalchemy.env.actions.distinct_actions` (default;
-      False searches all 40 actions, as the paper's Algorithm 1 is printed).
-    reuse_subtree: start each search from the subtree of the last one under the action
-      played and the observation seen (`mbalchemy.search.reuse`); trees of 2 E expansions.
-
-  Returns:
-    A privileged `Policy` named "oracle_planner_{num_expansions}"; `params` unused.
-  """
-  _check(search_config, num_expansions, "oracle_planner")
-  _capacity_check(reuse_subtree, search_config, "oracle_planner")
-  model = true_chemistry.true_chemistry_model(env_params, distinct_only,
-                              values_lib.model_value_discount(search_config))
-
-  def init(params, key, env_params_):
-    del params
-    if not reuse_subtree:
-      return ()
-    _, state = aenv.reset(key, env_params_)
-    tree = init_trees((), true_chemistry.true_chemistry_root(jax.tree.map(lambda x: x[None], state)), model,
-                      search_config, 2 * num_expansions)
-    return OraclePlannerState(tree=jax.tree.map(lambda x: x[0], tree), prev_action=jnp.int32(0))
-
-  def act(params, key, agent_state, obs, reward, t, env_state, env_params_):
-    del params, reward, env_params_
-    root = true_chemistry.true_chemistry_root(jax.tree.map(lambda x: x[None], env_state))
-    if not reuse_subtree:
-      out = run_search((), key, root, model, search_config, num_expansions)
-      return out.action[0], agent_state
-    fresh = jax.tree.map(lambda x: x[0], init_trees((), root, model, search_config,
-                                                     2 * num_expansions))
-    tree, _ = reuse_lib.next_tree(agent_state.tree, agent_state.prev_action, obs,
-                                  model.observation, fresh, num_expansions, t > 0)
-    out = run_search((), key, root, model, search_config, num_expansions,
-                     tree=jax.tree.map(lambda x: x[None], tree))
-    action = out.action[0]
-    return action, OraclePlannerState(tree=jax.tree.map(lambda x: x[0], out.tree),
-                                      prev_action=action)
-
-  suffix = "_reuse" if reuse_subtree else ""
-  return Policy(name=f"oracle_planner_{num_expansions}{suffix}", init=init, act=act,
-                privileged=True)
+  return Policy(name=f"{adapter.name}_{num_expansions}{suffix}", init=init, act=act,
+                privileged=adapter.privileged)

@@ -19,6 +19,7 @@ import tqdm
 from flax import struct
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
+from mbalchemy import sharding
 from mbalchemy.agents.base import Policy
 from mbalchemy.env import alchemy
 from mbalchemy.env import constants as C
@@ -104,11 +105,6 @@ def _play(policy, env_params, policy_params, init_keys, step_keys, states) -> Ep
   return EpisodeResults(trial_returns=trial_returns, actions=actions.T)
 
 
-def local_mesh() -> Mesh:
-  """All local devices on one "data" axis."""
-  return Mesh(np.asarray(jax.devices()), ("data",))
-
-
 def rollout_on_mesh(policy: Policy, key: chex.PRNGKey, states: alchemy.EnvState,
                     env_params: EnvParams, policy_params=None,
                     mesh: Mesh | None = None) -> EpisodeResults:
@@ -118,13 +114,13 @@ def rollout_on_mesh(policy: Policy, key: chex.PRNGKey, states: alchemy.EnvState,
   the padding is dropped; episode b's keys do not depend on the batch size (`rollout`), so
   the results equal those of one device. Returns host (numpy) arrays.
   """
-  mesh = mesh or local_mesh()
+  mesh = mesh or sharding.data_mesh()
   batch = int(states.t.shape[0])
   padded = -(-batch // mesh.size) * mesh.size
   if padded != batch:
     states = jax.tree.map(lambda x: jnp.concatenate([x, jnp.repeat(x[:1], padded - batch, 0)]),
                           states)
-  replicated = NamedSharding(mesh, P())
+  replicated = sharding.replicated(mesh)
   states = jax.device_put(states, NamedSharding(mesh, P(mesh.axis_names)))
   res = rollout(policy, jax.device_put(key, replicated), states, env_params,
                 jax.device_put(policy_params, replicated), mesh=mesh)

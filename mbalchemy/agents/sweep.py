@@ -27,10 +27,11 @@ import zlib
 import jax
 import numpy as np
 import tqdm
-from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+from jax.sharding import Mesh
 
 from mbalchemy import env as aenv
-from mbalchemy.agents.rollout import local_mesh, rollout_on_mesh
+from mbalchemy import sharding
+from mbalchemy.agents.rollout import rollout_on_mesh
 from mbalchemy.agents.base import Policy
 from mbalchemy.agents.report import summarize
 from mbalchemy.env import evaluation_set
@@ -153,8 +154,8 @@ def run_rows(output_dir: str, settings: dict, rows: list[Row], *, progress: bool
   check_settings(output_dir, settings)
   env_params, chemistry, items = episodes_from_settings(settings)
   n, batch = int(items.stones.shape[0]), settings["batch"]
-  mesh = mesh or local_mesh()
-  replicated = NamedSharding(mesh, P())
+  mesh = mesh or sharding.data_mesh()
+  replicated = sharding.replicated(mesh)
   reset = jax.jit(jax.vmap(aenv.reset_fixed, in_axes=(0, 0, None)), static_argnums=2)
   computed, results, index = 0, {}, -1
   for row in rows:

@@ -13,7 +13,7 @@ import jax
 import numpy as np
 
 from mbalchemy import env as aenv
-from mbalchemy.agents import planner
+from mbalchemy.agents import adapters
 from mbalchemy.agents.report import summarize
 from mbalchemy.agents.rollout import evaluate_fixed
 from mbalchemy.env import evaluation_set
@@ -68,10 +68,10 @@ def score(model: str, config: SearchConfig, num_expansions: int, episodes, seed:
   env_params, chemistry, items = episodes
   if model == "bayes":
     from mbalchemy.search.models import posterior  # pylint: disable=import-outside-toplevel
-    policy = planner.bayes_planner(env_params, config, num_expansions)
+    policy = adapters.bayes_planner(env_params, config, num_expansions)
     policy_params = posterior.bayes_params(env_params)
   else:
-    policy, policy_params = planner.oracle_planner(env_params, config, num_expansions), None
+    policy, policy_params = adapters.oracle_planner(env_params, config, num_expansions), None
   res = evaluate_fixed(policy, jax.random.key(seed), env_params, chemistry, items,
                                batch_size=batch_size, policy_params=policy_params)
   summary = summarize(res.returns)

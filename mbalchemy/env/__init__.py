@@ -2,7 +2,7 @@
 
 from mbalchemy.env.alchemy import (
     FIRST, LAST, MID, EnvState, Items, colour_of_latent_potion, observation, reset, reset_fixed,
-    resample_future_items, sample_items, step, validate_items)
+    resample_future_items, sample_items, split_observation, step, validate_items)
 from mbalchemy.env.chemistry import (
     GRAPH_PRIOR, GRAPHS, ROTATIONS, Chemistry, chemistry_from_dict, cube_edge_flags,
     edges_from_cube_edge_flags, graph_index, sample_chemistry, validate_chemistry)
@@ -17,5 +17,6 @@ __all__ = [
     "NUM_TRIALS", "OBS_DIM", "REWARD_VALUES", "ROTATIONS", "STEPS_PER_TRIAL", "chemistry_from_dict",
     "colour_of_latent_potion", "cube_edge_flags", "edges_from_cube_edge_flags", "graph_index",
     "make_params", "obs_value_sets", "observation", "reset", "reset_fixed", "resample_future_items",
-    "sample_chemistry", "sample_items", "step", "validate_chemistry", "validate_items",
+    "sample_chemistry", "sample_items", "split_observation", "step", "validate_chemistry",
+    "validate_items",
 ]

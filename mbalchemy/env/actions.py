@@ -22,6 +22,7 @@ import chex
 import jax.numpy as jnp
 
 from mbalchemy.env import constants as C
+from mbalchemy.env.alchemy import split_observation
 
 
 def distinct_actions(obs: chex.Array, num_actions: int = C.NUM_ACTIONS) -> chex.Array:
@@ -38,8 +39,7 @@ def distinct_actions(obs: chex.Array, num_actions: int = C.NUM_ACTIONS) -> chex.
   if num_actions not in (C.NUM_ACTIONS, C.NUM_ACTIONS + 1):
     raise ValueError(f"distinct_actions: num_actions={num_actions}; expected "
                      f"{C.NUM_ACTIONS} or {C.NUM_ACTIONS + 1}.")
-  stones = obs[:C.NUM_STONES * C.STONE_FEATURES].reshape(C.NUM_STONES, C.STONE_FEATURES)
-  potions = obs[C.NUM_STONES * C.STONE_FEATURES:].reshape(C.NUM_POTIONS, C.POTION_FEATURES)
+  stones, potions = split_observation(obs)
   stone_left = stones[:, 4] == 0                                       # [3]
   potion_left = potions[:, 1] == 0                                     # [12]
   colour = potions[:, 0]

@@ -102,6 +102,16 @@ def observation(state: EnvState, params: EnvParams) -> chex.Array:
   return jnp.concatenate([stone_obs.reshape(-1), potion_obs.reshape(-1)])
 
 
+def split_observation(obs: chex.Array) -> tuple[chex.Array, chex.Array]:
+  """The stones float[..., 3, 5] and the potions float[..., 12, 2] of observations float[..., 39]
+  (the layout `observation` writes: per stone 3 perceived coordinates, the reward indicator and
+  the used flag; per potion its colour and the used flag)."""
+  cut = C.NUM_STONES * C.STONE_FEATURES
+  lead = obs.shape[:-1]
+  return (obs[..., :cut].reshape(lead + (C.NUM_STONES, C.STONE_FEATURES)),
+          obs[..., cut:].reshape(lead + (C.NUM_POTIONS, C.POTION_FEATURES)))
+
+
 _COLOUR_VALUE = (np.arange(6) / 3.0 - 1.0).astype(np.float32)
 
 

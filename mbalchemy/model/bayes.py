@@ -157,7 +157,7 @@ def stones_consistent(indicators, obs) -> jax.Array:
 
   `indicators` is `indicator_table(hyp)` (or its columns for a subset of hypotheses).
   """
-  stones = obs[:C.NUM_STONES * C.STONE_FEATURES].reshape(C.NUM_STONES, C.STONE_FEATURES)
+  stones, _ = alchemy.split_observation(obs)
   present = stones[:, 4] == 0
   code = feature_code(stones[:, :3])                                        # [3]
   seen = indicator_index(stones[:, 3])

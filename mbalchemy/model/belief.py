@@ -40,6 +40,7 @@ import numpy as np
 from mbalchemy import env as aenv
 from mbalchemy.env import chemistry as chem_lib
 from mbalchemy.env import constants as C
+from mbalchemy.env.alchemy import split_observation
 from mbalchemy.model.value import head_inputs, hidden_layers
 
 FACTORS = ("rotation", "stone_map", "potion_map", "graph")
@@ -108,8 +109,7 @@ def state_showing(chem: aenv.Chemistry, key, obs, t) -> aenv.EnvState:
   chemistry is `chem`: its present stones and potions get the latent values `chem` gives their
   perceived features and colours; later trials' items are fresh draws."""
   obs = jnp.asarray(obs, jnp.float32)
-  stones = obs[:C.NUM_STONES * C.STONE_FEATURES].reshape(C.NUM_STONES, C.STONE_FEATURES)
-  potions = obs[C.NUM_STONES * C.STONE_FEATURES:].reshape(C.NUM_POTIONS, C.POTION_FEATURES)
+  stones, potions = split_observation(obs)
   aligned = stones[:, :3] @ jnp.asarray(_ROTATIONS)[chem.rotation].T   # a = M f
   z = jnp.round(chem.stone_signs * aligned)                           # [3, 3] in {-1, 1}
   vertex = jnp.argmax(jnp.all(z[:, None, :] == jnp.asarray(C.VERTEX_COORDS)[None], -1), -1)

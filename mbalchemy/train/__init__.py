@@ -7,7 +7,8 @@ from mbalchemy.train.loop import (
     make_train_step, make_update, num_microbatches, read_metrics, restore_params, train)
 from mbalchemy.train.run_config import upgrade_saved_config
 from mbalchemy.train.quiet import quiet_checkpoint_logs
-from mbalchemy.train.state import TrainState, data_mesh, learning_rate_schedule, make_optimizer
+from mbalchemy.sharding import data_mesh
+from mbalchemy.train.state import TrainState, learning_rate_schedule, make_optimizer
 from mbalchemy.train.validation import evaluate_bayes
 
 __all__ = [

@@ -24,6 +24,7 @@ from flax import traverse_util
 
 from mbalchemy import data
 from mbalchemy import model as wm
+from mbalchemy import sharding
 from mbalchemy.train import losses
 from mbalchemy.train import run_config
 from mbalchemy.train.run_config import CONFIG_FILE, upgrade_saved_config
@@ -173,7 +174,7 @@ def make_train_step(net, tx, spec: data.DatasetSpec, batch_size: int, mesh,
   if batch_size % mesh.size:
     raise ValueError(f"batch_size={batch_size} must be divisible by the {mesh.size} devices")
   update = make_update(net, tx, num_microbatches, train_config)
-  sharded = state_lib.batch_sharded(mesh)
+  sharded = sharding.batch_sharded(mesh)
   value_discount = net.config.value_discount if net.config.value_head else None  # Targets.
 
   def step(state, key):
@@ -182,13 +183,13 @@ def make_train_step(net, tx, spec: data.DatasetSpec, batch_size: int, mesh,
     batch = jax.lax.with_sharding_constraint(batch, sharded)
     return update(state, batch, key)
 
-  rep = state_lib.replicated(mesh)
+  rep = sharding.replicated(mesh)
   return jax.jit(step, in_shardings=(rep, rep), out_shardings=(rep, rep), donate_argnums=0)
 
 
 def make_file_train_step(net, tx, mesh, num_microbatches: int = 1):
   """Jitted step(state, batch, key) for batches read from files."""
-  rep, sharded = state_lib.replicated(mesh), state_lib.batch_sharded(mesh)
+  rep, sharded = sharding.replicated(mesh), sharding.batch_sharded(mesh)
   return jax.jit(make_update(net, tx, num_microbatches), in_shardings=(rep, sharded, rep),
                  out_shardings=(rep, rep),
                  donate_argnums=0)
@@ -284,7 +285,7 @@ def restore_params(workdir: str, config=None, step: int | None = None):
   # Restore onto this process's devices (replicated), whatever device count saved it: a run
   # trained on 2 devices is evaluated on 1 (without a target sharding orbax refuses the
   # "topology mismatch").
-  rep = state_lib.replicated(state_lib.data_mesh())
+  rep = sharding.replicated(sharding.data_mesh())
   abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=rep),
                           jax.eval_shape(lambda: init_state(net, tx, jax.random.key(0))))
   restored = restore_checkpoint(mngr, step, abstract, config)
@@ -332,7 +333,7 @@ def _initialised_from(state, source: str, tx, mesh) -> state_lib.TrainState:
   logging.info("initialised %d of %d parameter arrays from %s (step %d)", len(src), len(flat),
                source, step)
   return jax.device_put(state.replace(params=params, opt_state=tx.init(params)),
-                        state_lib.replicated(mesh))
+                        sharding.replicated(mesh))
 
 
 def train(config: ml_collections.ConfigDict, workdir: str, *, mesh=None, progress: bool = True,
@@ -354,13 +355,13 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, mesh=None, progres
   """
   os.makedirs(workdir, exist_ok=True)
   saved_config = run_config.check_resumable(workdir, config)
-  mesh = mesh or state_lib.data_mesh()
+  mesh = mesh or sharding.data_mesh()
   net, tx, spec = build(config)
   tc = config.train
   key = jax.random.key(tc.seed)
   k_init, k_train = jax.random.split(key)
   mngr = checkpoint_manager(workdir, config)
-  state = jax.device_put(init_state(net, tx, k_init), state_lib.replicated(mesh))
+  state = jax.device_put(init_state(net, tx, k_init), sharding.replicated(mesh))
   if mngr.latest_step() is not None:
     state = restore_checkpoint(mngr, mngr.latest_step(), state, config)
     logging.info("resumed from step %d", int(state.step))

@@ -1,15 +1,11 @@
-"""Training state, optimiser and sharding helpers."""
+"""Training state and optimiser (the mesh helpers are `mbalchemy.sharding`)."""
 
 from __future__ import annotations
 
 import jax
-import numpy as np
 import optax
 from flax import struct
 from flax import traverse_util
-from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
-
-DATA_AXIS = "data"
 
 
 @struct.dataclass
@@ -66,17 +62,3 @@ def make_optimizer(config) -> optax.GradientTransformation:
   labels = lambda params: traverse_util.path_aware_map(
       lambda path, _: "train" if {"value_head", "belief_head"} & set(path) else "frozen", params)
   return optax.multi_transform({"train": tx, "frozen": optax.set_to_zero()}, labels)
-
-
-def data_mesh(devices=None) -> Mesh:
-  """A 1-D mesh over all (local) devices for data parallelism."""
-  devices = np.asarray(jax.devices() if devices is None else devices)
-  return Mesh(devices.reshape(-1), (DATA_AXIS,))
-
-
-def replicated(mesh: Mesh) -> NamedSharding:
-  return NamedSharding(mesh, P())
-
-
-def batch_sharded(mesh: Mesh) -> NamedSharding:
-  return NamedSharding(mesh, P(DATA_AXIS))

@@ -24,6 +24,7 @@ import numpy as np
 
 from mbalchemy.env import actions as env_actions
 from mbalchemy.env import constants as C
+from mbalchemy.env.alchemy import split_observation
 from mbalchemy.search import protocol
 
 # Reward of a stone by its reward indicator (sum of latent coordinates / 3, spec §7).
@@ -35,8 +36,7 @@ assert all(_REWARDS[np.argmin(np.abs(_INDICATORS - ind))] == r
 
 def stone_rewards(obs):
   """float32[..., 3]: the cauldron reward of each stone of `obs` (float[..., 39]); 0 if used."""
-  stones = obs[..., :C.NUM_STONES * C.STONE_FEATURES].reshape(
-      obs.shape[:-1] + (C.NUM_STONES, C.STONE_FEATURES))
+  stones, _ = split_observation(obs)
   nearest = jnp.argmin(jnp.abs(stones[..., 3:4] - _INDICATORS), axis=-1)
   return jnp.where(stones[..., 4] == 0, jnp.asarray(_REWARDS)[nearest], 0.0)
 

@@ -252,7 +252,7 @@ def _check_net(net: WorldModel) -> None:
 
 @functools.lru_cache(maxsize=None)
 def learned_model(net: WorldModel, episode_length: int = constants.EPISODE_LENGTH,
-                  distinct_only: bool = False,
+                  distinct_only: bool = True,
                   leaf_values: str | None = None) -> protocol.SearchModel:
   """A `SearchModel` sampling (o', r') from the Transformer world model `net`.
 
@@ -266,7 +266,8 @@ def learned_model(net: WorldModel, episode_length: int = constants.EPISODE_LENGT
     episode_length: children at step `episode_length` are marked terminal.
     distinct_only: restrict the search to `mbalchemy.env.actions.distinct_actions`
       of each node's (predicted) observation: no certain no-ops, one potion per
-      colour. False: all 40 actions (Algorithm 1 as printed).
+      colour (the default, as in every planner). False: all 40 actions (Algorithm 1 as
+      printed).
     leaf_values: each expansion also gives its K children's values (`Expansion.values`, at
       the heads' `value_discount`), for the same `SearchConfig.leaf_value`: "learned", the
       value head's estimate (`ModelConfig.value_head`, `mbalchemy.model.value`); "revealed",

@@ -38,6 +38,7 @@ import jax.numpy as jnp
 from mbalchemy import env as aenv
 from mbalchemy.env import constants as C
 from mbalchemy.env import optimum
+from mbalchemy.env.alchemy import split_observation
 from mbalchemy.model import bayes
 from mbalchemy.search import protocol
 from mbalchemy.search.models import alchemy
@@ -151,8 +152,7 @@ def state_under(params: BayesParams, h: chex.Array, key: chex.PRNGKey, obs: chex
   hyp = params.hypotheses
   obs = jnp.asarray(obs, jnp.float32)
   chem = jax.tree.map(lambda x: x[h], hyp.chemistry)
-  stones = obs[:C.NUM_STONES * C.STONE_FEATURES].reshape(C.NUM_STONES, C.STONE_FEATURES)
-  potions = obs[C.NUM_STONES * C.STONE_FEATURES:].reshape(C.NUM_POTIONS, C.POTION_FEATURES)
+  stones, potions = split_observation(obs)
   latent_stones = jnp.maximum(hyp.latent_of_code[h][jnp.maximum(bayes.feature_code(
       stones[:, :3]), 0)], 0)
   colours = jnp.clip(jnp.round((potions[:, 0] + 1.0) * 3.0).astype(jnp.int32), 0, 5)

@@ -24,7 +24,7 @@ from mbalchemy.search.models import alchemy
 
 
 @functools.lru_cache(maxsize=None)
-def true_chemistry_model(env_params: aenv.EnvParams, distinct_only: bool = False,
+def true_chemistry_model(env_params: aenv.EnvParams, distinct_only: bool = True,
                  value_discount: float | None = None) -> protocol.SearchModel:
   """A `SearchModel` that simulates with `mbalchemy.env.step`.
 
@@ -34,7 +34,8 @@ def true_chemistry_model(env_params: aenv.EnvParams, distinct_only: bool = False
     env_params: the level's static `EnvParams` (closed over; pass `params=()`
       to `search`).
     distinct_only: restrict the search to `mbalchemy.env.actions.distinct_actions`
-      (no certain no-ops, one potion per colour); False: every action.
+      (no certain no-ops, one potion per colour; the default, as in every planner); False:
+      every action.
     value_discount: if given, each expansion also gives each child's value, the optimum
       of the rest of its trial at this discount (`mbalchemy.env.optimum.trial_value`), for
       `SearchConfig.leaf_value="revealed"` (`search.values.model_value_discount`).
