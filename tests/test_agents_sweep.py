@@ -169,6 +169,31 @@ def test_settings_saved_before_a_search_field_existed_still_resume(tmp_path):
     sweep.check_settings(str(tmp_path), other)
 
 
+def test_settings_carry_their_format_version_and_only_version_1_is_filled_in(tmp_path):
+  """A new settings.json holds the current format version and reads back as the settings; the
+  version-1 defaults fill only an unversioned file (a version-2 file lacking a field is another
+  sweep), and a version from the future is refused naming the file."""
+  import dataclasses
+  from mbalchemy.search import SearchConfig
+  settings = {"seed": 0, "batch": 2, "search": dataclasses.asdict(SearchConfig())}
+  sweep.check_settings(str(tmp_path / "new"), settings)
+  saved = json.loads((tmp_path / "new" / sweep.SETTINGS_FILE).read_text())
+  assert saved[sweep.FORMAT_KEY] == sweep.FORMAT_VERSION == 2
+  assert sweep.upgrade_settings(saved) == settings
+  sweep.check_settings(str(tmp_path / "new"), settings)  # Resumes.
+  lacking = dict(saved, search={k: v for k, v in saved["search"].items() if k != "backup"})
+  (tmp_path / "v2").mkdir()
+  (tmp_path / "v2" / sweep.SETTINGS_FILE).write_text(json.dumps(lacking))
+  with pytest.raises(ValueError, match="other settings"):
+    sweep.check_settings(str(tmp_path / "v2"), settings)
+  (tmp_path / "v2" / sweep.SETTINGS_FILE).write_text(json.dumps({**lacking, sweep.FORMAT_KEY: 1}))
+  sweep.check_settings(str(tmp_path / "v2"), settings)  # Version 1: backup was "mean".
+  (tmp_path / "v3").mkdir()
+  (tmp_path / "v3" / sweep.SETTINGS_FILE).write_text(json.dumps({**saved, sweep.FORMAT_KEY: 3}))
+  with pytest.raises(ValueError, match=r"v3/settings.json has format_version=3.*versions 1 to 2"):
+    sweep.check_settings(str(tmp_path / "v3"), settings)
+
+
 def test_a_sweep_grows_by_budgets_and_nothing_else(tmp_path):
   """More budgets on the same episodes add rows: the saved budgets must be among the requested
   ones, which are then saved; any other difference is still refused."""

@@ -261,6 +261,26 @@ def test_saved_configs_with_retired_switches_load_or_name_the_commit():
     train.upgrade_saved_config(old)
 
 
+def test_config_files_carry_their_format_version_and_newer_ones_are_refused(tmp_path):
+  """`write_config` writes the current format version; it reads back as the config itself, and an
+  explicit version 1 upgrades like an unversioned file; a version from the future is refused."""
+  from mbalchemy.train import run_config
+  config = get_config("smoke")
+  run_config.write_config(str(tmp_path), config)
+  with open(tmp_path / "config.json") as f:
+    saved = json.load(f)
+  assert saved[run_config.FORMAT_KEY] == run_config.FORMAT_VERSION == 2
+  current = json.loads(config.to_json_best_effort())
+  assert train.upgrade_saved_config(saved) == current
+  assert run_config.check_resumable(str(tmp_path), config) == current
+  unversioned = {k: v for k, v in saved.items() if k != run_config.FORMAT_KEY}
+  del unversioned["model"]["belief_head"]  # saved before the field existed
+  assert train.upgrade_saved_config({**unversioned, run_config.FORMAT_KEY: 1}) == current
+  assert train.upgrade_saved_config(unversioned) == current
+  with pytest.raises(ValueError, match="format_version=3.*versions 1 to 2"):
+    train.upgrade_saved_config({**saved, run_config.FORMAT_KEY: 3})
+
+
 @pytest.mark.slow
 def test_committed_icl_artifact_is_the_cpu_icl_run_and_infers_the_chemistry():
   """artifacts/cpu_world_model_icl is the `cpu_icl` preset's run to its last step, its evaluation

@@ -85,8 +85,45 @@ def _read_json(path: str, what: str):
     raise ValueError(f"{path}: {what} is corrupt or truncated ({e}); {fix}") from e
 
 
+# Format versions of settings.json. A change to what saved settings mean (a search field added,
+# renamed or retired) bumps `FORMAT_VERSION` and adds one upgrade step from the version before.
+#   1: every settings.json written before versions (no "format_version" field; the search fields
+#      below were added along the way);
+#   2: the settings of 2026-12-17, with "format_version": 2.
+FORMAT_VERSION = 2
+FORMAT_KEY = "format_version"
+
+# Version 1 -> 2: what a search ran with before each of these `SearchConfig` fields existed
+# (fixed, whatever the defaults become).
+_V1_SEARCH_DEFAULTS = {"horizon": "episode", "trial_length": 20, "leaf_value": "zero",
+                       "root_selection": "uct", "gumbel_actions": 16, "gumbel_c_visit": 50.0,
+                       "gumbel_c_scale": 0.1, "backup": "mean"}
+
+
+def _upgrade_from_v1(saved: dict) -> dict:
+  if isinstance(saved.get("search"), dict):
+    saved["search"] = {**_V1_SEARCH_DEFAULTS, **saved["search"]}
+  return saved
+
+
+_UPGRADES = {1: _upgrade_from_v1}  # version v -> the step that makes it v + 1.
+
+
+def upgrade_settings(saved: dict, path: str = SETTINGS_FILE) -> dict:
+  """Saved settings as the current version's (without the version field), step by step."""
+  saved = dict(saved)
+  version = saved.pop(FORMAT_KEY, 1)
+  if not isinstance(version, int) or not 1 <= version <= FORMAT_VERSION:
+    raise ValueError(f"{path} has {FORMAT_KEY}={version!r}; this code reads versions 1 to "
+                     f"{FORMAT_VERSION} (a newer version of mbalchemy wrote it?)")
+  for v in range(version, FORMAT_VERSION):
+    saved = _UPGRADES[v](saved)
+  return saved
+
+
 def check_settings(output_dir: str, settings: dict) -> None:
-  """Writes settings.json, or raises ValueError if the directory holds other settings.
+  """Writes settings.json (with its format version), or raises ValueError if the directory
+  holds other settings (an older version's are upgraded first: `upgrade_settings`).
 
   The `GROWING` lists may grow (a sweep continued with more budgets): the saved ones must be
   part of the requested ones, which are then saved.
@@ -95,14 +132,11 @@ def check_settings(output_dir: str, settings: dict) -> None:
   path = os.path.join(output_dir, SETTINGS_FILE)
   settings = json.loads(json.dumps(settings))
   if os.path.exists(path):
-    saved = _read_json(path, "the sweep's settings")
+    saved = upgrade_settings(_read_json(path, "the sweep's settings"), path)
     ckpt, wanted = saved.get("checkpoint"), settings.get("checkpoint")
     if (isinstance(ckpt, str) and isinstance(wanted, str) and os.path.isabs(ckpt)
         and not os.path.isabs(wanted) and ckpt.endswith(os.sep + wanted)):
       saved["checkpoint"] = wanted  # Saved as an absolute path in another clone.
-    if isinstance(saved.get("search"), dict) and isinstance(settings.get("search"), dict):
-      # A search field added after the sweep was saved: the search ran without it then.
-      saved["search"] = {**_legacy_search_values(), **saved["search"]}
     grows = lambda k: (k in GROWING and isinstance(saved.get(k), list)
                        and isinstance(settings.get(k), list) and set(saved[k]) <= set(settings[k]))
     diff = {k: (saved.get(k), settings.get(k)) for k in set(saved) | set(settings)
@@ -116,13 +150,8 @@ def check_settings(output_dir: str, settings: dict) -> None:
   # Atomic: the tasks of a job array may start at once (they write the same file).
   tmp = f"{path}.{os.getpid()}.tmp"
   with open(tmp, "w") as f:
-    json.dump(settings, f, indent=1, sort_keys=True)
+    json.dump({**settings, FORMAT_KEY: FORMAT_VERSION}, f, indent=1, sort_keys=True)
   os.replace(tmp, path)
-
-
-def _legacy_search_values() -> dict:
-  from mbalchemy.search.config import SearchConfig  # pylint: disable=import-outside-toplevel
-  return json.loads(json.dumps(SearchConfig.LEGACY_VALUES))
 
 
 def _chunk_path(output_dir, row_name, start):

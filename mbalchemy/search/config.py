@@ -118,12 +118,6 @@ class SearchConfig:
     _check(isinstance(self.trial_length, int) and self.trial_length >= 1, "trial_length",
            "an int >= 1")
 
-  # What a search ran with before each of these fields existed (sweep settings saved then lack
-  # them; `agents.sweep.check_settings` fills them in): fixed, whatever the defaults become.
-  LEGACY_VALUES = {"horizon": "episode", "trial_length": TRIAL_LENGTH,
-                   "leaf_value": "zero", "root_selection": "uct", "gumbel_actions": 16,
-                   "gumbel_c_visit": 50.0, "gumbel_c_scale": 0.1, "backup": "mean"}
-
   @property
   def path_length(self) -> int:
     """D, the static length of path buffers."""

@@ -3,9 +3,10 @@
 `train` writes the config of every run to `<workdir>/config.json`. A resumed
 run must be the same experiment: only how long it runs, how often it logs and
 checkpoints, the cool-down (as long as the learning rates of the steps already
-taken stay the same) and the micro-batching may change. Fields added to the
-configs after runs were saved are filled in with the value that reproduces
-those runs, so older workdirs stay resumable and evaluable.
+taken stay the same) and the micro-batching may change. config.json carries a
+format version; an older one is upgraded step by step (fields added since are
+filled in with the value that reproduces the run), so older workdirs stay
+resumable and evaluable.
 """
 
 from __future__ import annotations
@@ -30,18 +31,27 @@ _RESUMABLE_CHANGES = {"num_steps", "log_every", "eval_every", "checkpoint_every"
                       "microbatch_size"}
 
 
-# Config fields added after runs were saved, with the value that reproduces those runs.
-_ADDED_FIELDS = {
+# Format versions of config.json. A change to what a saved config means (a field added, renamed
+# or retired) bumps `FORMAT_VERSION` and adds one upgrade step from the version before it, so a
+# run saved by any version loads as the experiment it was.
+#   1: every config.json written before versions (no "format_version" field; the fields below
+#      were added or retired along the way);
+#   2: the same fields as the presets of 2026-12-17, with "format_version": 2.
+FORMAT_VERSION = 2
+FORMAT_KEY = "format_version"
+
+# Version 1 -> 2. Fields added while configs were version 1, with the value that reproduces the
+# runs saved before each existed.
+_V1_ADDED_FIELDS = {
     "model": {"action_features": False, "outcome_memory": False, "copy_edit_head": False,
               "value_head": False, "belief_head": False, "value_hidden": 256, "value_discount": 0.99,
               "belief_frame": "latent", "belief_inputs": "all"},
     "train": {"init_from": "", "trainable": "all", "value_weight": 1.0},
 }
-
-# Experimental switches retired once their probes of 2026-12-14 were recorded (BUILD.md), with
-# their neutral values, and the last commit that has them. A saved config holding one at its
-# neutral value loads as before; a run that used one needs that commit.
-_RETIRED_FIELDS = {
+# ... and the experimental switches retired once their probes of 2026-12-14 were recorded
+# (BUILD.md), with their neutral values and the last commit that has them. A saved config
+# holding one at its neutral value loads as before; a run that used one needs that commit.
+_V1_RETIRED_FIELDS = {
     "model": {"chemistry_probe": False, "positions": "sinusoidal", "scale_embeddings": False,
               "token_shift": False, "transition_features": False, "trial_clock": False},
     "train": {"probe_weight": 0.0},
@@ -49,23 +59,37 @@ _RETIRED_FIELDS = {
 RETIRED_AT = "ac78755"
 
 
-def upgrade_saved_config(saved: dict) -> dict:
-  """A saved config.json dict with the fields added since filled in at their neutral values
-  and the retired switches (at their neutral values) dropped.
-
-  Raises:
-    ValueError: the run used a retired switch (naming it and the commit that has it).
-  """
-  saved = {k: dict(v) if isinstance(v, dict) else v for k, v in saved.items()}
-  for section, fields in _RETIRED_FIELDS.items():
+def _upgrade_from_v1(saved: dict) -> dict:
+  for section, fields in _V1_RETIRED_FIELDS.items():
     for name, neutral in fields.items():
       value = saved.get(section, {}).pop(name, neutral)
       if value != neutral:
         raise ValueError(f"this run used {section}.{name}={value!r}, a switch retired after its "
                          f"probe (BUILD.md); evaluate or resume it with commit {RETIRED_AT}")
-  for section, fields in _ADDED_FIELDS.items():
+  for section, fields in _V1_ADDED_FIELDS.items():
     for name, value in fields.items():
       saved.setdefault(section, {}).setdefault(name, value)
+  return saved
+
+
+_UPGRADES = {1: _upgrade_from_v1}  # version v -> the step that makes it v + 1.
+
+
+def upgrade_saved_config(saved: dict) -> dict:
+  """A saved config.json dict as the current version's config (without its version field):
+  each upgrade step from its version on, in order.
+
+  Raises:
+    ValueError: the run used a retired switch (naming it and the commit that has it), or was
+      written by a newer version of the code.
+  """
+  saved = {k: dict(v) if isinstance(v, dict) else v for k, v in saved.items()}
+  version = saved.pop(FORMAT_KEY, 1)
+  if not isinstance(version, int) or not 1 <= version <= FORMAT_VERSION:
+    raise ValueError(f"config.json has {FORMAT_KEY}={version!r}; this code reads versions 1 to "
+                     f"{FORMAT_VERSION} (a newer version of mbalchemy wrote it?)")
+  for v in range(version, FORMAT_VERSION):
+    saved = _UPGRADES[v](saved)
   return saved
 
 
@@ -113,4 +137,5 @@ def write_config(workdir: str, config) -> None:
   if jax.process_index():
     return
   with open(os.path.join(workdir, CONFIG_FILE), "w") as f:
-    json.dump(json.loads(config.to_json_best_effort()), f, indent=1)
+    json.dump({**json.loads(config.to_json_best_effort()), FORMAT_KEY: FORMAT_VERSION}, f,
+              indent=1)
