@@ -24,7 +24,8 @@ BUILD.md has the commands and the paired deltas):
 * `best_bayes`: the trial horizon, revealed leaf values, T = 0 and the C1, C2 of the optuna
   study: 272.0 ± 5.2 at 500 (first 100, 2026-12-16; +4.5 ± 1.5 paired over the paper's C1, C2,
   whose setting gets 271.8 ± 1.6 on all 1,000).
-* `best_oracle`: the trial horizon, revealed leaf values and the Bellman backup: 288.5 ± 1.5 at
+* `best_oracle`: the trial horizon, revealed leaf values, the Bellman backup and the action of
+  highest Q played: 288.5 ± 1.5 at
   500 on all 1,000 (2026-12-15), the exact oracle's return on 99.6 % of the episodes.
 * `best_learned`: the trial horizon, revealed leaf values drawn from the belief head, T = 0 (a
   checkpoint with `ModelConfig.belief_head`: `artifacts/cpu_world_model_icl_belief`, or the
@@ -67,7 +68,7 @@ def get_config(preset: str = "default") -> ml_collections.ConfigDict:
     c.horizon, c.leaf_value, c.temperature = "trial", "revealed", 0.0
     c.c1, c.c2 = 7.78, 7.07
   elif preset == "best_oracle":
-    c.horizon, c.leaf_value, c.backup = "trial", "revealed", "max"
+    c.horizon, c.leaf_value, c.backup, c.played_action = "trial", "revealed", "max", "value"
   elif preset == "best_learned":
     c.horizon, c.leaf_value, c.temperature = "trial", "revealed", 0.0
   return c

@@ -46,7 +46,8 @@ _BATCH = flags.DEFINE_integer("batch", 50, "Episodes per lockstep batch.", lower
 _TRIALS = flags.DEFINE_integer("trials", 10, "Trials to add in this run.", lower_bound=0)
 _TUNE = flags.DEFINE_multi_enum("tune", ["c1", "c2", "temperature"],
                                 ["c1", "c2", "temperature", "horizon", "leaf_value",
-                                 "root_selection", "backup"], "Hyperparameters to tune; the others stay "
+                                 "root_selection", "backup", "played_action"],
+                                "Hyperparameters to tune; the others stay "
                                 "at the values of the --search preset.")
 _SEARCH = search_flags.define()
 
@@ -67,7 +68,8 @@ def suggest(trial, tune, base: SearchConfig, model: str = "bayes") -> SearchConf
                         ("leaf_value", [v for v in SearchConfig.LEAF_VALUES
                                         if v != ("revealed" if model == "learned" else "learned")]),
                         ("root_selection", SearchConfig.ROOT_SELECTIONS),
-                        ("backup", SearchConfig.BACKUPS)):
+                        ("backup", SearchConfig.BACKUPS),
+                        ("played_action", SearchConfig.PLAYED_ACTIONS)):
     if name in tune:
       values[name] = trial.suggest_categorical(name, list(choices))
   return dataclasses.replace(base, **values)

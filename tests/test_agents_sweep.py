@@ -188,6 +188,15 @@ def test_settings_carry_their_format_version_and_only_version_1_is_filled_in(tmp
     sweep.check_settings(str(tmp_path / "v2"), settings)
   (tmp_path / "v2" / sweep.SETTINGS_FILE).write_text(json.dumps({**lacking, sweep.FORMAT_KEY: 1}))
   sweep.check_settings(str(tmp_path / "v2"), settings)  # Version 1: backup was "mean".
+  # Version 1 played the action of highest Q exactly under the Bellman backup.
+  bellman = dataclasses.asdict(SearchConfig(backup="max", played_action="value"))
+  v1 = {k: v for k, v in bellman.items() if k != "played_action"}
+  (tmp_path / "max").mkdir()
+  (tmp_path / "max" / sweep.SETTINGS_FILE).write_text(json.dumps(dict(settings, search=v1)))
+  sweep.check_settings(str(tmp_path / "max"), dict(settings, search=bellman))
+  with pytest.raises(ValueError, match="other settings"):
+    sweep.check_settings(str(tmp_path / "max"), dict(settings, search=dict(
+        bellman, played_action="visits")))
   (tmp_path / "v3").mkdir()
   (tmp_path / "v3" / sweep.SETTINGS_FILE).write_text(json.dumps({**saved, sweep.FORMAT_KEY: 3}))
   with pytest.raises(ValueError, match=r"v3/settings.json has format_version=3.*versions 1 to 2"):

@@ -34,7 +34,8 @@ def test_the_presets_hold_the_measured_settings():
   assert (bayes.horizon, bayes.leaf_value, bayes.temperature, bayes.c1, bayes.c2) == (
       "trial", "revealed", 0.0, 7.78, 7.07)
   oracle = presets.search_config(presets.get_config("best_oracle"))
-  assert (oracle.horizon, oracle.leaf_value, oracle.backup) == ("trial", "revealed", "max")
+  assert ((oracle.horizon, oracle.leaf_value, oracle.backup, oracle.played_action)
+          == ("trial", "revealed", "max", "value"))
   job = presets.search_config(presets.get_config("main_job"))
   assert (job.horizon, job.leaf_value, job.temperature) == ("trial", "cash_in", 0.55)
 

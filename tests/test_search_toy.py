@@ -1,5 +1,7 @@
 """The search's root Q approaches the exact Q of a tiny stochastic MDP."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -75,7 +77,8 @@ def test_max_backup_gives_the_exact_q_once_the_tree_is_full(steps):
   """backup="max" with systematic K = 4 samples (the exact expectation at every chance node):
   once every node within the horizon is expanded, every root Q equals Q* exactly, where the
   mean backup is still 0.05 away at 3,000 expansions (above)."""
-  config = S.SearchConfig(num_samples=4, discount=0.9, episode_length=steps, backup="max")
+  config = S.SearchConfig(num_samples=4, discount=0.9, episode_length=steps, backup="max",
+                          played_action="value")
   exact = toy.exact_q_values(_mdp(), steps_left=steps, discount=0.9)[0]
   root = S.Root(payload=jnp.zeros(4, jnp.int32), step=jnp.zeros(4, jnp.int32), context=())
   out = _search(_mdp(), jax.random.key(1), root, toy.toy_model(3, systematic=True), config, 400)
@@ -86,3 +89,27 @@ def test_max_backup_gives_the_exact_q_once_the_tree_is_full(steps):
   # The played action is the best Q's, whatever the visits say.
   np.testing.assert_array_equal(out.action, np.argmax(exact))
   np.testing.assert_array_equal(out.action_probs, np.eye(3)[[np.argmax(exact)] * 4])
+
+
+def test_the_played_action_is_its_own_choice_of_the_backup():
+  """`played_action` picks the root action whatever the backup: "value" plays the visited action
+  of highest Q under the mean backup too (its probabilities are uniform over the tied best), and
+  "visits" with T = 0 the most visited, so the two differ where visits and Q disagree; the
+  Gumbel root, which plays its own action, refuses "value"."""
+  root = S.Root(payload=jnp.zeros(8, jnp.int32), step=jnp.zeros(8, jnp.int32), context=())
+  base = S.SearchConfig(discount=0.9, episode_length=2, temperature=0.0, c2=1.0)
+  by_value = _search(_mdp(), jax.random.key(3), root, toy.toy_model(3),
+                     dataclasses.replace(base, played_action="value"), 6)
+  visits, values = np.asarray(by_value.root_visits), np.asarray(by_value.root_values)
+  best = np.where(visits > 0, values, -np.inf)
+  expected = (best == best.max(1, keepdims=True)) / (best == best.max(1, keepdims=True)).sum(
+      1, keepdims=True)
+  np.testing.assert_allclose(by_value.action_probs, expected, rtol=1e-6)
+  assert all(expected[b, a] > 0 for b, a in enumerate(np.asarray(by_value.action)))
+  by_visits = _search(_mdp(), jax.random.key(3), root, toy.toy_model(3), base, 6)
+  np.testing.assert_array_equal(by_visits.root_visits, visits)  # The same search ...
+  most = visits == visits.max(1, keepdims=True)
+  np.testing.assert_allclose(by_visits.action_probs, most / most.sum(1, keepdims=True), rtol=1e-6)
+  assert not np.allclose(by_visits.action_probs, by_value.action_probs)  # ... played otherwise.
+  with pytest.raises(ValueError, match="played_action='value'.*'visits' with root_selection"):
+    S.SearchConfig(root_selection="gumbel", played_action="value")

@@ -89,7 +89,8 @@ def _read_json(path: str, what: str):
 # renamed or retired) bumps `FORMAT_VERSION` and adds one upgrade step from the version before.
 #   1: every settings.json written before versions (no "format_version" field; the search fields
 #      below were added along the way);
-#   2: the settings of 2026-12-17, with "format_version": 2.
+#   2: the settings of 2026-12-17, with "format_version": 2 (and `played_action`, which
+#      version 1 tied to the backup).
 FORMAT_VERSION = 2
 FORMAT_KEY = "format_version"
 
@@ -102,7 +103,10 @@ _V1_SEARCH_DEFAULTS = {"horizon": "episode", "trial_length": 20, "leaf_value": "
 
 def _upgrade_from_v1(saved: dict) -> dict:
   if isinstance(saved.get("search"), dict):
-    saved["search"] = {**_V1_SEARCH_DEFAULTS, **saved["search"]}
+    search = {**_V1_SEARCH_DEFAULTS, **saved["search"]}
+    # Version 1 played the action of highest Q exactly when the backup was the Bellman one.
+    search.setdefault("played_action", "value" if search["backup"] == "max" else "visits")
+    saved["search"] = search
   return saved
 
 

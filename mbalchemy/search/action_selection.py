@@ -189,9 +189,9 @@ def root_action_probs(visits: chex.Array, temperature: float,
 
 def best_value_probs(visits: chex.Array, values: chex.Array,
                      legal: chex.Array | None = None) -> chex.Array:
-  """Uniform over the visited root actions of highest Q (the played action of a Bellman
-  backup, `SearchConfig.backup="max"`, whose visits do not rank the actions by value); uniform
-  over the `legal` ones if none was visited."""
+  """Uniform over the visited root actions of highest Q (`SearchConfig.played_action="value"`,
+  the played action for a Bellman backup, whose visits do not rank the actions by value);
+  uniform over the `legal` ones if none was visited."""
   visited = visits > 0
   best = visited & (values == jnp.max(jnp.where(visited, values, -jnp.inf)))
   fallback = jnp.ones_like(visited) if legal is None else legal

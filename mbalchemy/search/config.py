@@ -49,21 +49,24 @@ class SearchConfig:
       learned model's value head: its estimate of the posterior mean of the
       revealed value, `learned_model(values=True)`). A leaf at or beyond
       the horizon is worth 0 either way.
-    root_selection: "uct" (Algorithm 1: the selection score at the root too,
-      and the played action drawn from N^(1/T)) or "gumbel" (Gumbel-top-k and
-      sequential halving over the root actions, `mbalchemy.search.gumbel`;
-      the temperature is then unused).
+    root_selection: "uct" (Algorithm 1: the selection score at the root too)
+      or "gumbel" (Gumbel-top-k and sequential halving over the root actions,
+      `mbalchemy.search.gumbel`, which also chooses the played action: then
+      `played_action` must be "visits" and the temperature is unused).
     gumbel_actions: m, the root actions considered by the Gumbel root.
     gumbel_c_visit, gumbel_c_scale: the constants of sigma(q) (Danihelka et
       al. 2022: 50 and 0.1).
     backup: "mean" (Algorithm 1: Q is the mean of the returns through the
       chance node) or "max" (Bellman: Q = r + gamma * the weighted mean over
       the outcomes of V, V = max(leaf value, Q of the expanded actions); no
-      dilution of a good action's Q by the exploration below it). With "max"
-      the played action is the visited root action of highest Q (ties
-      uniform; the temperature is then unused): visits do not rank actions
-      by value there, and an action that only postpones the best plan by a
+      dilution of a good action's Q by the exploration below it). Pair it
+      with `played_action="value"`: under "max" the visits do not rank the
+      actions by value, and an action that only postpones the best plan by a
       step can collect the most.
+    played_action: which root action the search plays (with the UCT root):
+      "visits" (Algorithm 1: drawn from N^(1/T); T = 0 is the most visited,
+      ties uniform) or "value" (the visited root action of highest Q, ties
+      uniform; the temperature is then unused).
   """
   num_samples: int = 3
   discount: float = 0.99
@@ -83,8 +86,10 @@ class SearchConfig:
   gumbel_c_visit: float = 50.0
   gumbel_c_scale: float = 0.1
   backup: str = "mean"
+  played_action: str = "visits"
 
   BACKUPS = ("mean", "max")
+  PLAYED_ACTIONS = ("visits", "value")
   ROOT_SELECTIONS = ("uct", "gumbel")
   HORIZONS = ("episode", "trial")
   LEAF_VALUES = ("zero", "cash_in", "revealed", "learned")
@@ -114,6 +119,10 @@ class SearchConfig:
     _check(self.gumbel_c_visit >= 0 and self.gumbel_c_scale > 0, "gumbel_c_scale",
            "c_visit >= 0 and c_scale > 0")
     _check(self.backup in self.BACKUPS, "backup", f"one of {self.BACKUPS}")
+    _check(self.played_action in self.PLAYED_ACTIONS, "played_action",
+           f"one of {self.PLAYED_ACTIONS}")
+    _check(self.root_selection != "gumbel" or self.played_action == "visits", "played_action",
+           "'visits' with root_selection='gumbel' (the Gumbel root chooses the played action)")
     _check(self.leaf_value in self.LEAF_VALUES, "leaf_value", f"one of {self.LEAF_VALUES}")
     _check(isinstance(self.trial_length, int) and self.trial_length >= 1, "trial_length",
            "an int >= 1")

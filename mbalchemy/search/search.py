@@ -401,7 +401,7 @@ def _search_one(params: Any, key: chex.PRNGKey, root: protocol.Root,
                                      config.gumbel_c_visit, config.gumbel_c_scale)
     probs = jax.nn.one_hot(action, model.num_actions, dtype=jnp.float32)
   else:
-    if config.backup == "max":
+    if config.played_action == "value":
       probs = action_selection.best_value_probs(visits, values,
                                                 tree.decision_legal[Tree.ROOT_INDEX])
     else:
