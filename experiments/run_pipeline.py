@@ -87,7 +87,7 @@ def _validation(net, params, spec, step, config, model_dir) -> dict:
 
 
 def _evaluate(out_dir, checkpoint, step, expansions, rows):
-  bayes = [r.meta["capacity"] for r in rows if r.meta.get("kind") == "bayes_planner"]
+  bayes = [r.info.capacity for r in rows if r.info.kind == "bayes_planner"]
   settings = evaluation.settings_for(
       evaluation_set=True, first=_FIRST.value, episodes=None, level=aenv.DEFAULT_LEVEL,
       seed=_SEED.value, batch=_BATCH.value, expansions=expansions, checkpoint=checkpoint,

@@ -74,8 +74,8 @@ net = wm.WorldModel(testing.tiny_config())
 # Committed to one device, as restored checkpoints are.
 params = jax.device_put(testing.random_params(net), jax.devices()[0])
 env_params = levels.make_params()
-rows = [sweep.Row("learned", adapters.learned_planner(net, search.SearchConfig(max_depth=4), 6), params, {{}}),
-        sweep.Row("oracle", adapters.oracle_planner(env_params, search.SearchConfig(), 6), None, {{}})]
+rows = [sweep.Row("learned", adapters.learned_planner(net, search.SearchConfig(max_depth=4), 6), params),
+        sweep.Row("oracle", adapters.oracle_planner(env_params, search.SearchConfig(), 6), None)]
 settings = dict(evaluation_set=True, first=6, episodes=None,
                 level="perceptual_mapping_randomized_with_random_bottleneck", seed=3, batch=6)  # one chunk of 6: padded to 8 on 4 devices
 out = {{}}
@@ -262,3 +262,18 @@ def test_checkpoint_paths_are_portable_and_old_absolute_ones_resume(tmp_path):
   assert json.loads((out / "settings.json").read_text()) == old
   with pytest.raises(ValueError, match="other settings"):
     sweep.check_settings(str(out), dict(settings, checkpoint="artifacts/cpu_world_model_v3"))
+
+
+def test_row_info_is_typed_and_saves_only_what_it_says():
+  """A row's description is a `RowInfo`: an unknown kind is refused, and results keep only the
+  fields that say something (a baseline has no budget, series or checkpoint)."""
+  info = sweep.RowInfo(label="Bayes-model planner (# expansions 500)", kind="bayes_planner",
+                       expansions=500, series="Bayes-model planner", paper_row=True,
+                       capacity=2048)
+  assert info.as_dict() == {"label": "Bayes-model planner (# expansions 500)",
+                            "kind": "bayes_planner", "expansions": 500,
+                            "series": "Bayes-model planner", "paper_row": True, "capacity": 2048}
+  assert sweep.RowInfo(label="Random heuristic", quoted_key="random heuristic").as_dict() == {
+      "label": "Random heuristic", "kind": "baseline", "quoted_key": "random heuristic"}
+  with pytest.raises(ValueError, match="RowInfo.kind='bayes'"):
+    sweep.RowInfo(label="x", kind="bayes")

@@ -6,8 +6,6 @@ import dataclasses
 import json
 import os
 
-import numpy as np
-
 from mbalchemy import env as aenv
 from mbalchemy import prng
 from mbalchemy.agents.baselines import random_heuristic
@@ -54,10 +52,11 @@ def planner_rows(expansions, search_config, *, checkpoint: str | None, checkpoin
     for e in expansions:
       rows.append(sweep.Row(f"planner_{e}", adapters.learned_planner(net, learned_config, e, distinct_only),
                             params,
-                            {"label": f"{model_name} (# expansions {e:,})", "expansions": e,
-                             "paper_row": True, "kind": "planner", "series": model_name,
-                             "checkpoint": f"{portable_path(checkpoint)}@{step}",
-                             "max_depth": learned_config.max_depth}))
+                            sweep.RowInfo(label=f"{model_name} (# expansions {e:,})",
+                                          kind="planner", expansions=e, series=model_name,
+                                          paper_row=True,
+                                          checkpoint=f"{portable_path(checkpoint)}@{step}",
+                                          max_depth=learned_config.max_depth)))
   if bayes_planner:
     from mbalchemy.search.models import posterior as bayes_lib
     capacity = bayes_capacity or bayes_lib.DEFAULT_CAPACITY
@@ -66,25 +65,29 @@ def planner_rows(expansions, search_config, *, checkpoint: str | None, checkpoin
       rows.append(sweep.Row(f"bayes_planner_{e}",
                             adapters.bayes_planner(env_params, reference_config, e, distinct_only,
                                                   capacity, reuse_subtree),
-                            tables, {"label": f"Bayes-model planner (# expansions {e:,})",
-                                     "expansions": e, "kind": "bayes_planner", "paper_row": True,
-                                     "series": "Bayes-model planner", "capacity": capacity}))
+                            tables,
+                            sweep.RowInfo(label=f"Bayes-model planner (# expansions {e:,})",
+                                          kind="bayes_planner", expansions=e,
+                                          series="Bayes-model planner", paper_row=True,
+                                          capacity=capacity)))
   if oracle_planner:
     for e in expansions:
       rows.append(sweep.Row(f"oracle_planner_{e}", adapters.oracle_planner(env_params, reference_config, e,
                                                                       distinct_only, reuse_subtree),
-                            None, {"label": f"Oracle-model planner (# expansions {e:,})",
-                                   "expansions": e, "kind": "oracle_planner",
-                                   "series": "oracle-model planner"}))
+                            None,
+                            sweep.RowInfo(label=f"Oracle-model planner (# expansions {e:,})",
+                                          kind="oracle_planner", expansions=e,
+                                          series="oracle-model planner")))
   return rows
 
 
 def baseline_rows():
   return [
       sweep.Row("random_heuristic", random_heuristic, None,
-                {"label": "Random heuristic", "quoted_key": "random heuristic", "kind": "baseline"}),
+                sweep.RowInfo(label="Random heuristic", kind="baseline",
+                              quoted_key="random heuristic")),
       sweep.Row("oracle", exact_oracle, None,
-                {"label": "Exact oracle (knows the chemistry)", "kind": "baseline"}),
+                sweep.RowInfo(label="Exact oracle (knows the chemistry)", kind="baseline")),
   ]
 
 
@@ -99,7 +102,6 @@ def run(output_dir: str, settings: dict, rows, *, progress=True, stop_after_chun
     return results  # Stopped early, or other tasks' chunks are missing: no table yet.
   episodes = (f"evaluation set, first {settings.get('first') or 1000}" if settings["evaluation_set"]
               else f"{settings['episodes']} random episodes of {settings['level']}")
-  table_rows = [dict(r, trial_returns=None) for r in results.values()]
   # The restored "path@step" of the learned rows (settings may say "latest": None).
   learned = [r for r in results.values() if r.get("checkpoint")]
   ckpts = sorted({r["checkpoint"] for r in learned})
@@ -109,24 +111,9 @@ def run(output_dir: str, settings: dict, rows, *, progress=True, stop_after_chun
              + (f" (learned model: max_depth {', '.join(map(str, depths))})" if learned else "")
              + "; "
              f"distinct actions only: {settings.get('distinct_actions', False)}.")
-  md = report.table1_markdown(table_rows, caption)
-  serialisable = {name: {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in r.items()}
-                  for name, r in results.items()}
-  with open(os.path.join(output_dir, "results.json"), "w") as f:
-    json.dump({"settings": settings, "rows": serialisable}, f, indent=1)
-  with open(os.path.join(output_dir, "results.md"), "w") as f:
-    f.write(md + "\n")
-  series = {}
-  for r in results.values():
-    if r.get("expansions"):
-      label = r.get("series") or ("ours, learned model" if r["kind"] == "planner"
-                                  else "oracle-model planner")
-      series.setdefault(label, []).append(r)
-  base = [{"label": r["label"], "mean": r["mean"], "se": r["se"]} for r in results.values()
-          if r["kind"] == "baseline"]
   title = (f"{episodes}, seed {settings['seed']}"
            + "".join(f", model {os.path.basename(c)}" for c in ckpts))
-  report.plot_sweep(os.path.join(output_dir, "results.png"), series, base, title)
+  report.write_results(output_dir, settings, results, caption, title)
   return results
 
 
@@ -161,22 +148,11 @@ def write_combined(output_dir: str, parts: dict[str, str], caption: str,
                    label=f"{series_names[prefix]}: {row['label']}")
       rows[prefix + name] = row
   # Planner rows by curve (in the order the curves first appear), then by budget; baselines last.
-  curves = list(dict.fromkeys(r.get("series") or r["kind"] for r in rows.values()))
+  curves = list(dict.fromkeys(report.curve_of(r) for r in rows.values()))
   rows = dict(sorted(rows.items(), key=lambda kv: (
-      kv[1].get("kind") == "baseline", curves.index(kv[1].get("series") or kv[1]["kind"]),
+      kv[1].get("kind") == "baseline", curves.index(report.curve_of(kv[1])),
       kv[1].get("expansions") or 0)))
-  os.makedirs(output_dir, exist_ok=True)
-  with open(os.path.join(output_dir, "results.json"), "w") as f:
-    json.dump({"settings": settings, "rows": rows}, f, indent=1)
-  with open(os.path.join(output_dir, "results.md"), "w") as f:
-    f.write(report.table1_markdown(list(rows.values()), caption) + "\n")
-  series = {}
-  for r in rows.values():
-    if r.get("expansions"):
-      series.setdefault(r.get("series") or r["kind"], []).append(r)
-  base = [{"label": r["label"], "mean": r["mean"], "se": r["se"]} for r in rows.values()
-          if r["kind"] == "baseline"]
-  report.plot_sweep(os.path.join(output_dir, "results.png"), series, base, caption[:110])
+  report.write_results(output_dir, settings, rows, caption, caption[:110])
   return rows
 
 

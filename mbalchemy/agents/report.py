@@ -1,6 +1,10 @@
-"""Summaries of episode returns: mean, standard error, per-trial means."""
+"""Summaries of episode returns (mean, standard error, per-trial means) and the one writer of a
+sweep's results: results.json, results.md (a table in the paper's layout) and results.png."""
 
 from __future__ import annotations
+
+import json
+import os
 
 import numpy as np
 
@@ -96,3 +100,37 @@ def plot_sweep(path: str, series: dict[str, list[dict]], baselines: list[dict], 
   fig.tight_layout()
   fig.savefig(path, dpi=120)
   plt.close(fig)
+
+
+# A planner row's plot curve when it names none (results saved before rows named their series).
+CURVES = {"planner": "ours, learned model", "bayes_planner": "Bayes-model planner",
+          "oracle_planner": "oracle-model planner"}
+
+
+def curve_of(row: dict) -> str:
+  """The plot curve of a result row: its `series`, else its kind's."""
+  return row.get("series") or CURVES.get(row.get("kind"), row.get("kind", ""))
+
+
+def write_results(output_dir: str, settings: dict, rows: dict[str, dict], caption: str,
+                  title: str) -> None:
+  """results.json ({"settings", "rows"}), results.md and results.png in output_dir.
+
+  Args:
+    rows: {row key: result row} (`sweep.run_rows`' rows: RowInfo fields, summary, returns).
+    caption: the table's caption; title: the plot's.
+  """
+  os.makedirs(output_dir, exist_ok=True)
+  serialisable = {name: {k: (v.tolist() if isinstance(v, np.ndarray) else v)
+                         for k, v in r.items()} for name, r in rows.items()}
+  with open(os.path.join(output_dir, "results.json"), "w") as f:
+    json.dump({"settings": settings, "rows": serialisable}, f, indent=1)
+  with open(os.path.join(output_dir, "results.md"), "w") as f:
+    f.write(table1_markdown(list(rows.values()), caption) + "\n")
+  series = {}
+  for r in rows.values():
+    if r.get("expansions"):
+      series.setdefault(curve_of(r), []).append(r)
+  baselines = [{"label": r["label"], "mean": r["mean"], "se": r["se"]} for r in rows.values()
+               if r["kind"] == "baseline"]
+  plot_sweep(os.path.join(output_dir, "results.png"), series, baselines, title)

@@ -19,6 +19,7 @@ that finds every chunk present (or a final run with n = 1) returns all rows.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import time
@@ -39,11 +40,50 @@ from mbalchemy.env import evaluation_set
 SETTINGS_FILE = "settings.json"
 
 
-class Row:
-  """One line of a sweep: a policy (with its params) under a stable name."""
+@dataclasses.dataclass(frozen=True)
+class RowInfo:
+  """What a row's results say about it, saved beside its returns in results.json.
 
-  def __init__(self, name: str, policy: Policy, policy_params=None, meta: dict | None = None):
-    self.name, self.policy, self.policy_params, self.meta = name, policy, policy_params, meta or {}
+  Attributes:
+    label: the row's label in tables and plots.
+    kind: one of `KINDS`: a planner with the learned, Bayes or true-chemistry model, or a baseline.
+    expansions: a planner's budget per step.
+    series: a planner's curve in the plot (its model, and the search when several are compared).
+    paper_row: the table shows the paper's quoted figure at this budget beside it.
+    quoted_key: a baseline's key in `report.QUOTED_BASELINES`.
+    checkpoint: a learned planner's world model, "path@step".
+    max_depth: a learned planner's path length D.
+    capacity: a Bayes planner's particles N.
+  """
+  label: str = ""
+  kind: str = "baseline"
+  expansions: int | None = None
+  series: str | None = None
+  paper_row: bool = False
+  quoted_key: str | None = None
+  checkpoint: str | None = None
+  max_depth: int | None = None
+  capacity: int | None = None
+
+  KINDS = ("planner", "bayes_planner", "oracle_planner", "baseline")
+
+  def __post_init__(self):
+    if self.kind not in self.KINDS:
+      raise ValueError(f"RowInfo.kind={self.kind!r}: expected one of {self.KINDS}.")
+
+  def as_dict(self) -> dict:
+    """The fields that say something (results.json's keys for the row)."""
+    return {k: v for k, v in dataclasses.asdict(self).items()
+            if v is not None and not (k == "paper_row" and not v)}
+
+
+class Row:
+  """One line of a sweep: a policy (with its params) under a stable name, and its `RowInfo`."""
+
+  def __init__(self, name: str, policy: Policy, policy_params=None,
+               info: RowInfo | None = None):
+    self.name, self.policy, self.policy_params = name, policy, policy_params
+    self.info = info or RowInfo(label=name)
 
 
 def episodes_from_settings(settings: dict):
@@ -229,6 +269,6 @@ def run_rows(output_dir: str, settings: dict, rows: list[Row], *, progress: bool
     if not complete:
       continue
     tr = np.asarray(trial_returns, np.float64)
-    results[row.name] = {"trial_returns": tr, "wall_s": wall, **row.meta,
+    results[row.name] = {"trial_returns": tr, "wall_s": wall, **row.info.as_dict(),
                          **summarize(tr.sum(1), tr)}
   return results
