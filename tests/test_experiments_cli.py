@@ -44,6 +44,9 @@ def test_bench_search_names_the_missing_mctx_extra(monkeypatch, capsys):
     (["bench_search.py", "--search=configs/search.py:nosuch"], "unknown search preset 'nosuch'"),
     (["combine_sweeps.py", "--part=nodir", "--output_dir=/tmp/never"], "expected NAME=SWEEP_DIR"),
     (["compare_sweeps.py", "--baseline=a=/nonexistent"], "/nonexistent/results.json not found"),
+    (["per_trial_report.py", "--row=nolabel"], "expected LABEL=SWEEP_DIR:ROW"),
+    (["per_trial_report.py", "--row=x=/nonexistent:planner_500"],
+     "/nonexistent/chunks/planner_500: no such sweep row"),
 ])
 @pytest.mark.slow
 def test_binaries_report_bad_input_in_one_line_with_status_2(args, expected):

@@ -134,3 +134,107 @@ def write_results(output_dir: str, settings: dict, rows: dict[str, dict], captio
   baselines = [{"label": r["label"], "mean": r["mean"], "se": r["se"]} for r in rows.values()
                if r["kind"] == "baseline"]
   plot_sweep(os.path.join(output_dir, "results.png"), series, baselines, title)
+
+
+def chunk_trial_returns(sweep_dir: str, row: str) -> np.ndarray:
+  """float64[n, 10]: a sweep row's trial returns from its chunk files, episodes 0..n-1 in order
+  (a sweep still running gives the episodes finished so far; a gap is an error)."""
+  directory = os.path.join(sweep_dir, "chunks", row)
+  if not os.path.isdir(directory):
+    raise ValueError(f"{directory}: no such sweep row (expected <sweep>/chunks/<row>/)")
+  chunks = []
+  for name in sorted(os.listdir(directory)):
+    if name.endswith(".json"):
+      with open(os.path.join(directory, name)) as f:
+        chunks.append(json.load(f))
+  returns, expected = [], 0
+  for chunk in sorted(chunks, key=lambda c: c["start"]):
+    if chunk["start"] != expected:
+      break  # The episodes after a missing chunk do not pair with the first n.
+    returns.extend(chunk["trial_returns"])
+    expected += len(chunk["trial_returns"])
+  if not returns:
+    raise ValueError(f"{directory}: no chunk starting at episode 0")
+  return np.asarray(returns, np.float64)
+
+
+def per_trial_rows(planners: dict[str, np.ndarray], ideal_observer: np.ndarray,
+                   oracle: np.ndarray) -> list[dict]:
+  """Per-trial means of each planner beside the references on the same episodes.
+
+  Args:
+    planners: {label: float[n, 10] trial returns of episodes 0..n-1}.
+    ideal_observer, oracle: float[N, 10] the references' trial returns on episodes 0..N-1,
+      N >= every n.
+
+  Returns:
+    One dict per planner and per reference (on all N): "label", "n", "per_trial" (10 means),
+    "total" and, for the planners, "gap" (10 paired means planner - ideal observer on its n
+    episodes), "gap_se" (their standard errors), "gap_total" and "gap_total_se".
+  """
+  def se(x):
+    return float(x.std(ddof=1) / np.sqrt(x.shape[0])) if x.shape[0] > 1 else float("nan")
+
+  rows = []
+  for label, returns in planners.items():
+    n = returns.shape[0]
+    gap = returns - ideal_observer[:n]
+    rows.append({"label": label, "n": n, "per_trial": returns.mean(0).tolist(),
+                 "total": float(returns.sum(1).mean()), "gap": gap.mean(0).tolist(),
+                 "gap_se": [se(gap[:, i]) for i in range(gap.shape[1])],
+                 "gap_total": float(gap.sum(1).mean()), "gap_total_se": se(gap.sum(1))})
+  for label, returns in (("ideal observer (released)", ideal_observer),
+                         ("exact oracle (released search oracle)", oracle)):
+    rows.append({"label": label, "n": returns.shape[0], "per_trial": returns.mean(0).tolist(),
+                 "total": float(returns.sum(1).mean())})
+  return rows
+
+
+def per_trial_markdown(rows: list[dict]) -> str:
+  """The per-trial means, then each planner's paired gap to the ideal observer, by trial."""
+  trials = len(rows[0]["per_trial"])
+  head = "| " + " | ".join(str(i + 1) for i in range(trials)) + " |"
+  rule = "|---|---:|" + "---:|" * trials + "---:|"
+  lines = ["Mean return per trial (trials 1 → 10) and per episode:", "",
+           "| row | n " + head + " episode |", rule]
+  for r in rows:
+    lines.append(f"| {r['label']} | {r['n']} | " + " | ".join(f"{x:.2f}" for x in r["per_trial"])
+                 + f" | {r['total']:.1f} |")
+  lines += ["", "Paired gap to the ideal observer on each planner's episodes (mean ± s.e.):", "",
+            "| row | n " + head + " episode |", rule]
+  for r in rows:
+    if "gap" in r:
+      lines.append(f"| {r['label']} | {r['n']} | "
+                   + " | ".join(f"{g:+.2f} ± {s:.2f}" for g, s in zip(r["gap"], r["gap_se"]))
+                   + f" | {r['gap_total']:+.1f} ± {r['gap_total_se']:.1f} |")
+  return "\n".join(lines)
+
+
+def plot_per_trial(path: str, rows: list[dict], title: str) -> None:
+  """PNG: mean return per trial of every row (left) and each planner's paired gap to the ideal
+  observer (right, ± s.e.)."""
+  import matplotlib  # pylint: disable=import-outside-toplevel
+  matplotlib.use("Agg")
+  import matplotlib.pyplot as plt  # pylint: disable=import-outside-toplevel
+
+  fig, (left, right) = plt.subplots(1, 2, figsize=(11, 4.2))
+  trials = np.arange(1, len(rows[0]["per_trial"]) + 1)
+  for r in rows:
+    style = {"ls": ":", "color": "k"} if "gap" not in r else {"marker": "o"}
+    if "oracle" in r["label"] and "gap" not in r:
+      style = {"ls": "--", "color": "gray"}
+    left.plot(trials, r["per_trial"], label=f"{r['label']} (n {r['n']})", **style)
+    if "gap" in r:
+      right.errorbar(trials, r["gap"], yerr=r["gap_se"], marker="o", capsize=3,
+                     label=f"{r['label']} (n {r['n']})")
+  right.axhline(0.0, color="k", ls=":", lw=1)
+  left.set(xlabel="trial", ylabel="mean trial return", title="return per trial")
+  right.set(xlabel="trial", ylabel="planner − ideal observer (paired)",
+            title="gap to the ideal observer")
+  for ax in (left, right):
+    ax.set_xticks(trials)
+    ax.legend(fontsize=7)
+  fig.suptitle(title, fontsize=9)
+  fig.tight_layout()
+  fig.savefig(path, dpi=120)
+  plt.close(fig)
