@@ -29,9 +29,9 @@ BUILD.md has the commands and the paired deltas):
   500 on all 1,000 (2026-12-15), the exact oracle's return on 99.6 % of the episodes.
 * `best_learned`: the trial horizon, revealed leaf values drawn from the belief head, T = 0 (a
   checkpoint with `ModelConfig.belief_head`: `artifacts/cpu_world_model_icl_belief`, or the
-  earlier `artifacts/cpu_world_model_icl_value`): with the perceived belief head 254.1 ± 9.6 at
-  500 on the first 40 (2026-12-17; +3.4 ± 3.1 paired over the earlier head, which was +17.2 ±
-  5.4 over cash-in on the first 20).
+  earlier `artifacts/cpu_world_model_icl_value`): with the perceived belief head 259.8 ± 5.3 at
+  500 on the first 100 (2026-12-17; on the first 40, +3.4 ± 3.1 paired over the earlier head,
+  which was +17.2 ± 5.4 over cash-in on the first 20).
 """
 
 from __future__ import annotations
