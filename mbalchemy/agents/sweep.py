@@ -31,6 +31,7 @@ import tqdm
 from jax.sharding import Mesh
 
 from mbalchemy import env as aenv
+from mbalchemy import formats
 from mbalchemy import sharding
 from mbalchemy.agents.rollout import rollout_on_mesh
 from mbalchemy.agents.base import Policy
@@ -132,7 +133,7 @@ def _read_json(path: str, what: str):
 #   2: the settings of 2026-12-17, with "format_version": 2 (and `played_action`, which
 #      version 1 tied to the backup).
 FORMAT_VERSION = 2
-FORMAT_KEY = "format_version"
+FORMAT_KEY = formats.FORMAT_KEY
 
 # Version 1 -> 2: what a search ran with before each of these `SearchConfig` fields existed
 # (fixed, whatever the defaults become).
@@ -155,14 +156,7 @@ _UPGRADES = {1: _upgrade_from_v1}  # version v -> the step that makes it v + 1.
 
 def upgrade_settings(saved: dict, path: str = SETTINGS_FILE) -> dict:
   """Saved settings as the current version's (without the version field), step by step."""
-  saved = dict(saved)
-  version = saved.pop(FORMAT_KEY, 1)
-  if not isinstance(version, int) or not 1 <= version <= FORMAT_VERSION:
-    raise ValueError(f"{path} has {FORMAT_KEY}={version!r}; this code reads versions 1 to "
-                     f"{FORMAT_VERSION} (a newer version of mbalchemy wrote it?)")
-  for v in range(version, FORMAT_VERSION):
-    saved = _UPGRADES[v](saved)
-  return saved
+  return formats.upgrade(saved, FORMAT_VERSION, _UPGRADES, path)
 
 
 def check_settings(output_dir: str, settings: dict) -> None:

@@ -19,6 +19,7 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
+from mbalchemy import formats
 from mbalchemy.train import state as state_lib
 
 CONFIG_FILE = "config.json"
@@ -38,7 +39,7 @@ _RESUMABLE_CHANGES = {"num_steps", "log_every", "eval_every", "checkpoint_every"
 #      were added or retired along the way);
 #   2: the same fields as the presets of 2026-12-17, with "format_version": 2.
 FORMAT_VERSION = 2
-FORMAT_KEY = "format_version"
+FORMAT_KEY = formats.FORMAT_KEY
 
 # Version 1 -> 2. Fields added while configs were version 1, with the value that reproduces the
 # runs saved before each existed.
@@ -83,14 +84,7 @@ def upgrade_saved_config(saved: dict) -> dict:
     ValueError: the run used a retired switch (naming it and the commit that has it), or was
       written by a newer version of the code.
   """
-  saved = {k: dict(v) if isinstance(v, dict) else v for k, v in saved.items()}
-  version = saved.pop(FORMAT_KEY, 1)
-  if not isinstance(version, int) or not 1 <= version <= FORMAT_VERSION:
-    raise ValueError(f"config.json has {FORMAT_KEY}={version!r}; this code reads versions 1 to "
-                     f"{FORMAT_VERSION} (a newer version of mbalchemy wrote it?)")
-  for v in range(version, FORMAT_VERSION):
-    saved = _UPGRADES[v](saved)
-  return saved
+  return formats.upgrade(saved, FORMAT_VERSION, _UPGRADES, CONFIG_FILE)
 
 
 def check_resumable(workdir: str, config) -> dict | None:
