@@ -21,6 +21,8 @@ def test_bench_search_names_the_missing_mctx_extra(monkeypatch, capsys):
 @pytest.mark.parametrize("args,expected", [
     (["eval_world_model.py", "--workdir=/nonexistent/run"], "--workdir=/nonexistent/run: no config.json"),
     (["eval_world_model.py", "--episodes=abc"], "flag --episodes=abc"),
+    (["architecture_table.py", "--rows=bogus", "--output_dir=/tmp/never"],
+     "--rows: unknown ['bogus']"),
     (["train_world_model.py", "--config=configs/world_model.py:nosuch", "--workdir=/tmp/never"],
      "unknown preset 'nosuch'"),
     (["train_world_model.py", "--config=configs/world_model.py:smoke",
