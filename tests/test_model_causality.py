@@ -92,7 +92,7 @@ def test_teacher_forcing_dimension_i_sees_only_true_dimensions_below_i(obs_head)
   head = {}
   if obs_head == "memory":
     head = dict(obs_ids=jnp.asarray(testing.random_obs_ids(rng, ())), actions=jnp.int32(20),
-                memory=jnp.asarray((rng.random(wm.memory.MEMORY_SIZE) < 0.5), jnp.float32))
+                state=jnp.asarray((rng.random(wm.memory.MEMORY_SIZE) < 0.5), jnp.float32))
   true = testing.random_obs_ids(rng, ())  # [39]
   shift = 1 + np.floor(rng.random(enc.OBS_DIM) * (enc.OBS_VOCAB_SIZES - 1)).astype(np.int32)
   other = (true + shift) % enc.OBS_VOCAB_SIZES  # differs from true in every dimension

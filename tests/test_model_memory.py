@@ -84,6 +84,7 @@ def test_update_chain_equals_sequence_memory_and_packing_round_trips(episodes):
   np.testing.assert_array_equal(M.unpack(packed), bits)
 
 
+@pytest.mark.slow
 def test_a_recorded_outcome_is_the_outcome(episodes):
   """The dynamics are a function of (colour, perceived stone) within an episode: wherever the
   table holds an entry for a_t's dip, o_{t+1} shows exactly that stone; and a table never holds

@@ -28,6 +28,7 @@ from mbalchemy.agents.base import Policy
 from mbalchemy.agents.planner import ModelAdapter, batch_of_one, model_planner
 from mbalchemy.env import constants as C
 from mbalchemy.env.levels import EnvParams
+from mbalchemy.model import conditioning
 from mbalchemy.model import encoding as enc
 from mbalchemy.model import memory as memory_lib
 from mbalchemy.model.world_model import WorldModel
@@ -50,7 +51,8 @@ class LearnedBelief:
     history: the real history's KV cache, tokens 0..t-1 after `act` at step t.
     prev_obs: ids of o_{t-1} (zeros before the first step).
     prev_reward: id of r_{t-1}.
-    memory: with `outcome_memory`, the packed outcome memory after prev_obs (zeros before
+    memory: with a conditioning state (`conditioning.has_state`), the packed outcome memory
+      after prev_obs (zeros before
       the first step), else None.
   """
   history: learned.RootContext  # per layer [H, 200, Dh]; length [] int32
@@ -95,7 +97,7 @@ def learned_adapter(net: WorldModel, search_config: SearchConfig, num_expansions
                          prev_obs=jnp.zeros((enc.OBS_DIM,), jnp.int8),
                          prev_reward=jnp.int8(enc.ZERO_REWARD_ID),
                          memory=(jnp.zeros((memory_lib.WORDS,), jnp.uint32)
-                                 if net.config.outcome_memory else None))
+                                 if conditioning.has_state(net.config) else None))
 
   def observe(params, key, belief: LearnedBelief, prev_action, obs, reward, t, env_state):
     del env_state
@@ -106,7 +108,7 @@ def learned_adapter(net: WorldModel, search_config: SearchConfig, num_expansions
     obs_ids = enc.encode_obs(obs)[0].astype(jnp.int8)
     reward_id = enc.encode_reward(reward)[0].astype(jnp.int8)
     memory = None
-    if net.config.outcome_memory:  # The table after o_t (at t = 0: o_0's indicators only).
+    if conditioning.has_state(net.config):  # The table after o_t (at t = 0: o_0's indicators only).
       memory = memory_lib.pack(memory_lib.update_ids(belief.memory, belief.prev_obs,
                                                      prev_action, obs_ids, t))
     root = learned.learned_root(batch_of_one(history), obs_ids[None], reward_id[None],

@@ -11,11 +11,14 @@ Typical use:
     e, cache = wm.append(net, params, wm.init_cache(net, B, 201), o_t, r_t, a_t)
     next_obs_ids, next_reward_ids = wm.sample_next(net, params, key, e[0], 16)
 
+`wm.conditioning` holds the three inputs that are not in the paper (action features, outcome
+memory, copy-and-edit head) and the one place where the world model reads them.
 `wm.bayes` is the exact Bayesian predictor (posterior over every chemistry of a level): the
 entropy floor the learned model is measured against.
 """
 
 from mbalchemy.model import bayes
+from mbalchemy.model import conditioning
 from mbalchemy.model import memory
 from mbalchemy.model.config import BACKBONES, LAYER_NORMS, OBS_HEADS, ModelConfig
 from mbalchemy.model.encoding import (
@@ -89,6 +92,7 @@ __all__ = [
     "apply",
     "bayes",
     "cache_context",
+    "conditioning",
     "check_actions",
     "check_obs_ids",
     "check_reward_ids",

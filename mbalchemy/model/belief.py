@@ -12,10 +12,10 @@ from the simulator, never a model input). The product of the four marginals appr
 posterior; its draws price the learned model's leaves exactly as the Bayes model's particles do.
 
 Inputs, as the value head's (the state after token t, so that the K children of a chance node
-share e_t): e_t, the one-hot ids of o_{t+1}, with `outcome_memory` the table after o_{t+1}, and
-the steps left in the trial; with `ModelConfig.belief_inputs="memory"` all but e_t (the memory
-holds what the history says about the chemistry, and the head then trains without the
-Transformer).
+share e_t): e_t, the one-hot ids of o_{t+1}, the conditioning's state after o_{t+1} (the
+outcome memory's table, if the model has one), and the steps left in the trial; with
+`ModelConfig.belief_inputs="memory"` all but e_t (the memory holds what the history says about
+the chemistry, and the head then trains without the Transformer).
 
 Frames (`ModelConfig.belief_frame`). The chemistry's own indices are latent: the potion map's
 signs and the graph's edges are those of the latent cube, which the stones show reflected by

@@ -19,11 +19,10 @@ previous dimension (teacher forcing), i.e. a row of a table indexed by global
 ids; dimension 0 gets a dedicated start row. So logits_i depend on o_{t+1}[:i]
 only. Impossible categories (padding beyond a dimension's vocabulary) get -inf.
 
-With `copy_edit_head` (`CopyEditInputs`, not in the paper) the GRU input of dimension i
-also gets rows indexed by the current value o_t[i], by whether dimension i belongs to the
-stone / the potion that a_t selects, and (with `outcome_memory`) by the recorded outcome of
-that dip for the stone's features: the head sees what o_{t+1} starts from and where it can
-change, instead of rebuilding all 39 dimensions from e_t.
+Two optional inputs, not in the paper, come from the world model's conditioning
+(`conditioning`): `extra`, rows added to the GRU input of each dimension (the copy-and-edit
+head's: what o_{t+1} starts from and where it can change), and `indicators`, a table the GRU
+input of each stone's indicator dimension reads at the features just drawn for that stone.
 """
 
 from __future__ import annotations
@@ -38,8 +37,8 @@ from mbalchemy.model import encoding as enc
 from mbalchemy.model.config import ModelConfig
 from mbalchemy.model.gru import gru_cell, gru_scan, split_gates
 from mbalchemy.env import constants as C
+from mbalchemy.model import conditioning
 from mbalchemy.model import memory as memory_lib
-from mbalchemy.model import selection
 
 START_ID = enc.OBS_VOCAB_TOTAL  # Global id of the GRU's start input (row 165).
 _LOGIT_MASK = np.asarray(enc.OBS_VOCAB_MASK)  # [39, V] (numpy: no backend at import)
@@ -62,54 +61,8 @@ class RewardHead(nn.Module):
     return nn.Dense(enc.NUM_REWARDS, dtype=dtype, name="logits")(h).astype(jnp.float32)
 
 
-def _dim_tables():
-  """Which observation dims belong to each stone slot [3, 39] and potion slot [12, 39], and
-  where feature j of stone s lives [3, 3, 39]."""
-  stone = np.zeros((C.NUM_STONES, enc.OBS_DIM), np.float32)
-  feature = np.zeros((C.NUM_STONES, 3, enc.OBS_DIM), np.float32)
-  potion = np.zeros((C.NUM_POTIONS, enc.OBS_DIM), np.float32)
-  for s in range(C.NUM_STONES):
-    stone[s, C.STONE_FEATURES * s:C.STONE_FEATURES * (s + 1)] = 1
-    for j in range(3):
-      feature[s, j, C.STONE_FEATURES * s + j] = 1
-  base = C.NUM_STONES * C.STONE_FEATURES
-  for p in range(C.NUM_POTIONS):
-    potion[p, base + C.POTION_FEATURES * p:base + C.POTION_FEATURES * (p + 1)] = 1
-  return stone, feature, potion
-
-
-_STONE_DIMS, _FEATURE_DIMS, _POTION_DIMS = _dim_tables()
 _INDICATOR_DIMS = np.eye(enc.OBS_DIM, dtype=np.float32)[
     [C.STONE_FEATURES * s + 3 for s in range(C.NUM_STONES)]]  # [3, 39]
-
-
-class CopyEditInputs(nn.Module):
-  """Per-dimension GRU inputs of the copy-and-edit head: float32[..., 39, 3 G].
-
-  Row sums of learned tables indexed by o_t[i] (per dimension), by the two flags "dim i is in
-  the stone / the potion a_t selects", and by the recorded outcome of a_t's dip for the
-  stone's feature dims (`memory.token_features`' `exact`, zeros when unknown).
-  """
-
-  config: ModelConfig
-
-  @nn.compact
-  def __call__(self, obs_onehot, actions, exact=None):
-    g3 = 3 * self.config.gru_hidden
-    init = nn.initializers.normal(0.1)
-    current = self.param("current", init, (enc.OBS_DIM, enc.MAX_VOCAB, g3))
-    flags = self.param("flags", init, (2, enc.OBS_DIM, g3))
-    stone, potion, _ = selection.action_slots(actions, jnp.float32)
-    in_stone = stone @ jnp.asarray(_STONE_DIMS)  # [..., 39]
-    in_potion = potion @ jnp.asarray(_POTION_DIMS)
-    x = (jnp.einsum("...dv,dvg->...dg", obs_onehot.astype(jnp.float32), current)
-         + in_stone[..., None] * flags[0] + in_potion[..., None] * flags[1])
-    if exact is not None:
-      table = self.param("outcome", init, (enc.OBS_DIM, exact.shape[-1], g3))
-      per_dim = jnp.einsum("...s,...jv,sjd->...dv", stone, exact.astype(jnp.float32),
-                           jnp.asarray(_FEATURE_DIMS))  # [..., 39, 3]
-      x = x + jnp.einsum("...dv,dvg->...dg", per_dim, table)
-    return x
 
 
 class ObsHead(nn.Module):
@@ -137,7 +90,7 @@ class ObsHead(nn.Module):
                                   (enc.OBS_DIM, g, enc.MAX_VOCAB))
       self.readout_b = self.param("readout_b", nn.initializers.zeros,
                                   (enc.OBS_DIM, enc.MAX_VOCAB))
-    if c.copy_edit_head and c.outcome_memory:
+    if conditioning.head_reads_indicators(c):
       # GRU input of stone s's indicator dim from the indicator recorded for the features
       # just drawn for that stone (a lookup in `memory.indicator_table`).
       self.indicator_w = self.param("indicator_w", nn.initializers.normal(0.1),
@@ -158,7 +111,7 @@ class ObsHead(nn.Module):
     Args:
       e: [..., E] encodings e_t.
       next_obs_ids: int[..., 39] true ids of o_{t+1} (only dims < i reach dim i).
-      extra: optional float32[..., 39, 3 G] added to the GRU inputs (`CopyEditInputs`).
+      extra: optional float32[..., 39, 3 G] added to the GRU inputs (`conditioning.CopyEditInputs`).
       indicators: optional [..., 27, 4] indicator table (`memory.indicator_table`): the GRU
         input of stone s's indicator dim then also reads the indicator recorded for the
         features of stone s in o_{t+1} (dims before it, as teacher forcing allows).
@@ -215,7 +168,7 @@ class ObsHead(nn.Module):
       e: [E] one encoding e_t.
       u: float32 [K, 39] uniforms in [0, 1); dimension i of sample k is the
         inverse-CDF draw (`mbalchemy.prng.categorical`) of u[k, i].
-      extra: optional float32[39, 3 G] added to the GRU inputs (`CopyEditInputs`).
+      extra: optional float32[39, 3 G] added to the GRU inputs (`conditioning.CopyEditInputs`).
       indicators: optional [27, 4] indicator table, read as in `__call__` from the features
         drawn for the stone.
 

@@ -40,6 +40,7 @@ import jax.numpy as jnp
 import chex
 from flax import struct
 
+from mbalchemy.model import conditioning
 from mbalchemy.model import encoding as enc
 from mbalchemy.model import memory as memory_lib
 from mbalchemy.model.world_model import WorldModel
@@ -236,7 +237,8 @@ def step(model: WorldModel, params, obs, reward, action, context_kv, context_mas
     context_kv: [L, num_layers, 2, H, Dh] K/V of the tokens before t.
     context_mask: bool[L], True for real context entries.
     position: int[] t, the absolute position of this token.
-    memory: with `outcome_memory`, the table after this token ([MEMORY_SIZE] in {0, 1}, or
+    memory: the conditioning's state after this token, for a model with one (the outcome
+      memory's table: [MEMORY_SIZE] in {0, 1}, or
       packed uint32[WORDS]; `memory.update`).
 
   Returns:
@@ -261,9 +263,11 @@ def as_memory(memory):
 class KVCache:
   """Keys/values of a batch of histories (Transformer backbone).
 
-  With `outcome_memory` the cache also carries the memory table after the last token (packed,
-  `memory.pack`), and with it or `copy_edit_head` that token's o and a (the next token's table
-  update and the copy-and-edit head read them); they are None otherwise. `head_context(cache)` gives what `sample_next` / `log_prob` need.
+  A model whose conditioning carries a state (`conditioning.has_state`) also keeps here its
+  table after the last token (packed, `memory.pack`), and one that reads the last token
+  (`conditioning.reads_last_token`) that token's o and a (the next token's table update and
+  the observation head read them); they are None otherwise. `head_context(cache)` gives what
+  `sample_next` / `log_prob` need.
   """
 
   kv: jax.Array  # [B, max_len, num_layers, 2, H, Dh]; entries >= length are unused
@@ -292,10 +296,10 @@ def init_cache(model: WorldModel, batch: int, max_len: int) -> Cache:
   c = model.config
   length = jnp.zeros((batch,), jnp.int32)
   extra = {}
-  if c.outcome_memory or c.copy_edit_head:
+  if conditioning.reads_last_token(c):
     extra = dict(last_obs=jnp.zeros((batch, enc.OBS_DIM), jnp.int32),
                  last_action=jnp.zeros((batch,), jnp.int32))
-  if c.outcome_memory:
+  if conditioning.has_state(c):
     extra["memory"] = jnp.zeros((batch, memory_lib.WORDS), jnp.uint32)
   if c.backbone == "transformer":
     kv = jnp.zeros((batch, max_len) + c.token_kv_shape, jnp.dtype(c.dtype))
@@ -307,22 +311,24 @@ def init_cache(model: WorldModel, batch: int, max_len: int) -> Cache:
 def _next_memory(model: WorldModel, cache: Cache, obs_ids, action):
   """(table after the new token [B, MEMORY_SIZE] or None, the cache's new memory fields)."""
   c = model.config
-  if not c.outcome_memory:
-    return None, (dict(last_obs=obs_ids, last_action=action) if c.copy_edit_head else {})
+  if not conditioning.has_state(c):
+    return None, (dict(last_obs=obs_ids, last_action=action)
+                  if conditioning.reads_last_token(c) else {})
   table = memory_lib.update_ids(cache.memory, cache.last_obs, cache.last_action, obs_ids,
                                cache.length)
   return table, dict(memory=memory_lib.pack(table), last_obs=obs_ids, last_action=action)
 
 
 def head_context(model: WorldModel, cache: Cache) -> dict:
-  """What the heads need besides e_t after `append`: {} unless `copy_edit_head`; then
-  obs (o_t ids [B, 39]) and action (a_t [B]), and with `outcome_memory` memory (the packed
-  table after token t). Pass it as keyword arguments to `sample_next` / `log_prob` (index the
-  batch entry for the unbatched `sample_next`)."""
-  if not model.config.copy_edit_head:
+  """What the heads need besides e_t after `append`: {} unless the observation head reads the
+  token (`conditioning.head_reads_token`); then obs (o_t ids [B, 39]) and action (a_t [B]),
+  and with a conditioning state memory (the packed table after token t). Pass it as keyword
+  arguments to `sample_next` / `log_prob` (index the batch entry for the unbatched
+  `sample_next`)."""
+  if not conditioning.head_reads_token(model.config):
     return {}
   ctx = dict(obs=cache.last_obs, action=cache.last_action)
-  if model.config.outcome_memory:
+  if conditioning.has_state(model.config):
     ctx["memory"] = cache.memory
   return ctx
 
@@ -389,9 +395,9 @@ def prefill(model: WorldModel, params, obs, rewards, actions, max_len: int):
     e, kv = model.apply(params, obs_ids, reward_ids, actions, method=WorldModel.encode)
     kv = jnp.pad(kv, [(0, 0), (0, max_len - t)] + [(0, 0)] * (kv.ndim - 2))
     memory_fields = {}
-    if model.config.outcome_memory or model.config.copy_edit_head:
+    if conditioning.reads_last_token(model.config):
       memory_fields = dict(last_obs=obs_ids[:, -1], last_action=actions[:, -1])
-    if model.config.outcome_memory:
+    if conditioning.has_state(model.config):
       table = memory_lib.sequence_memory(jax.nn.one_hot(obs_ids, enc.MAX_VOCAB), actions)
       memory_fields["memory"] = memory_lib.pack(table[:, -1])
     return e, KVCache(kv=kv.astype(jnp.dtype(model.config.dtype)),
@@ -414,8 +420,8 @@ def sample_next(model: WorldModel, params, key: jax.Array, e_t: jax.Array, num_s
     key: PRNG key.
     e_t: float32[E].
     num_samples: K (static).
-    obs, action, memory: with `copy_edit_head`, o_t's ids [39], a_t [] and (with
-      `outcome_memory`) the table after token t (`head_context`); ignored otherwise.
+    obs, action, memory: for an observation head that reads the token, o_t's ids [39], a_t []
+      and the conditioning's state after token t (`head_context`); ignored otherwise.
 
   Returns:
     next_obs ids int32[K, 39] (dimensions drawn in order, each conditioned on
@@ -429,11 +435,12 @@ def sample_next(model: WorldModel, params, key: jax.Array, e_t: jax.Array, num_s
 
 
 def _head_ids(model, obs, action):
-  if not model.config.copy_edit_head:
+  if not conditioning.head_reads_token(model.config):
     return None, None
   if obs is None or action is None:
-    raise ValueError("ModelConfig.copy_edit_head=True: the observation head needs obs= (o_t) "
-                     "and action= (a_t); see head_context")
+    raise ValueError("this model's observation head reads the last token "
+                     "(conditioning.head_reads_token): it needs obs= (o_t) and action= (a_t); "
+                     "see head_context")
   return as_obs_ids(obs), as_actions(action)
 
 

@@ -14,8 +14,8 @@ e_t and differ in their sampled observation):
 
 * e_t, the backbone's encoding of the history through a_t (the chemistry inferred so far);
 * the one-hot ids of o_{t+1} (the items left and what the stones show);
-* with `ModelConfig.outcome_memory`, the outcome memory after o_{t+1} (what every potion colour
-  is known to do, the transition into o_{t+1} included);
+* with a conditioning state (`conditioning.has_state`), the outcome memory after o_{t+1}
+  (what every potion colour is known to do, the transition into o_{t+1} included);
 * the steps left in the trial after s_{t+1} (one-hot, 1..20).
 
 Output: float32 value in return units (the head's last layer is scaled by `VALUE_SCALE`).

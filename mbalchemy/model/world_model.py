@@ -1,12 +1,13 @@
 """The world model of Pinon et al. 2022 (§2.3, Fig. 3, Table 3) as a Flax module.
 
 Token t is Dense([onehot(o_t) over the 39 padded vocabularies, onehot(r_t),
-onehot(a_t)]) plus sinusoidal positions for the Transformer; plus Dense of the
-items a_t selects with `action_features` (`selection`), and Dense of the outcome
-memory and its reads with `outcome_memory` (`memory`). The backbone turns tokens
-0..t into e_t, from which the heads predict (o_{t+1}, r_{t+1}). The reward and
-the observation are independent given e_t (with `copy_edit_head` the observation
-head also reads o_t, a_t and the memory: `heads.CopyEditInputs`).
+onehot(a_t)]) plus sinusoidal positions for the Transformer. The backbone turns
+tokens 0..t into e_t, from which the heads predict (o_{t+1}, r_{t+1}); the reward
+and the observation are independent given e_t.
+
+The additions that are not in the paper plug in at one place, `conditioning`: its
+module adds terms to the tokens, inputs to the observation head and a state (the
+`state=` / `next_state=` arguments below, None for the paper's model).
 
 All inputs here are ids (see `encoding`); the public functions in `inference`
 also accept values. A token containing an id outside its vocabulary (e.g. -1
@@ -20,7 +21,7 @@ Methods (call with `model.apply(params, ..., method=...)`):
   step      one token against an explicit K/V context (Transformer);
   rnn_step  one token against a recurrent state (GRU backbone);
   obs_logits / reward_logits / sample   the heads on given encodings;
-  sequence_memory / head_inputs   the outcome memory of whole sequences, the head's inputs;
+  sequence_state / head_inputs   the conditioning's state of whole sequences, the head's inputs;
   value / belief / with_values   the value and belief heads (`ModelConfig.value_head`,
             `belief_head`) on given encodings, and the training forward with them.
 """
@@ -33,10 +34,9 @@ import flax.linen as nn
 
 from mbalchemy import prng
 from mbalchemy.model import encoding as enc
-from mbalchemy.model import memory as memory_lib
-from mbalchemy.model import selection
+from mbalchemy.model.conditioning import Conditioning
 from mbalchemy.model.config import ModelConfig
-from mbalchemy.model.heads import CopyEditInputs, ObsHead, RewardHead
+from mbalchemy.model.heads import ObsHead, RewardHead
 from mbalchemy.model.gru import GRULayer
 from mbalchemy.model.layers import LN_EPSILON, Dropout, TransformerLayer, sinusoidal_positions
 from mbalchemy.model.belief import BeliefHead
@@ -57,12 +57,9 @@ class WorldModel(nn.Module):
     dtype = jnp.dtype(c.dtype)
     self.token_embed = nn.Dense(c.embed_dim, dtype=dtype)
     self.input_drop = Dropout(c.dropout_rate)
-    if c.action_features:
-      self.select_embed = nn.Dense(c.embed_dim, use_bias=False, dtype=dtype)
-    if c.outcome_memory:
-      self.memory_embed = nn.Dense(c.embed_dim, use_bias=False, dtype=dtype)
-    if c.copy_edit_head:
-      self.copy_edit = CopyEditInputs(c)
+    # The additions' layers keep their place at the top of the parameters (share_scope).
+    self.conditioning = Conditioning(c)
+    nn.share_scope(self, self.conditioning)
     if c.backbone == "transformer":
       self.layers = [TransformerLayer(c) for _ in range(c.num_layers)]
       if c.layer_norm == "pre":
@@ -79,16 +76,16 @@ class WorldModel(nn.Module):
   # -- inputs -------------------------------------------------------------------------------
 
   def embed(self, obs_ids: jax.Array, reward_ids: jax.Array, actions: jax.Array,
-            memory=None) -> jax.Array:
-    """Token embeddings without positions: Dense of the concatenated one-hots.
+            state=None) -> jax.Array:
+    """Token embeddings without positions: Dense of the concatenated one-hots, plus the
+    conditioning's terms (`Conditioning.add_to_tokens`).
 
     Args:
-      obs_ids: int[..., 39] ids of o_t (int[..., T, 39] with `outcome_memory` and no
-        `memory`).
+      obs_ids: int[..., 39] ids of o_t (whole sequences int[..., T, 39] for a state-carrying
+        conditioning and no `state`).
       reward_ids: int[...] ids of r_t.
       actions: int[...] a_t in [0, 40).
-      memory: with `outcome_memory`, the table after token t [..., MEMORY_SIZE]; None computes
-        it from whole sequences (`memory.sequence_memory`).
+      state: the conditioning's state after token t, or None (computed from whole sequences).
 
     Returns:
       [..., E] tokens (finite even for out-of-range ids; see `token_valid`).
@@ -101,15 +98,7 @@ class WorldModel(nn.Module):
         jax.nn.one_hot(reward_ids, enc.NUM_REWARDS, dtype=dtype),
         jax.nn.one_hot(actions, enc.NUM_ACTIONS, dtype=dtype),
     ], axis=-1)  # [..., 39 * V + 5 + 40]
-    x = self.token_embed(onehot)
-    if c.action_features:
-      x = x + self.select_embed(selection.action_features(obs_onehot, actions))
-    if c.outcome_memory:
-      if memory is None:
-        memory = memory_lib.sequence_memory(obs_onehot, actions)
-      features, _ = memory_lib.token_features(memory.astype(dtype), obs_onehot, actions)
-      x = x + self.memory_embed(features)
-    return x
+    return self.conditioning.add_to_tokens(self.token_embed(onehot), obs_onehot, actions, state)
 
   @staticmethod
   def token_valid(obs_ids: jax.Array, reward_ids: jax.Array, actions: jax.Array) -> jax.Array:
@@ -156,44 +145,30 @@ class WorldModel(nn.Module):
         x = self.input_drop(x, deterministic=deterministic)
     return x.astype(jnp.float32), None
 
-  def sequence_memory(self, obs_ids, actions):
-    """The outcome memory after each token, [B, T, MEMORY_SIZE] (None without the switch)."""
-    if not self.config.outcome_memory:
-      return None
-    return memory_lib.sequence_memory(jax.nn.one_hot(obs_ids, enc.MAX_VOCAB), actions)
+  def sequence_state(self, obs_ids, actions):
+    """The conditioning's state after each token, [B, T, ...] (None for the paper's model)."""
+    return self.conditioning.sequence_state(obs_ids, actions)
 
-  def head_inputs(self, obs_ids, actions, memory=None) -> dict:
-    """Keyword arguments of the observation head from o_t, a_t and the memory ({} without
-    `copy_edit_head`): `extra`, the per-dimension GRU inputs [..., 39, 3 G], and with
-    `outcome_memory` `indicators`, the indicator table [..., 27, 4] (`ObsHead`)."""
-    c = self.config
-    if not c.copy_edit_head:
-      return {}
-    obs_onehot = jax.nn.one_hot(obs_ids, enc.MAX_VOCAB)
-    if not c.outcome_memory:
-      return dict(extra=self.copy_edit(obs_onehot, actions))
-    if memory is None:
-      raise ValueError("ModelConfig.outcome_memory=True: the head needs the memory table")
-    memory = memory.astype(jnp.float32)
-    exact = memory_lib.exact_outcome(memory, obs_onehot, actions)
-    return dict(extra=self.copy_edit(obs_onehot, actions, exact),
-                indicators=memory_lib.indicator_table(memory))
+  def head_inputs(self, obs_ids, actions, state=None) -> dict:
+    """Keyword arguments of the observation head besides e_t ({} for the paper's model;
+    `Conditioning.head_inputs`)."""
+    return self.conditioning.head_inputs(obs_ids, actions, state)
 
-  def encode(self, obs_ids, reward_ids, actions, deterministic: bool = True, memory=None):
+  def encode(self, obs_ids, reward_ids, actions, deterministic: bool = True, state=None):
     """ids [B, T, 39], [B, T], [B, T] -> (e [B, T, E], kv or None); see `backbone`.
 
     A token with an out-of-range id makes e and kv NaN from that token on
     (poisoning the outputs rather than the input keeps earlier, valid tokens
     finite: masked attention would otherwise multiply NaN values by 0).
     """
-    e, kv = self.backbone(self.embed(obs_ids, reward_ids, actions, memory), deterministic)
+    e, kv = self.backbone(self.embed(obs_ids, reward_ids, actions, state), deterministic)
     bad = jnp.cumsum(~self.token_valid(obs_ids, reward_ids, actions), axis=-1) > 0  # [B, T]
     e = jnp.where(bad[..., None], jnp.nan, e)
     if kv is not None:
       kv = jnp.where(bad.reshape(bad.shape + (1,) * (kv.ndim - 2)), jnp.nan, kv)
     return e, kv
 
-  def step(self, obs_ids, reward_id, action, context_kv, context_mask, position, memory=None):
+  def step(self, obs_ids, reward_id, action, context_kv, context_mask, position, state=None):
     """One token of the Transformer against an explicit per-layer K/V context.
 
     Args:
@@ -205,8 +180,8 @@ class WorldModel(nn.Module):
       context_mask: bool[L], True where context_kv holds a real token.
       position: int[] absolute position t of this token (= number of real
         tokens before it in its sequence).
-      memory: with `outcome_memory`, float[MEMORY_SIZE] the table after this token
-        (`memory.update`); ignored otherwise.
+      state: the conditioning's state after this token (for the outcome memory, its table
+        float[MEMORY_SIZE], `memory.update`); None for a model without one.
 
     Returns:
       e_t: float32[E].
@@ -222,18 +197,13 @@ class WorldModel(nn.Module):
           "the GRU backbone steps a recurrent state with rnn_step / append instead.")
     return self._step_token(obs_ids, reward_id, action, position,
                             lambda i, layer, x: layer.step(x, context_kv[:, i], context_mask),
-                            memory)
+                            state)
 
-  def _check_memory(self, memory):
-    if self.config.outcome_memory and memory is None:
-      raise ValueError("ModelConfig.outcome_memory=True: a single-token step needs the memory "
-                       "table after the token (mbalchemy.model.memory.update)")
-
-  def _step_token(self, obs_ids, reward_id, action, position, layer_step, memory=None):
+  def _step_token(self, obs_ids, reward_id, action, position, layer_step, state=None):
     """Shared body of `step` / `step_split`; layer_step(i, layer, x) -> (x, kv)."""
     c = self.config
-    self._check_memory(memory)
-    x = self.embed(obs_ids, reward_id, action, memory)
+    self.conditioning.check_step_state(state)
+    x = self.embed(obs_ids, reward_id, action, state)
     x = x + self._positions(position).astype(x.dtype)
     token_kv = []
     for i, layer in enumerate(self.layers):
@@ -246,7 +216,7 @@ class WorldModel(nn.Module):
     return e, jnp.where(valid, jnp.stack(token_kv, axis=0), jnp.nan)
 
   def step_split(self, obs_ids, reward_id, action, root_keys, root_values, root_mask,
-                 ancestor_kv, ancestor_mask, position, memory=None):
+                 ancestor_kv, ancestor_mask, position, state=None):
     """`step` with a two-part context: a head-major root plus token-major ancestors.
 
     The tree search's layout (`mbalchemy.search.models.learned`): the real history's
@@ -258,7 +228,7 @@ class WorldModel(nn.Module):
       root_mask: bool[L], valid root entries.
       ancestor_kv: [N, num_layers, 2, H, Dh] ancestors' keys/values.
       ancestor_mask: bool[N], valid ancestors.
-      memory: as in `step`.
+      state: as in `step`.
 
     Returns:
       e_t float32[E] and token_kv [num_layers, 2, H, Dh], as in `step`.
@@ -269,14 +239,15 @@ class WorldModel(nn.Module):
     return self._step_token(
         obs_ids, reward_id, action, position,
         lambda i, layer, x: layer.step_split(x, root_keys[i], root_values[i], root_mask,
-                                             ancestor_kv[:, i], ancestor_mask), memory)
+                                             ancestor_kv[:, i], ancestor_mask), state)
 
-  def rnn_step(self, obs_ids, reward_id, action, state, memory=None):
-    """One token of the GRU backbone: state [rnn_layers, rnn_dim] -> (e_t [E], state)."""
+  def rnn_step(self, obs_ids, reward_id, action, state, conditioning_state=None):
+    """One token of the GRU backbone: state [rnn_layers, rnn_dim] -> (e_t [E], state);
+    conditioning_state as `step`'s state."""
     if self.config.backbone != "gru":
       raise NotImplementedError("rnn_step needs the GRU backbone; use step for the Transformer")
-    self._check_memory(memory)
-    x = self.embed(obs_ids, reward_id, action, memory)
+    self.conditioning.check_step_state(conditioning_state)
+    x = self.embed(obs_ids, reward_id, action, conditioning_state)
     x = x + jnp.where(self.token_valid(obs_ids, reward_id, action), 0.0, jnp.nan).astype(x.dtype)
     new = []
     for i, layer in enumerate(self.rnn):
@@ -287,55 +258,39 @@ class WorldModel(nn.Module):
   # -- heads --------------------------------------------------------------------------------
 
   def obs_logits(self, e: jax.Array, next_obs_ids: jax.Array, obs_ids=None, actions=None,
-                 memory=None) -> jax.Array:
+                 state=None) -> jax.Array:
     """e [..., E], ids of o_{t+1} [..., 39] -> teacher-forced logits float32[..., 39, V].
 
-    With `copy_edit_head` the head also needs o_t's ids, a_t and (with `outcome_memory`) the
-    memory after token t, with e's leading shape.
+    A conditioning whose head reads the token (`conditioning.head_reads_token`) also needs
+    o_t's ids, a_t and its state after token t, with e's leading shape.
     """
-    return self.obs_head(e, next_obs_ids, **self._head_extra(obs_ids, actions, memory))
+    return self.obs_head(e, next_obs_ids, **self.head_inputs(obs_ids, actions, state))
 
-  def _head_extra(self, obs_ids, actions, memory):
-    if not self.config.copy_edit_head:
-      return {}
-    if obs_ids is None or actions is None:
-      raise ValueError("ModelConfig.copy_edit_head=True: the observation head needs o_t's ids "
-                       "and a_t (obs_ids=, actions=)")
-    return self.head_inputs(obs_ids, actions, memory)
-
-  def value(self, e: jax.Array, next_obs_ids: jax.Array, next_memory, position) -> jax.Array:
+  def value(self, e: jax.Array, next_obs_ids: jax.Array, next_state, position) -> jax.Array:
     """The value head (`mbalchemy.model.value`): float32[...] the estimated revealed value of
-    the state after token t, from e_t [..., E], the ids of o_{t+1} [..., 39], with
-    `outcome_memory` the table after o_{t+1} [..., MEMORY_SIZE] (else None) and t + 1."""
+    the state after token t, from e_t [..., E], the ids of o_{t+1} [..., 39], the
+    conditioning's state after o_{t+1} (None without one) and t + 1."""
     if not self.config.value_head:
       raise ValueError("WorldModel.value needs ModelConfig.value_head=True")
-    return self.value_head(e, next_obs_ids, self._next_memory(next_memory), position)
+    return self.value_head(e, next_obs_ids, self.conditioning.heads_state(next_state), position)
 
-  def belief(self, e: jax.Array, next_obs_ids: jax.Array, next_memory, position):
+  def belief(self, e: jax.Array, next_obs_ids: jax.Array, next_state, position):
     """The belief head (`mbalchemy.model.belief`): `Factors` of logits, the learned posterior
     over the chemistry after o_{t+1}; inputs as `value`'s."""
     if not self.config.belief_head:
       raise ValueError("WorldModel.belief needs ModelConfig.belief_head=True")
-    return self.belief_head(e, next_obs_ids, self._next_memory(next_memory), position)
-
-  def _next_memory(self, next_memory):
-    if not self.config.outcome_memory:
-      return None
-    if next_memory is None:
-      raise ValueError("ModelConfig.outcome_memory=True: the value and belief heads need the "
-                       "memory table after o_{t+1}")
-    return next_memory
+    return self.belief_head(e, next_obs_ids, self.conditioning.heads_state(next_state), position)
 
   def reward_logits(self, e: jax.Array) -> jax.Array:
     """e [..., E] -> logits of r_{t+1}, float32[..., 5]."""
     return self.reward_head(e)
 
   def sample(self, e: jax.Array, key: jax.Array, num_samples: int, obs_ids=None, action=None,
-             memory=None):
+             state=None):
     """e [E] -> K draws of (o_{t+1} ids int32[K, 39], r_{t+1} ids int32[K]).
 
-    With `copy_edit_head`: obs_ids int[39] of o_t, action int[] a_t and (with
-    `outcome_memory`) the memory after token t are needed too.
+    obs_ids int[39] of o_t, action int[] a_t and the conditioning's state after token t: as
+    in `obs_logits`.
 
     Randomness: `key` seeds the counter-based hash of `mbalchemy.prng` (no
     threefry call), one uniform per drawn category.
@@ -343,7 +298,7 @@ class WorldModel(nn.Module):
     # One hashed uniform per draw (`mbalchemy.prng`): columns 0..38 the observation
     # dimensions, column 39 the reward.
     u = prng.uniforms(key, (num_samples, enc.OBS_DIM + 1))
-    obs = self.obs_head.sample(e, u[:, :enc.OBS_DIM], **self._head_extra(obs_ids, action, memory))
+    obs = self.obs_head.sample(e, u[:, :enc.OBS_DIM], **self.head_inputs(obs_ids, action, state))
     rew = prng.categorical(jnp.broadcast_to(self.reward_head(e), (num_samples, enc.NUM_REWARDS)),
                            u[:, enc.OBS_DIM])
     return obs, rew
@@ -362,9 +317,9 @@ class WorldModel(nn.Module):
       obs_logits: float32[B, T, 39, V] (-inf on padded categories).
       reward_logits: float32[B, T, 5].
     """
-    memory = self.sequence_memory(obs_ids, actions)
-    e, _ = self.encode(obs_ids, reward_ids, actions, deterministic, memory)
-    head = self.head_inputs(obs_ids, actions, memory)
+    state = self.sequence_state(obs_ids, actions)
+    e, _ = self.encode(obs_ids, reward_ids, actions, deterministic, state)
+    head = self.head_inputs(obs_ids, actions, state)
     return self.obs_head(e, next_obs_ids, **head), self.reward_head(e)
 
   def with_values(self, obs_ids, reward_ids, actions, next_obs_ids, deterministic: bool = True,
@@ -381,20 +336,15 @@ class WorldModel(nn.Module):
       estimates the revealed value of s_{t+1}, `mbalchemy.model.value`) and "belief", the
       `belief.Factors` of logits [B, T, size] after o_{t+1}, for the heads the model has.
     """
-    memory = next_memory = None
-    if self.config.outcome_memory:  # Tables after o_0..o_T; a_T (never used) padded.
-      all_obs = jnp.concatenate([obs_ids, next_obs_ids[..., -1:, :]], axis=-2)
-      all_actions = jnp.concatenate([actions, jnp.zeros_like(actions[..., :1])], axis=-1)
-      tables = self.sequence_memory(all_obs, all_actions)
-      memory, next_memory = tables[..., :-1, :], tables[..., 1:, :]
-    e, _ = self.encode(obs_ids, reward_ids, actions, deterministic, memory)
-    head = self.head_inputs(obs_ids, actions, memory)
+    state, next_state = self.conditioning.sequence_states(obs_ids, actions, next_obs_ids)
+    e, _ = self.encode(obs_ids, reward_ids, actions, deterministic, state)
+    head = self.head_inputs(obs_ids, actions, state)
     obs_logits, reward_logits = self.obs_head(e, next_obs_ids, **head), self.reward_head(e)
     head_e = jax.lax.stop_gradient(e) if detach_values else e
     position = jnp.arange(1, obs_ids.shape[-2] + 1)
     heads = {}
     if self.config.value_head:
-      heads["value"] = self.value(head_e, next_obs_ids, next_memory, position)
+      heads["value"] = self.value(head_e, next_obs_ids, next_state, position)
     if self.config.belief_head:
-      heads["belief"] = self.belief(head_e, next_obs_ids, next_memory, position)
+      heads["belief"] = self.belief(head_e, next_obs_ids, next_state, position)
     return obs_logits, reward_logits, heads

@@ -42,6 +42,7 @@ import jax.numpy as jnp
 from mbalchemy.env import constants
 from mbalchemy.env import optimum
 from mbalchemy.model import belief as belief_lib
+from mbalchemy.model import conditioning
 from mbalchemy.model import encoding as enc
 from mbalchemy.model import inference
 from mbalchemy.model import memory as memory_lib
@@ -64,8 +65,8 @@ class Token(NamedTuple):
   Attributes:
     obs: int8 `[..., 39]` per-dimension observation ids (`encoding`).
     reward: int8 `[...]` reward id.
-    memory: with `ModelConfig.outcome_memory`, the packed outcome memory after the history's
-      last observation (`mbalchemy.model.memory`, uint32 `[..., WORDS]`); None otherwise.
+    memory: for a model whose conditioning has a state (`conditioning.has_state`), the packed
+      outcome memory after the history's last observation (`mbalchemy.model.memory`, uint32 `[..., WORDS]`); None otherwise.
   """
   obs: chex.Array  # [..., 39] int8
   reward: chex.Array  # [...] int8
@@ -125,7 +126,7 @@ def tree_step(net: WorldModel, params, obs, reward, action, root: RootContext, a
     ancestor_kv: `[N, num_layers, 2, H, Dh]` KVs of the node's ancestors (N >= 1).
     ancestor_mask: bool `[N]`, the real ancestors.
     depth: int `[]`, the number of real ancestors.
-    memory: with `outcome_memory`, the table after this token (packed or not).
+    memory: with a conditioning state, the table after this token (packed or not).
 
   Returns:
     e float32 `[E]`, token_kv `[num_layers, 2, H, Dh]`; NaN if an id is invalid.
@@ -158,7 +159,7 @@ def append_token(net: WorldModel, params, root: RootContext, obs, reward, action
     net, params: the world model.
     root: unbatched `RootContext`.
     obs: int `[39]` ids; reward: int `[]` id; action: int `[]`.
-    memory: with `outcome_memory`, the table after this token (packed or not).
+    memory: with a conditioning state, the table after this token (packed or not).
 
   Returns:
     The context with one more token. A full context (length == L) is left
@@ -210,9 +211,9 @@ def learned_root(context, obs, reward, memory=None) -> protocol.Root:
       `root_context`), holding tokens 0..t-1 of each history.
     obs: `[B, 39]` o_t, values (float) or ids (int).
     reward: `[B]` r_t (0 at t = 0), values (float) or ids (int).
-    memory: with `outcome_memory`, the tables after o_t, `[B, MEMORY_SIZE]` or packed
+    memory: with a conditioning state, the tables after o_t, `[B, MEMORY_SIZE]` or packed
       uint32 `[B, WORDS]` (`mbalchemy.model.memory.update` on the cache's last token). When
-      `context` is a `KVCache` that carries a memory (a model with `outcome_memory`), None
+      `context` is a `KVCache` that carries a memory (a model with a conditioning state), None
       computes it from the cache and o_t.
 
   Returns:
@@ -296,13 +297,14 @@ def learned_model(net: WorldModel, episode_length: int = constants.EPISODE_LENGT
     del params, context
     return jnp.zeros(kv_shape, kv_dtype)
 
-  use_memory = net.config.outcome_memory
+  use_memory = conditioning.has_state(net.config)
 
   def expand(params, key, context: RootContext, node: protocol.NodeView, action,
              num_samples: int) -> protocol.Expansion:
     if use_memory and node.payload.memory is None:
-      raise ValueError("learned_model: net.config.outcome_memory=True needs roots with the "
-                       "memory table (learned_root(..., memory=...))")
+      raise ValueError("learned_model: this model's conditioning carries the outcome memory "
+                       "(conditioning.has_state), so its roots need the memory table "
+                       "(learned_root(..., memory=...))")
     table = memory_lib.unpack(node.payload.memory) if use_memory else None
     e, token_kv = tree_step(net, params, node.payload.obs, node.payload.reward, action, context,
                             node.ancestor_chance, node.ancestor_mask, node.depth, table)
