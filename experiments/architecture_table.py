@@ -8,7 +8,9 @@ Each row of `configs/architecture.py` (the `cpu_icl` preset with a few fields ch
 in <runs_dir>/steps_<num_steps>/<row> (resumed from its last checkpoint when the directory
 exists: a session can end mid-run), then evaluated on the first --episodes held-out episodes
 (the same for every row). Its config.json, metrics.jsonl and evaluation go to
-<output_dir>/steps_<num_steps>/<row>/ (small: no checkpoint). The `cpu_icl` row at the preset's
+<output_dir>/steps_<num_steps>/<row>/ (small: no checkpoint); a row found there, evaluated
+for the same config, steps and episodes, is finished and read back (its run directory may be
+gone). The `cpu_icl` row at the preset's
 6,000 steps is the committed `artifacts/cpu_world_model_icl`, reused instead of retrained (its
 saved config equals the row's).
 
@@ -83,11 +85,32 @@ def committed_run(config: ml_collections.ConfigDict) -> str | None:
       and same(saved.data, config.data) else None
 
 
+def finished_row(config: ml_collections.ConfigDict, out_dir: str, episodes: int) -> dict | None:
+  """The evaluation in `out_dir` if it is of a run of `config` (its copied config.json) at the
+  config's step count on `episodes` episodes; else None. The run's own directory is not needed:
+  checkpoints are not committed, so a row finished on another machine or before a restart is
+  read, not retrained."""
+  paths = [os.path.join(out_dir, name) for name in ("eval.json", train.loop.CONFIG_FILE)]
+  if not all(os.path.isfile(p) for p in paths):
+    return None
+  result, saved = (train.loop.read_json_file(p, what) for p, what in
+                   zip(paths, ("the row's evaluation", "the row's config")))
+  saved = ml_collections.ConfigDict(train.upgrade_saved_config(saved))
+  same = all(saved[k].to_dict() == config[k].to_dict() for k in ("model", "train", "data"))
+  if same and (result.get("step"), result.get("episodes")) == (config.train.num_steps, episodes):
+    return result
+  return None
+
+
 def run_row(row: str) -> dict:
   """Trains (or resumes, or reuses) one row and evaluates it; returns its evaluation."""
   config = architecture.get_config(row, _NUM_STEPS.value)
   out_dir = os.path.join(table_dir(), row)
   os.makedirs(out_dir, exist_ok=True)
+  result = finished_row(config, out_dir, _EPISODES.value)
+  if result is not None:
+    logging.info("row %s: finished earlier (%s)", row, out_dir)
+    return result
   eval_path = os.path.join(out_dir, "eval.json")
   workdir = committed_run(config) or row_dir(row)
   if workdir == row_dir(row):
@@ -96,12 +119,6 @@ def run_row(row: str) -> dict:
   net, params, step = train.restore_params(workdir)
   if step != _NUM_STEPS.value:
     raise app.UsageError(f"row {row}: {workdir} holds step {step}, expected {_NUM_STEPS.value}")
-  if os.path.isfile(eval_path):
-    with open(eval_path) as f:
-      result = json.load(f)
-    if (result.get("step"), result.get("episodes"), result.get("workdir")) == (
-        step, _EPISODES.value, workdir):
-      return result
   spec = train.build(config)[2]
   result = {"row": row, "workdir": workdir, "step": step, "episodes": _EPISODES.value,
             **train.evaluate(net, params, spec, _EPISODES.value)}

@@ -46,6 +46,24 @@ def test_the_cpu_icl_row_at_6000_steps_is_the_committed_run(table, monkeypatch):
   assert table.committed_run(architecture.get_config("no_memory", 6000)) is None
 
 
+def test_a_committed_row_is_finished_without_its_run_directory(table, monkeypatch):
+  """The rows in docs/architecture are read back for their own config, steps and episodes (the
+  run directories under runs/ are not committed), and only for those."""
+  monkeypatch.chdir(ROOT)
+  folder = os.path.join("docs", "architecture", "steps_6000")
+  rows = [r for r in architecture.ROWS if os.path.isfile(os.path.join(folder, r, "eval.json"))]
+  assert {"cpu_icl", "no_memory"} <= set(rows)
+  for row in rows:
+    config, out_dir = architecture.get_config(row, 6000), os.path.join(folder, row)
+    result = table.finished_row(config, out_dir, 200)
+    assert result is not None and result["row"] == row and result["step"] == 6000
+    assert table.finished_row(config, out_dir, 100) is None  # other episodes
+    assert table.finished_row(architecture.get_config(row, 3000), out_dir, 200) is None
+  other = "no_memory" if rows[0] != "no_memory" else "cpu_icl"
+  assert table.finished_row(architecture.get_config(other, 6000),
+                            os.path.join(folder, rows[0]), 200) is None  # another row's config
+
+
 def _evaluation(total, chemistry_by_trial):
   """An evaluation whose per-trial chemistry part (nats per predicted step) is given."""
   trial = train.trial_of_prediction()
