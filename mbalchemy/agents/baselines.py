@@ -6,8 +6,8 @@ import jax
 import jax.numpy as jnp
 
 from mbalchemy.agents.base import Policy
-from mbalchemy.env import constants as C
 from mbalchemy.env.alchemy import split_observation
+from mbalchemy.env.plans import stone_action
 
 _EMPTY = ()
 
@@ -24,12 +24,6 @@ def _uniform_act(params, key, agent_state, obs, reward, t, env_state, env_params
 
 uniform_random = Policy(name="uniform_random", init=_no_state, act=_uniform_act)
 """Uniform over all actions (how the paper's training data is generated)."""
-
-
-def stone_action(stone, potion, env_params):
-  """Action index putting stone slot `stone` into potion slot `potion` (-1: cauldron)."""
-  offset = int(env_params.end_trial_action)
-  return offset + 1 + C.ACTIONS_PER_STONE * stone + 1 + potion
 
 
 def _heuristic_act(params, key, agent_state, obs, reward, t, env_state, env_params):

@@ -218,17 +218,30 @@ def trial_value(state, discount: float, options: int | None = SEARCH_OPTIONS) ->
   """
   alloc = allocate(state.chemistry, state.stones, state.potions, state.stone_exists,
                    state.potion_exists, options)
-  steps_left = (state.t // C.STEPS_PER_TRIAL + 1) * C.STEPS_PER_TRIAL - state.t
+  left = steps_left(state.t)
   dips = jnp.sum(jnp.asarray(PATH_TYPES)[state.stones, alloc.paths] >= 0)
-  order = jnp.arange(C.NUM_STONES)
+  planned = cash_in_return(alloc.final_value, dips, left, discount)
+  fits = dips + jnp.sum(alloc.final_value > 0) <= left
+  now = present_stone_rewards(state)
+  return jnp.maximum(jnp.where(fits, planned, 0.0),
+                     cash_in_return(now, 0, left, discount)).astype(jnp.float32)
 
-  def cashed(rewards, first_step):
-    rewards = -jnp.sort(-jnp.maximum(rewards, 0.0))
-    at = first_step + order
-    return jnp.sum(jnp.where((at < steps_left) & (rewards > 0),
-                             discount ** at.astype(jnp.float32) * rewards, 0.0))
 
-  planned = cashed(alloc.final_value, dips)
-  fits = dips + jnp.sum(alloc.final_value > 0) <= steps_left
-  now = jnp.where(state.stone_exists, jnp.asarray(C.VERTEX_REWARD, jnp.float32)[state.stones], 0.0)
-  return jnp.maximum(jnp.where(fits, planned, 0.0), cashed(now, 0)).astype(jnp.float32)
+def steps_left(t) -> chex.Array:
+  """int32 []: the steps of the trial that remain at step t (20 at a trial's first step)."""
+  return (t // C.STEPS_PER_TRIAL + 1) * C.STEPS_PER_TRIAL - t
+
+
+def present_stone_rewards(state) -> chex.Array:
+  """float32 [3]: the reward each present stone would give in the cauldron now (0 if used)."""
+  return jnp.where(state.stone_exists, jnp.asarray(C.VERTEX_REWARD, jnp.float32)[state.stones],
+                   0.0)
+
+
+def cash_in_return(rewards, first_step, steps_left_, discount: float) -> chex.Array:
+  """float32 []: the discounted return of cashing the positive `rewards` [3], best first, one
+  a step from `first_step` on (steps counted from now), those that fit in `steps_left_`."""
+  rewards = -jnp.sort(-jnp.maximum(rewards, 0.0))
+  at = first_step + jnp.arange(C.NUM_STONES)
+  return jnp.sum(jnp.where((at < steps_left_) & (rewards > 0),
+                           discount ** at.astype(jnp.float32) * rewards, 0.0))
