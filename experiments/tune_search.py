@@ -66,7 +66,8 @@ def suggest(trial, tune, base: SearchConfig, model: str = "bayes") -> SearchConf
     values["temperature"] = trial.suggest_float("temperature", 0.02, 2.0, log=True)
   for name, choices in (("horizon", SearchConfig.HORIZONS),
                         ("leaf_value", [v for v in SearchConfig.LEAF_VALUES
-                                        if v != ("revealed" if model == "learned" else "learned")]),
+                                        if v not in (("revealed", "open_loop") if model == "learned"
+                                                     else ("learned",))]),
                         ("root_selection", SearchConfig.ROOT_SELECTIONS),
                         ("backup", SearchConfig.BACKUPS),
                         ("played_action", SearchConfig.PLAYED_ACTIONS)):
