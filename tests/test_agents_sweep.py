@@ -18,6 +18,40 @@ def _settings(seed=0):
       search_config=search.SearchConfig())
 
 
+def _grown(first, **kw):
+  return {**_settings(), "first": first, **kw}
+
+
+def test_first_may_grow_only_over_full_chunks_of_the_evaluation_set(tmp_path):
+  """`first` may grow when every saved chunk is full (8 of batch 4, to 12 or to all), not from
+  a partial last chunk (6 of batch 4), not down, not with another batch, not off the
+  evaluation set (its episodes depend on their count)."""
+  for grown in (12, None):
+    d = str(tmp_path / f"ok{grown}")
+    sweep.check_settings(d, _grown(8))
+    sweep.check_settings(d, _grown(grown))
+    assert json.loads(open(os.path.join(d, sweep.SETTINGS_FILE)).read())["first"] == grown
+  cases = {"partial": (_grown(6), _grown(12)), "down": (_grown(8), _grown(4)),
+           "batch": (_grown(8), _grown(12, batch=2)),
+           "seeded": (_grown(8, evaluation_set=False), _grown(12, evaluation_set=False))}
+  for name, (saved, requested) in cases.items():
+    d = str(tmp_path / name)
+    sweep.check_settings(d, saved)
+    with pytest.raises(ValueError, match="other settings"):
+      sweep.check_settings(d, requested)
+
+
+@pytest.mark.slow
+def test_a_sweep_grown_to_more_episodes_equals_one_run_on_them(tmp_path):
+  rows = evaluation.baseline_rows()
+  whole = evaluation.run(str(tmp_path / "whole"), _settings(), rows, progress=False)
+  evaluation.run(str(tmp_path / "grown"), _grown(8), rows, progress=False)
+  grown = evaluation.run(str(tmp_path / "grown"), _settings(), rows, progress=False)
+  for name in whole:
+    np.testing.assert_array_equal(grown[name]["trial_returns"], whole[name]["trial_returns"])
+    assert grown[name]["n"] == 12
+
+
 @pytest.mark.slow
 def test_resume_equals_uninterrupted_and_mismatch_is_an_error(tmp_path):
   rows = evaluation.baseline_rows()

@@ -100,6 +100,19 @@ def episodes_from_settings(settings: dict):
 
 # Settings a sweep may grow: more planner budgets are more rows on the same episodes.
 GROWING = ("expansions",)
+
+
+def first_grows(saved: dict, settings: dict) -> bool:
+  """Whether `settings` continue `saved` on more of the evaluation set's first episodes: the
+  saved chunks are then the new sweep's first ones, which holds when every saved chunk is full
+  (the saved count a multiple of the batch; the batch itself must not change). None is all
+  1,000 episodes."""
+  old, new, batch = saved.get("first"), settings.get("first"), settings.get("batch")
+  if not (saved.get("evaluation_set") and settings.get("evaluation_set")):
+    return False
+  if not isinstance(old, int) or not isinstance(batch, int) or saved.get("batch") != batch:
+    return False
+  return old % batch == 0 and (new is None or (isinstance(new, int) and new > old))
 # Labels saved beside the settings that do not define the results (the search preset's name:
 # two presets with the same values are the same sweep); the first run's label is kept.
 LABELS = ("search_preset",)
@@ -164,7 +177,8 @@ def check_settings(output_dir: str, settings: dict) -> None:
   holds other settings (an older version's are upgraded first: `upgrade_settings`).
 
   The `GROWING` lists may grow (a sweep continued with more budgets): the saved ones must be
-  part of the requested ones, which are then saved.
+  part of the requested ones, which are then saved. So may `first`, on the evaluation set,
+  when every saved chunk is full (`first_grows`).
   """
   os.makedirs(output_dir, exist_ok=True)
   path = os.path.join(output_dir, SETTINGS_FILE)
@@ -178,7 +192,8 @@ def check_settings(output_dir: str, settings: dict) -> None:
     grows = lambda k: (k in GROWING and isinstance(saved.get(k), list)
                        and isinstance(settings.get(k), list) and set(saved[k]) <= set(settings[k]))
     diff = {k: (saved.get(k), settings.get(k)) for k in set(saved) | set(settings)
-            if saved.get(k) != settings.get(k) and not grows(k) and k not in LABELS}
+            if saved.get(k) != settings.get(k) and not grows(k) and k not in LABELS
+            and not (k == "first" and first_grows(saved, settings))}
     if diff:
       raise ValueError(f"{output_dir} holds a sweep with other settings (saved, requested): {diff}; "
                        "use another --output_dir or the same settings")
