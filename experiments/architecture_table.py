@@ -185,12 +185,9 @@ def plot(rows: dict, references: dict, output_dir: str) -> None:
   for name, r in list(rows.items()) + list(references.items()):
     style = "k--" if "floor" in name else "o-"
     ax.plot(trials, per_trial_chemistry(r), style, label=f"{name} ({r['total']:.3f})")
-  ax.set(xlabel="trial", ylabel="chemistry part, nats per predicted step", yscale="log",
-         title="the chemistry part per trial (total in the legend)")
-  ax.grid(alpha=0.3)
-  ax.legend(fontsize=7)
-  fig.tight_layout()
-  fig.savefig(os.path.join(output_dir, "by_trial.png"), dpi=120)
+  _save(fig, ax, os.path.join(output_dir, "by_trial.png"), xlabel="trial",
+        ylabel="chemistry part, nats per predicted step",
+        title="the chemistry part per trial (total in the legend)")
   fig, ax = plt.subplots(figsize=(7, 4))
   for name in rows:
     records = train.read_metrics(os.path.join(output_dir, name)) if os.path.isfile(
@@ -198,13 +195,18 @@ def plot(rows: dict, references: dict, output_dir: str) -> None:
     val = [(m["step"], m["total"]) for m in records if m.get("split") == "validation"]
     if val:
       ax.plot(*zip(*val), "o-", label=name)
-  ax.set(xlabel="training step", ylabel="validation entropy, nats per step", yscale="log",
-         title="validation entropy during training")
+  _save(fig, ax, os.path.join(output_dir, "curves.png"), xlabel="training step",
+        ylabel="validation entropy, nats per step", title="validation entropy during training")
+  plt.close("all")
+
+
+def _save(fig, ax, path: str, **labels) -> None:
+  """One log-scale plot of the table's, labelled, with a grid and a legend, to `path`."""
+  ax.set(yscale="log", **labels)
   ax.grid(alpha=0.3)
   ax.legend(fontsize=7)
   fig.tight_layout()
-  fig.savefig(os.path.join(output_dir, "curves.png"), dpi=120)
-  plt.close("all")
+  fig.savefig(path, dpi=120)
 
 
 def report(output_dir: str) -> str:

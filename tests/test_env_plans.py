@@ -10,21 +10,10 @@ import numpy as np
 from mbalchemy import env as aenv
 from mbalchemy.env import constants as C
 from mbalchemy.env import evaluation_set, optimum, plans
+from tests.test_env_optimum import _hand_state  # the same hand-made state (best 16)
 
 PARAMS = aenv.make_params()
 _fast = functools.partial(jax.jit, compiler_options={"xla_backend_optimization_level": 0})
-
-
-def _hand_state():
-  """Full cube, identity maps; stones (-,-,-), (-,-,-), (-,+,+); potions +x, +y, +z, 9 x -x:
-  the best is 16 (one stone to 15 by three dips, the (-,+,+) stone cashed at +1)."""
-  chem = aenv.Chemistry(potion_perm=jnp.arange(3), potion_signs=jnp.ones(3, jnp.int32),
-                        stone_signs=jnp.ones(3, jnp.int32), rotation=jnp.int32(0),
-                        edges=jnp.asarray(aenv.GRAPHS[0] | True))
-  stones = jnp.array([0, 0, 6])
-  potions = jnp.array([1, 3, 5, 0, 0, 0, 0, 0, 0, 0, 0, 0])
-  items = aenv.Items(stones=jnp.tile(stones, (10, 1)), potions=jnp.tile(potions, (10, 1)))
-  return aenv.reset_fixed(chem, items, PARAMS)[1]
 
 
 def test_is_dip_by_hand():
