@@ -56,7 +56,8 @@ PAPER = {"c1": 0.57, "c2": 16.15, "temperature": 0.55}
 
 def suggest(trial, tune, base: SearchConfig, model: str = "bayes") -> SearchConfig:
   """The trial's SearchConfig: the tuned fields from optuna, the others from `base`
-  (`model`'s leaf values: the learned model has no "revealed" ones, the others no "learned")."""
+  (`model`'s leaf values: "learned" is the learned model's alone; its "revealed" and "learned"
+  need the checkpoint's belief and value heads)."""
   values = {}
   if "c1" in tune:
     values["c1"] = trial.suggest_float("c1", 0.01, 10.0, log=True)
@@ -66,8 +67,7 @@ def suggest(trial, tune, base: SearchConfig, model: str = "bayes") -> SearchConf
     values["temperature"] = trial.suggest_float("temperature", 0.02, 2.0, log=True)
   for name, choices in (("horizon", SearchConfig.HORIZONS),
                         ("leaf_value", [v for v in SearchConfig.LEAF_VALUES
-                                        if v not in (("revealed", "open_loop") if model == "learned"
-                                                     else ("learned",))]),
+                                        if model == "learned" or v != "learned"]),
                         ("root_selection", SearchConfig.ROOT_SELECTIONS),
                         ("backup", SearchConfig.BACKUPS),
                         ("played_action", SearchConfig.PLAYED_ACTIONS)):

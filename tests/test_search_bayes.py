@@ -375,37 +375,3 @@ def test_bayes_model_revealed_values_equal_the_oracles_when_the_chemistry_is_kno
   np.testing.assert_allclose(got.values, want.values, rtol=1e-6)
   np.testing.assert_array_equal(got.child_payloads.obs, want.merge_keys)
   assert np.asarray(want.values).max() > 0
-
-
-def _values(open_loop, root, step, actions, num_samples, discount=1.0):
-  node = S.NodeView(payload=root.payload, step=step, depth=jnp.int32(0), ancestor_chance=(),
-                    ancestor_mask=jnp.zeros((1,), bool))
-  model = B.bayes_model(PARAMS, True, discount, open_loop=open_loop)
-  return np.asarray(_fast(jax.vmap(lambda a: model.expand(
-      _bp(), jax.random.key(2), root.context, node, a, num_samples).values))(actions))
-
-
-@pytest.mark.slow
-def test_open_loop_values_are_the_revealed_ones_when_certain_and_lower_when_not():
-  """`open_loop=True`: with the true chemistry alone in the posterior, each child's value is
-  the revealed one (the plan is played under the chemistry it was made for); with the prior
-  of trial 1's first step it is lower on average (a plan for one draw, played under another)."""
-  obs, state = aenv.reset(jax.random.key(8), PARAMS)
-  for a in jax.random.randint(jax.random.key(9), (6,), 0, C.NUM_ACTIONS):
-    obs, state, _, _, _ = aenv.step(None, state, a, PARAMS)
-  bp = _bp()
-  mask = np.zeros(bp.hypotheses.size, bool)
-  mask[bayes.chemistry_index(bp.hypotheses, state.chemistry)] = True
-  root = jax.tree.map(lambda x: x[0], B.bayes_root(bp, jax.random.key(1), mask[None], obs[None],
-                                                   state.t[None]))
-  actions = jnp.arange(C.NUM_ACTIONS)
-  certain = [_values(o, root, state.t, actions, 2) for o in (True, False)]
-  np.testing.assert_allclose(certain[0], certain[1], atol=1e-4)
-  assert certain[1].max() > 0
-  _, prior_root = _root_at(3, 0)
-  dips = jnp.array([2, 5, 9, 16, 30])
-  spread = [_values(o, prior_root, jnp.int32(0), dips, 64) for o in (True, False)]
-  assert spread[0].mean() < spread[1].mean() - 1.0, (spread[0].mean(), spread[1].mean())
-  assert (spread[0] >= 0).all()
-  with pytest.raises(ValueError, match="needs a value_discount"):
-    B.bayes_model(PARAMS, True, None, open_loop=True)

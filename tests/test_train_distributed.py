@@ -58,8 +58,16 @@ def test_two_processes_train_the_same_steps_as_one(tmp_path):
   _, p_two, s_two = train.restore_params(str(tmp_path / "two"))
   assert s_one == s_two == 2
   import jax  # pylint: disable=import-outside-toplevel
-  jax.tree.map(lambda a, b: np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-4,
-                                                       atol=1e-6), p_one, p_two)
+  lr = float(json.loads((tmp_path / "one" / "config.json").read_text())["train"]["learning_rate"])
+  for (path, a), b in zip(jax.tree_util.tree_flatten_with_path(p_one)[0], jax.tree.leaves(p_two)):
+    name = jax.tree_util.keystr(path)
+    if name.endswith("['key']['bias']"):
+      # The attention keys' bias adds the same q.b to every logit of a query, which the softmax
+      # cancels: its gradient is zero up to float rounding, which Adam rescales to an update of
+      # up to the learning rate in either direction. Only that bound can hold for it.
+      assert np.abs(np.asarray(b) - np.asarray(a)).max() <= 2 * lr * s_one, name
+    else:
+      np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-4, atol=1e-6, err_msg=name)
 
 
 @pytest.mark.slow

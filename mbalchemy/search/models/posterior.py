@@ -38,7 +38,6 @@ import jax.numpy as jnp
 from mbalchemy import env as aenv
 from mbalchemy.env import constants as C
 from mbalchemy.env import optimum
-from mbalchemy.env import plans
 from mbalchemy.env.alchemy import split_observation
 from mbalchemy.model import bayes
 from mbalchemy.search import protocol
@@ -174,8 +173,7 @@ def particle_probs(context: Particles, mask: chex.Array) -> chex.Array:
 
 @functools.lru_cache(maxsize=None)
 def bayes_model(env_params: aenv.EnvParams, distinct_only: bool = True,
-                value_discount: float | None = None, open_loop: bool = False
-                ) -> protocol.SearchModel:
+                value_discount: float | None = None) -> protocol.SearchModel:
   """A `SearchModel` that samples the exact posterior predictive (particles as above).
 
   Cached: equal arguments give the same object, so jitted searches are reused. Pass
@@ -188,16 +186,7 @@ def bayes_model(env_params: aenv.EnvParams, distinct_only: bool = True,
       the rest of its trial (`mbalchemy.env.optimum.trial_value`, at this discount) under the
       particle that produced it, a one-draw estimate of the value of perfect information,
       for `SearchConfig.leaf_value="revealed"`.
-    open_loop: with `value_discount`, each child's value is instead the return of that
-      optimum's plan (`mbalchemy.env.plans`) played under a second particle drawn from the
-      child's own posterior: the dips are committed to, the cashing reads the stones. A
-      one-draw estimate of a value that pays for not knowing the chemistry, for
-      `SearchConfig.leaf_value="open_loop"`.
   """
-  if open_loop and value_discount is None:
-    raise ValueError("bayes_model: open_loop=True prices the children, so it needs a "
-                     "value_discount")
-
   def expand(params: BayesParams, key, context: Particles, node: protocol.NodeView, action,
              num_samples: int) -> protocol.Expansion:
     obs = node.payload.obs
@@ -214,18 +203,8 @@ def bayes_model(env_params: aenv.EnvParams, distinct_only: bool = True,
       mask = node.payload.mask & pack_mask(ok)
       if value_discount is None:
         value = jnp.float32(0)
-      elif not open_loop:
+      else:
         value = optimum.trial_value(next_state, value_discount)
-      else:  # The plan of this particle's optimum, played under another draw of the child.
-        actions, _ = plans.plan_actions(
-            next_state.chemistry, next_state.stones, next_state.potions, env_params,
-            next_state.stone_exists, next_state.potion_exists, optimum.SEARCH_OPTIONS)
-        k_other, k_other_items = jax.random.fold_in(k, 1), jax.random.fold_in(k, 2)
-        ccdf = jnp.cumsum(particle_probs(context, mask))
-        m = jnp.minimum(jnp.searchsorted(ccdf, jax.random.uniform(k_other) * ccdf[-1],
-                                         side="right"), ccdf.shape[0] - 1)
-        other = state_under(params, context.index[m], k_other_items, next_obs, node.step + 1)
-        value = plans.plan_return(actions, other, value_discount, env_params)
       return next_obs, reward, done, mask, value
 
     next_obs, rewards, done, masks, values = jax.vmap(sample)(
