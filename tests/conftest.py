@@ -7,15 +7,13 @@ import os
 
 # The suite compiles many small programs and runs each briefly, so XLA's backend optimisations
 # cost more than they save: off, a smoke-model training step compiles in 9 s instead of 20 s,
-# and the suite's searches run about as fast. XLA CPU's fusion emitters off as well: each eager
-# op compiles in ~30 % less time and the smoke training step in about half (BUILD.md, the suite's
-# timings of 2026-12-21). Set here, before JAX starts, for every test process and the binaries
-# they start (which inherit the environment). MBALCHEMY_TEST_XLA_OPTIMIZE=1 keeps XLA's
-# defaults, e.g. to check a figure made under them.
+# and the suite's searches run about as fast. Set here, before JAX starts, for every test process
+# and the binaries they start (which inherit the environment). MBALCHEMY_TEST_XLA_OPTIMIZE=1 keeps
+# XLA's defaults, e.g. to check a figure made under them.
 if os.environ.get("MBALCHEMY_TEST_XLA_OPTIMIZE") != "1":
-  for _FLAG in ("--xla_backend_optimization_level=0", "--xla_cpu_use_fusion_emitters=false"):
-    if _FLAG.split("=")[0] not in os.environ.get("XLA_FLAGS", ""):
-      os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + _FLAG).strip()
+  _FLAG = "--xla_backend_optimization_level=0"
+  if _FLAG not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + _FLAG).strip()
 
 import jax  # pylint: disable=wrong-import-position
 import numpy as np
