@@ -86,8 +86,9 @@ def test_random_heuristic_on_evaluation_set():
 
 
 def test_random_heuristic_uses_only_the_observation():
-  obs, state = aenv.reset(jax.random.key(2), PARAMS)
-  _, other = aenv.reset(jax.random.key(3), PARAMS)
+  reset = jax.jit(aenv.reset, static_argnums=1)  # One program, not one per primitive.
+  obs, state = reset(jax.random.key(2), PARAMS)
+  _, other = reset(jax.random.key(3), PARAMS)
   act = jax.jit(agents.random_heuristic.act, static_argnums=7)
   k = jax.random.key(4)
   a1, _ = act(None, k, (), obs, 0.0, 5, state, PARAMS)

@@ -167,8 +167,13 @@ def test_end_trial_action_variant():
 
 def test_split_observation_inverts_the_layout_of_observation():
   params = aenv.make_params()
-  _, states = jax.vmap(aenv.reset, in_axes=(0, None))(jax.random.split(jax.random.key(5), 2), params)
-  obs = jax.vmap(lambda s: aenv.observation(s, params))(states)
+
+  @jax.jit  # One program: eagerly, the reset's primitives would each compile on their own.
+  def observations(key):
+    _, states = jax.vmap(aenv.reset, in_axes=(0, None))(jax.random.split(key, 2), params)
+    return jax.vmap(lambda s: aenv.observation(s, params))(states)
+
+  obs = observations(jax.random.key(5))
   stones, potions = aenv.split_observation(obs)
   assert stones.shape == (2, aenv.NUM_STONES, 5) and potions.shape == (2, aenv.NUM_POTIONS, 2)
   # Per stone: 3 coordinates in {-1, 1}, its reward indicator and "used" (0 at reset).

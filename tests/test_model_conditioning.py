@@ -79,14 +79,18 @@ def test_the_predicates_follow_the_switches():
 
 
 def test_the_paper_model_has_no_state_and_a_step_of_a_memory_model_asks_for_one():
+  """Both are decided when the model is traced, so abstract parameters suffice (nothing is
+  compiled: the paper-size model's eager initialisation alone compiles ~400 primitives)."""
+  abstract = lambda net: jax.eval_shape(lambda: wm.init_params(net, jax.random.key(0)))
   plain = wm.WorldModel(wm.ModelConfig())
   ids = np.zeros((1, 3, 39), np.int32)
   acts = np.zeros((1, 3), np.int32)
-  params = wm.init_params(plain, jax.random.key(0))
-  assert plain.apply(params, ids, acts, method=wm.WorldModel.sequence_state) is None
+  state = jax.eval_shape(lambda p: plain.apply(p, ids, acts, method=wm.WorldModel.sequence_state),
+                         abstract(plain))
+  assert state is None
   net = wm.WorldModel(wm.ModelConfig(outcome_memory=True))
-  params = wm.init_params(net, jax.random.key(0))
   kv_shape = net.config.token_kv_shape
   with pytest.raises(ValueError, match="memory table after the token"):
-    net.apply(params, ids[0, 0], np.int32(0), np.int32(0), np.zeros((2,) + kv_shape),
-              np.zeros(2, bool), np.int32(0), method=wm.WorldModel.step)
+    jax.eval_shape(lambda p: net.apply(p, ids[0, 0], np.int32(0), np.int32(0),
+                                       np.zeros((2,) + kv_shape), np.zeros(2, bool), np.int32(0),
+                                       method=wm.WorldModel.step), abstract(net))
