@@ -6,8 +6,11 @@
 (`ml_collections.config_flags`: `--search.<field>=<value>` overrides one field of the preset;
 an unknown preset or field is one line with exit status 2.) A preset holds the fields of
 `mbalchemy.search.SearchConfig` that a binary may set, plus two planner switches that are not
-part of the search's static config: `distinct_actions` (search only distinct actions) and
-`reuse_subtree` (Bayes and oracle models: start from the last search's subtree).
+part of the search's static config: `distinct_actions` (search only distinct actions),
+`reuse_subtree` (Bayes and oracle models: start from the last search's subtree) and
+`belief_particles` (learned model with revealed leaf values: N > 0 draws the chemistries from N
+particles of the belief head drawn once per search, `mbalchemy.search.models.particles`; 0 runs
+the head on every child).
 
 Presets (figures: mean episode return on DeepMind's evaluation episodes, seed 0, 2 CPU cores;
 BUILD.md has the commands and the paired deltas):
@@ -48,7 +51,7 @@ PRESETS = ("paper", "default", "main_job", "best_bayes", "best_oracle", "best_le
 # max_depth is each model's: 16 for the learned model, the horizon for the others).
 SEARCH_FIELDS = tuple(f.name for f in dataclasses.fields(SearchConfig)
                       if f.name not in ("episode_length", "trial_length", "max_depth"))
-PLANNER_FIELDS = ("distinct_actions", "reuse_subtree")
+PLANNER_FIELDS = ("distinct_actions", "reuse_subtree", "belief_particles")
 
 
 def get_config(preset: str = "default") -> ml_collections.ConfigDict:
@@ -59,6 +62,7 @@ def get_config(preset: str = "default") -> ml_collections.ConfigDict:
   c.preset = preset
   c.distinct_actions = True
   c.reuse_subtree = False
+  c.belief_particles = 0
   if preset == "paper":
     c.q_transform = "none"
     c.distinct_actions = False

@@ -143,10 +143,14 @@ def mesh_for(batch: int, max_devices: int) -> Mesh:
 
 
 def bench_ours(net, params, context, obs, rew, config, num_expansions, repeats, mesh,
-               memory=None):
+               memory=None, belief_particles=0):
   root = learned.learned_root(context, obs, rew, memory)
   leaf = config.leaf_value if config.leaf_value in ("learned", "revealed") else None
-  model = learned.learned_model(net, distinct_only=False, leaf_values=leaf)  # All 40 actions.
+  if belief_particles:  # The root's particles, drawn once per search (untimed).
+    root = jax.jit(learned.with_belief_particles, static_argnums=(0, 4))(
+        net, params, jax.random.key(2), root, belief_particles)
+  model = learned.learned_model(net, distinct_only=False, leaf_values=leaf,  # All 40 actions.
+                                belief_particles=belief_particles)
   fn = jax.jit(S.sharded_search, static_argnames=("model", "config", "num_expansions", "mesh"))
   args = (params, jax.random.key(0), root)
   compiled = fn.lower(*args, model=model, config=config, num_expansions=num_expansions,
@@ -374,13 +378,15 @@ def main(argv):
     net = wm.WorldModel(wm.ModelConfig(dtype=_DTYPE.value))
     params = testing.random_params(net)
     what = "paper-size model (random weights)"
-  config = dataclasses.replace(search_flags.read(_SEARCH).config, max_depth=_MAX_DEPTH.value)
+  setup = search_flags.read(_SEARCH)
+  config = dataclasses.replace(setup.config, max_depth=_MAX_DEPTH.value)
   if use_mctx and (net.config.outcome_memory or net.config.copy_edit_head):
     print("# mctx skipped: its wrapper carries no outcome memory", flush=True)
     use_mctx = False
   print(f"# bench_search: {what} ({net.config.num_layers} layers, d={net.config.d_model},"
         f" token KV {net.config.token_kv_bytes()} B), K={config.num_samples},"
-        f" D={config.path_length}, leaf value {config.leaf_value},"
+        f" D={config.path_length}, leaf value {config.leaf_value}"
+        + (f" ({setup.belief_particles} belief particles)" if setup.belief_particles else "") + ","
         f" root length {_ROOT_LENGTH.value} (capacity {_ROOT_CAPACITY.value}), {os.cpu_count()} CPUs, "
         f"{jax.local_device_count()} {jax.default_backend()} devices, load average "
         f"{os.getloadavg()[0]:.1f} at start", flush=True)
@@ -406,7 +412,7 @@ def main(argv):
           f"{k} {v:.2f} ({v / total:.0%})" for k, v in parts.items()), flush=True)
     for num in budgets:
       wall, sizes, depth = bench_ours(net, params, context, obs, rew, config, num, _REPEATS.value,
-                                      mesh, memory)
+                                      mesh, memory, setup.belief_particles)
       row = {"B": batch, "E": num, "devices": mesh.size, "ours_s": wall,
              "ours_rate": batch * num / wall,
              "ours_step_ms": 1e3 * wall / num, "ours_bytes": sizes["per_expansion"],

@@ -79,7 +79,8 @@ def main(argv):
       checkpoint_step=_CHECKPOINT_STEP.value, search_config=config,
       distinct_only=setup.distinct_actions,
       bayes_capacity=_CAPACITY.value if _BAYES.value else None, reuse_subtree=setup.reuse_subtree,
-      search_preset=setup.label)
+      search_preset=setup.label,
+      belief_particles=setup.belief_particles if _CHECKPOINT.value else 0)
   if _CAPACITY.value % 32:
     raise app.UsageError(f"--bayes_capacity={_CAPACITY.value} must be a multiple of 32")
   env_params = aenv.make_params(_LEVEL.value)
@@ -87,7 +88,8 @@ def main(argv):
                                  checkpoint_step=_CHECKPOINT_STEP.value,
                                  oracle_planner=_ORACLE.value, env_params=env_params,
                                  distinct_only=setup.distinct_actions, bayes_planner=_BAYES.value,
-                                 bayes_capacity=_CAPACITY.value, reuse_subtree=setup.reuse_subtree)
+                                 bayes_capacity=_CAPACITY.value, reuse_subtree=setup.reuse_subtree,
+                                 belief_particles=setup.belief_particles)
   if _BASELINES.value:
     rows += evaluation.baseline_rows()
   if rows:

@@ -8,7 +8,8 @@
 Reads each row's finished chunks (episodes 0..n-1 of the evaluation set, so a running sweep
 gives what it has), pairs them with DeepMind's released ideal-observer and search-oracle trial
 returns on the same episodes, and writes <output>.md (per-trial means, then each planner's
-paired gap to the ideal observer by trial), <output>.json and <output>.png.
+paired gap to the ideal observer by trial; with --paired_to, each planner's paired difference
+to that row), <output>.json and <output>.png.
 """
 
 from __future__ import annotations
@@ -25,6 +26,8 @@ from mbalchemy.env import evaluation_set
 _ROWS = flags.DEFINE_multi_string("row", [], "LABEL=SWEEP_DIR:ROW (repeatable), e.g. "
                                   "'Bayes model=docs/sweeps/best_bayes_all:bayes_planner_500'.")
 _OUTPUT = flags.DEFINE_string("output", "docs/per_trial", "Output path without extension.")
+_PAIRED_TO = flags.DEFINE_string("paired_to", None, "LABEL of one --row: also tabulate every "
+                                 "other row's paired difference to it, on the episodes both hold.")
 
 
 def _parse(spec: str):
@@ -47,11 +50,19 @@ def main(argv):
   rows = report.per_trial_rows(planners, np.asarray(es.ideal_observer, np.float64),
                                np.asarray(es.search_oracle, np.float64))
   md = report.per_trial_markdown(rows)
+  paired = []
+  if _PAIRED_TO.value is not None:
+    if _PAIRED_TO.value not in planners:
+      raise app.UsageError(f"--paired_to={_PAIRED_TO.value!r}: expected the LABEL of a --row "
+                           f"({', '.join(planners)})")
+    paired = report.paired_to(planners, _PAIRED_TO.value)
+    md += "\n\n" + report.paired_markdown(paired, _PAIRED_TO.value)
   print(md)
   with open(_OUTPUT.value + ".md", "w") as f:
     f.write(f"Evaluation set, seed 0; rows from `{'`, `'.join(_ROWS.value)}`.\n\n{md}\n")
   with open(_OUTPUT.value + ".json", "w") as f:
-    json.dump({"rows": rows, "sources": _ROWS.value}, f, indent=1)
+    json.dump({"rows": rows, "paired_to": _PAIRED_TO.value, "paired": paired,
+               "sources": _ROWS.value}, f, indent=1)
   report.plot_per_trial(_OUTPUT.value + ".png", rows,
                         "per-trial return against the ideal observer (evaluation set, seed 0)")
   print(f"wrote {_OUTPUT.value}.md, .json, .png")

@@ -28,13 +28,14 @@ PRESET_FILE = os.path.join(_ROOT, "configs", "search.py")
 
 
 class Search(NamedTuple):
-  """What `--search` selects: the search's static config, the two planner switches, the
-  preset's name and a label of the settings (name + the fields that differ from `default`)."""
+  """What `--search` selects: the search's static config, the planner switches, the preset's
+  name and a label of the settings (name + the fields that differ from `default`)."""
   config: object
   distinct_actions: bool
   reuse_subtree: bool
   preset: str
   label: str
+  belief_particles: int = 0
 
 
 def define(default: str = "default", name: str = "search"):
@@ -48,12 +49,16 @@ def define(default: str = "default", name: str = "search"):
 
 def read(holder, switches: bool = True) -> Search:
   """The selection of `--search`; with `switches=False` the binary's planners have no
-  distinct-actions or subtree-reuse switch, and a preset that changes them is refused."""
+  distinct-actions, subtree-reuse or belief-particle switch, and a preset that changes them is
+  refused."""
   c = holder.value
-  if not switches and (not c.distinct_actions or c.reuse_subtree):
+  if not switches and (not c.distinct_actions or c.reuse_subtree or c.belief_particles):
     raise app.UsageError(f"{os.path.basename(sys.argv[0])} searches distinct actions without "
-                         "subtree reuse: --search.distinct_actions=True "
-                         "--search.reuse_subtree=False")
+                         "subtree reuse or belief particles: --search.distinct_actions=True "
+                         "--search.reuse_subtree=False --search.belief_particles=0")
+  if c.belief_particles < 0 or c.belief_particles % 32:
+    raise app.UsageError(f"--search.belief_particles={c.belief_particles}: expected 0 or a "
+                         "positive multiple of 32")
   return Search(config=presets.search_config(c), distinct_actions=bool(c.distinct_actions),
                 reuse_subtree=bool(c.reuse_subtree), preset=str(c.get("preset", "custom")),
-                label=presets.describe(c))
+                label=presets.describe(c), belief_particles=int(c.belief_particles))

@@ -44,3 +44,19 @@ def test_per_trial_rows_pair_each_planner_with_the_ideal_observer_on_its_episode
   md = report.per_trial_markdown(rows)
   assert "| p | 2 | 10.50 | 19.50 | 30.0 |" in md
   assert "| p | 2 | -1.50 ± 0.50 | -0.50 ± 0.50 | -2.0 ± 0.0 |" in md
+
+
+def test_paired_to_differences_on_the_episodes_both_rows_hold():
+  """By hand: b - a on the two episodes both hold, (1, -1) and (3, 1); a third episode of b alone
+  is not paired; an unknown reference is refused."""
+  a = np.array([[1.0, 2.0], [3.0, 4.0]])
+  b = np.array([[2.0, 1.0], [6.0, 5.0], [50.0, 50.0]])
+  (row,) = report.paired_to({"a": a, "b": b}, "a")
+  assert (row["label"], row["n"]) == ("b", 2)
+  np.testing.assert_allclose(row["diff"], [2.0, 0.0])
+  np.testing.assert_allclose(row["diff_se"], [1.0, 1.0])          # std ddof 1 of (1, 3) / sqrt 2
+  np.testing.assert_allclose([row["total"], row["total_se"]], [2.0, 2.0])  # totals 0 and 4
+  assert "| b | 2 | +2.00 ± 1.00 | +0.00 ± 1.00 | +2.00 ± 2.00 |" in report.paired_markdown(
+      [row], "a")
+  with pytest.raises(ValueError, match="'c' is not one of the rows"):
+    report.paired_to({"a": a}, "c")

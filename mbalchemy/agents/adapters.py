@@ -85,10 +85,16 @@ def _learned_leaf_values(net: WorldModel, search_config: SearchConfig) -> str | 
 
 
 def learned_adapter(net: WorldModel, search_config: SearchConfig, num_expansions: int,
-                    distinct_only: bool = True, root_buckets: int = 4) -> ModelAdapter:
+                    distinct_only: bool = True, root_buckets: int = 4,
+                    belief_particles: int = 0) -> ModelAdapter:
   """The learned world model `net` as a `ModelAdapter` (see `learned_planner`)."""
-  model = learned.learned_model(net, search_config.episode_length, distinct_only,
-                                _learned_leaf_values(net, search_config))
+  leaf_values = _learned_leaf_values(net, search_config)
+  if belief_particles and leaf_values != "revealed":
+    raise ValueError(f"learned_planner: belief_particles={belief_particles} draws the chemistries "
+                     "of revealed leaf values; expected search_config.leaf_value='revealed', got "
+                     f"{search_config.leaf_value!r}.")
+  model = learned.learned_model(net, search_config.episode_length, distinct_only, leaf_values,
+                                belief_particles)
   capacities = root_capacities(root_buckets)
 
   def init(params, key, env_params):
@@ -113,6 +119,9 @@ def learned_adapter(net: WorldModel, search_config: SearchConfig, num_expansions
                                                      prev_action, obs_ids, t))
     root = learned.learned_root(batch_of_one(history), obs_ids[None], reward_id[None],
                                 None if memory is None else memory[None])
+    if belief_particles:
+      k_root, key = jax.random.split(key)
+      root = learned.with_belief_particles(net, params, k_root, root, belief_particles)
     return LearnedBelief(history=history, prev_obs=obs_ids, prev_reward=reward_id,
                          memory=memory), root, key
 
@@ -137,7 +146,8 @@ def learned_adapter(net: WorldModel, search_config: SearchConfig, num_expansions
 @functools.lru_cache(maxsize=None)
 def learned_planner(net: WorldModel, search_config: SearchConfig = SearchConfig(
     max_depth=learned.DEFAULT_MAX_DEPTH), num_expansions: int = 100,
-                    distinct_only: bool = True, root_buckets: int = 4) -> Policy:
+                    distinct_only: bool = True, root_buckets: int = 4,
+                    belief_particles: int = 0) -> Policy:
   """The tree-search agent with the learned world model (paper §2.4).
 
   Cached: equal arguments give the same `Policy`, so rollouts compile once.
@@ -158,12 +168,17 @@ def learned_planner(net: WorldModel, search_config: SearchConfig = SearchConfig(
       reads 125 of 200 slots on average; 1 reads all 200 at every step. The
       results do not depend on n (up to float rounding); compilation grows
       with n.
+    belief_particles: N (static). With revealed leaf values, draw N chemistries per search from
+      the belief head at the root and condition them in the tree
+      (`mbalchemy.search.models.particles`) instead of running the head on every child; 0
+      (the default) runs it on every child.
 
   Returns:
     A `Policy` named "learned_planner_{num_expansions}".
   """
   return model_planner(learned_adapter(net, search_config, num_expansions, distinct_only,
-                                 root_buckets), search_config, num_expansions)
+                                       root_buckets, belief_particles),
+                       search_config, num_expansions)
 
 
 # ---------------------------------------------------------------------------- exact Bayes model

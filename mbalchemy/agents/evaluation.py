@@ -28,7 +28,8 @@ def portable_path(path: str) -> str:
 def planner_rows(expansions, search_config, *, checkpoint: str | None, checkpoint_step=None,
                  oracle_planner: bool = True, env_params=None, distinct_only: bool = True,
                  model_name: str = "Ours, learned model", bayes_planner: bool = False,
-                 bayes_capacity: int | None = None, reuse_subtree: bool = False):
+                 bayes_capacity: int | None = None, reuse_subtree: bool = False,
+                 belief_particles: int = 0):
   """Rows of the learned-model planner (if a checkpoint is given), the Bayes-model planner and
   the oracle-model planner.
 
@@ -36,6 +37,8 @@ def planner_rows(expansions, search_config, *, checkpoint: str | None, checkpoin
   `model_name`: how the learned-model rows are labelled (e.g. which model it is).
   `bayes_capacity`: particles per search of the Bayes model (None: its default).
   `reuse_subtree`: the Bayes- and oracle-model planners reuse the last search's subtree.
+  `belief_particles`: the learned model's revealed leaf values draw from N particles of its
+  belief head per search (`mbalchemy.search.models.particles`; 0: the head at every child).
   With `leaf_value="learned"` (the learned model's value head) the Bayes- and oracle-model
   rows use "revealed", the value that head estimates the posterior mean of.
   """
@@ -50,7 +53,8 @@ def planner_rows(expansions, search_config, *, checkpoint: str | None, checkpoin
     learned_config = (search_config if search_config.max_depth is not None
                       else dataclasses.replace(search_config, max_depth=learned.DEFAULT_MAX_DEPTH))
     for e in expansions:
-      rows.append(sweep.Row(f"planner_{e}", adapters.learned_planner(net, learned_config, e, distinct_only),
+      rows.append(sweep.Row(f"planner_{e}", adapters.learned_planner(net, learned_config, e, distinct_only,
+                                                                    belief_particles=belief_particles),
                             params,
                             sweep.RowInfo(label=f"{model_name} (# expansions {e:,})",
                                           kind="planner", expansions=e, series=model_name,
@@ -159,7 +163,7 @@ def write_combined(output_dir: str, parts: dict[str, str], caption: str,
 def settings_for(*, evaluation_set: bool, first, episodes, level, seed, batch, expansions, checkpoint,
                  checkpoint_step, search_config, distinct_only: bool = True,
                  bayes_capacity: int | None = None, reuse_subtree: bool = False,
-                 search_preset: str | None = None) -> dict:
+                 search_preset: str | None = None, belief_particles: int = 0) -> dict:
   """The settings that define a sweep's results (pinned in settings.json).
 
   `bayes_capacity`: the Bayes model's particles, pinned when its rows are part of the sweep.
@@ -178,4 +182,5 @@ def settings_for(*, evaluation_set: bool, first, episodes, level, seed, batch, e
           "model_sampler": prng.SAMPLER if checkpoint else None,
           **({"bayes_capacity": bayes_capacity} if bayes_capacity else {}),
           **({"reuse_subtree": True} if reuse_subtree else {}),
+          **({"belief_particles": belief_particles} if belief_particles else {}),
           **({"search_preset": search_preset} if search_preset else {})}

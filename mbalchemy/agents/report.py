@@ -190,6 +190,39 @@ def per_trial_rows(planners: dict[str, np.ndarray], ideal_observer: np.ndarray,
   return rows
 
 
+def paired_to(planners: dict[str, np.ndarray], reference: str) -> list[dict]:
+  """Each planner's paired difference to planner `reference`, by trial and per episode, on the
+  episodes both hold (0..n-1, n the smaller count): "label", "n", "diff" (10 means), "diff_se",
+  "total" and "total_se"."""
+  if reference not in planners:
+    raise ValueError(f"paired_to: {reference!r} is not one of the rows {sorted(planners)}")
+  ref = planners[reference]
+  rows = []
+  for label, returns in planners.items():
+    if label == reference:
+      continue
+    n = min(returns.shape[0], ref.shape[0])
+    d = returns[:n] - ref[:n]
+    se = lambda x: float(x.std(ddof=1) / np.sqrt(n)) if n > 1 else float("nan")
+    rows.append({"label": label, "n": n, "diff": d.mean(0).tolist(),
+                 "diff_se": [se(d[:, i]) for i in range(d.shape[1])],
+                 "total": float(d.sum(1).mean()), "total_se": se(d.sum(1))})
+  return rows
+
+
+def paired_markdown(rows: list[dict], reference: str) -> str:
+  """The `paired_to` rows as a Markdown table."""
+  trials = len(rows[0]["diff"]) if rows else 10
+  head = "| " + " | ".join(str(i + 1) for i in range(trials)) + " |"
+  lines = [f"Paired difference to {reference} on the episodes both hold (mean ± s.e.):", "",
+           "| row | n " + head + " episode |", "|---|---:|" + "---:|" * trials + "---:|"]
+  for r in rows:
+    lines.append(f"| {r['label']} | {r['n']} | "
+                 + " | ".join(f"{g:+.2f} ± {s:.2f}" for g, s in zip(r["diff"], r["diff_se"]))
+                 + f" | {r['total']:+.2f} ± {r['total_se']:.2f} |")
+  return "\n".join(lines)
+
+
 def per_trial_markdown(rows: list[dict]) -> str:
   """The per-trial means, then each planner's paired gap to the ideal observer, by trial."""
   trials = len(rows[0]["per_trial"])

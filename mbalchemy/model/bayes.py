@@ -246,6 +246,30 @@ def sequence_nll(hyp: Hypotheses, obs, actions) -> tuple[jax.Array, jax.Array]:
   return obs_nll, jnp.zeros_like(nll)
 
 
+def hypotheses_of(chem: chem_lib.Chemistry) -> Hypotheses:
+  """The lookup tables of N given chemistries (batched over N), with a uniform prior.
+
+  Traceable: what `hypotheses` computes on the host for a level's whole support, for any set
+  of chemistries (e.g. draws from a learned posterior, `mbalchemy.search.models.particles`),
+  so that `dip_table`, `indicator_table` and `consistent` apply to them unchanged.
+  """
+  rotation = jnp.asarray(chem.rotation, jnp.int32)
+  n = rotation.shape[0]
+  aligned = (jnp.asarray(chem.stone_signs, jnp.float32)[:, None, :]
+             * jnp.asarray(C.VERTEX_COORDS, jnp.float32)[None])                   # [N, 8, 3]
+  features = jnp.einsum("hij,hvj->hvi", jnp.asarray(chem_lib.INVERSE_ROTATIONS)[rotation],
+                        aligned)                                                   # [N, 8, 3]
+  codes = feature_code(features)                                                  # [N, 8]
+  latent_of_code = jnp.full((n, _NUM_CODES), -1, jnp.int32).at[
+      jnp.arange(n)[:, None], jnp.where(codes >= 0, codes, _NUM_CODES)].set(
+          jnp.arange(8, dtype=jnp.int32)[None], mode="drop")
+  colour = jax.vmap(alchemy.colour_of_latent_potion)(chem)                        # [N, 6]
+  return Hypotheses(log_prior=jnp.full((n,), -jnp.log(n), jnp.float32),
+                    latent_of_code=latent_of_code, code_of_latent=codes.astype(jnp.int32),
+                    latent_of_colour=jnp.argsort(colour, axis=1).astype(jnp.int32),
+                    edges=jnp.asarray(chem.edges, bool), chemistry=chem)
+
+
 def chemistry_index(hyp: Hypotheses, chem: chem_lib.Chemistry) -> int:
   """Index of a concrete chemistry among `hyp` (ValueError if outside the level's support)."""
   fields = ("potion_perm", "potion_signs", "stone_signs", "rotation", "edges")

@@ -49,6 +49,7 @@ from mbalchemy.model import memory as memory_lib
 from mbalchemy.model.world_model import WorldModel
 from mbalchemy.search import protocol
 from mbalchemy.search.models import alchemy
+from mbalchemy.search.models import particles as particles_lib
 
 # Default path length D for searches with the learned model: the search helper
 # observed depths 6-13 at 1,250 expansions; each expansion gathers D token KVs.
@@ -67,10 +68,13 @@ class Token(NamedTuple):
     reward: int8 `[...]` reward id.
     memory: for a model whose conditioning has a state (`conditioning.has_state`), the packed
       outcome memory after the history's last observation (`mbalchemy.model.memory`, uint32 `[..., WORDS]`); None otherwise.
+    mask: with belief particles (`with_belief_particles`), the particles that explain the path
+      from the root (`mbalchemy.search.models.particles`, uint32 `[..., N / 32]`); else None.
   """
   obs: chex.Array  # [..., 39] int8
   reward: chex.Array  # [...] int8
   memory: chex.Array | None = None  # [..., WORDS] uint32
+  mask: chex.Array | None = None  # [..., N / 32] uint32
 
 
 class RootContext(NamedTuple):
@@ -81,10 +85,13 @@ class RootContext(NamedTuple):
       beyond `length` (masked anyway; zeros keep the attention finite).
     values: per layer, `[..., H, L, Dh]` values, likewise.
     length: int32 `[...]`, number of tokens (= the step t of the root).
+    particles: a search's chemistry particles drawn from the belief head at the root
+      (`with_belief_particles`), or None (the agent's history never holds them).
   """
   keys: tuple[chex.Array, ...]  # num_layers x [..., H, L, Dh]
   values: tuple[chex.Array, ...]  # num_layers x [..., H, L, Dh]
   length: chex.Array  # [...] int32
+  particles: particles_lib.BeliefParticles | None = None
 
 
 def merge_codes(obs_ids: chex.Array, reward_ids: chex.Array) -> chex.Array:
@@ -200,7 +207,7 @@ def truncate_root(context: RootContext, capacity: int) -> RootContext:
     raise ValueError(f"truncate_root: capacity={capacity}; expected 1..{context.keys[0].shape[-2]}.")
   cut = lambda x: x[..., :capacity, :]
   return RootContext(keys=tuple(map(cut, context.keys)), values=tuple(map(cut, context.values)),
-                     length=jnp.minimum(context.length, capacity))
+                     length=jnp.minimum(context.length, capacity), particles=context.particles)
 
 
 def learned_root(context, obs, reward, memory=None) -> protocol.Root:
@@ -240,6 +247,39 @@ def learned_root(context, obs, reward, memory=None) -> protocol.Root:
   return protocol.Root(payload=payload, step=context.length, context=context)
 
 
+def with_belief_particles(net: WorldModel, params, key: chex.PRNGKey, root: protocol.Root,
+                          num: int) -> protocol.Root:
+  """`root` (batched, from `learned_root`) with `num` chemistry particles per search drawn from
+  the belief head after the real history, for `learned_model(..., belief_particles=num)`.
+
+  The head must read the memory alone (`ModelConfig.belief_inputs="memory"`): it then needs
+  no e_{t-1}, which the root does not hold (and which does not exist at t = 0).
+  """
+  check_particle_head(net)
+  particles_lib.check_count(num)
+  if root.payload.memory is None:
+    raise ValueError("with_belief_particles: the root has no outcome memory "
+                     "(learned_root(..., memory=...)), which the belief head reads.")
+  table = memory_lib.unpack(root.payload.memory)
+  logits = net.apply(params, None, jnp.asarray(root.payload.obs, jnp.int32), table, root.step,
+                     method=WorldModel.belief)
+  batch = root.step.shape[0]
+  draws = jax.vmap(lambda lg, k: particles_lib.draw(lg, k, num, net.config.belief_frame))(
+      logits, jax.random.split(key, batch))
+  payload = root.payload._replace(mask=jnp.broadcast_to(particles_lib.all_mask(num),
+                                                        (batch, num // 32)))
+  return root._replace(payload=payload, context=root.context._replace(particles=draws))
+
+
+def check_particle_head(net: WorldModel) -> None:
+  c = net.config
+  if not (c.belief_head and c.belief_inputs == "memory"):
+    raise ValueError("belief particles need a belief head that reads the memory alone "
+                     f"(ModelConfig.belief_head=True, belief_inputs='memory'; got belief_head="
+                     f"{c.belief_head}, belief_inputs={c.belief_inputs!r}), e.g. the checkpoint "
+                     "artifacts/cpu_world_model_icl_belief.")
+
+
 # ---------------------------------------------------------------------------- the model
 
 
@@ -254,7 +294,8 @@ def _check_net(net: WorldModel) -> None:
 @functools.lru_cache(maxsize=None)
 def learned_model(net: WorldModel, episode_length: int = constants.EPISODE_LENGTH,
                   distinct_only: bool = True,
-                  leaf_values: str | None = None) -> protocol.SearchModel:
+                  leaf_values: str | None = None,
+                  belief_particles: int = 0) -> protocol.SearchModel:
   """A `SearchModel` sampling (o', r') from the Transformer world model `net`.
 
   Cached: equal arguments give the same object, so jitted searches are reused.
@@ -274,6 +315,10 @@ def learned_model(net: WorldModel, episode_length: int = constants.EPISODE_LENGT
       value head's estimate (`ModelConfig.value_head`, `mbalchemy.model.value`); "revealed",
       the trial optimum under one chemistry drawn per child from the belief head
       (`ModelConfig.belief_head`, `mbalchemy.model.belief`); None: no values.
+    belief_particles: with "revealed", N > 0 draws the chemistries from N particles per
+      search instead (`mbalchemy.search.models.particles`: drawn from the belief head at the
+      root by `with_belief_particles`, conditioned in the tree by each sampled step); 0 runs
+      the head on every child.
 
   Returns:
     A `SearchModel` with |A| = 40, decision payload `Token`, chance payload one
@@ -289,6 +334,12 @@ def learned_model(net: WorldModel, episode_length: int = constants.EPISODE_LENGT
     raise ValueError(f"learned_model(leaf_values={leaf_values!r}) needs a world model with a "
                      f"{'value' if leaf_values == 'learned' else 'belief'} head "
                      "(ModelConfig.value_head / belief_head, e.g. the cpu_icl_value preset).")
+  if belief_particles:
+    if leaf_values != "revealed":
+      raise ValueError(f"learned_model: belief_particles={belief_particles} prices leaves by "
+                       f"revealed values; got leaf_values={leaf_values!r}.")
+    particles_lib.check_count(belief_particles)
+    check_particle_head(net)
   value_discount = net.config.value_discount
   kv_shape = net.config.token_kv_shape
   kv_dtype = jnp.dtype(net.config.dtype)
@@ -315,9 +366,19 @@ def learned_model(net: WorldModel, episode_length: int = constants.EPISODE_LENGT
       child_table = memory_lib.update_ids(node.payload.memory, node.payload.obs, action, obs_ids,
                                           node.step + 1)
       child_memory = memory_lib.pack(child_table)
-    child_values = None
+    child_values = child_mask = None
     e_k = jnp.broadcast_to(e, (num_samples,) + e.shape)  # Children share e_t, not o_{t+1}.
-    if leaf_values == "learned":
+    if belief_particles:
+      if node.payload.mask is None or context.particles is None:
+        raise ValueError("learned_model(belief_particles=N): the root needs its particles "
+                         "(learned.with_belief_particles).")
+      obs, child_obs = enc.decode_obs(node.payload.obs), enc.decode_obs(obs_ids)
+      child_mask = jax.vmap(lambda o: particles_lib.condition(
+          context.particles, node.payload.mask, obs, action, o, node.step + 1))(child_obs)
+      child_values = jax.vmap(lambda m, k, o: particles_lib.revealed_value(
+          context.particles, m, k, o, node.step + 1, value_discount))(
+              child_mask, jax.random.split(jax.random.fold_in(key, 1), num_samples), child_obs)
+    elif leaf_values == "learned":
       child_values = net.apply(params, e_k, obs_ids, child_table, node.step + 1,
                                method=WorldModel.value)
     elif leaf_values == "revealed":
@@ -332,7 +393,7 @@ def learned_model(net: WorldModel, episode_length: int = constants.EPISODE_LENGT
     terminal = jnp.broadcast_to(node.step + 1 >= episode_length, (num_samples,))
     return protocol.Expansion(
         child_payloads=Token(obs=obs_ids.astype(jnp.int8), reward=reward_ids.astype(jnp.int8),
-                             memory=child_memory),
+                             memory=child_memory, mask=child_mask),
         rewards=enc.decode_reward(reward_ids),
         chance_payload=token_kv.astype(kv_dtype),
         merge_keys=merge_codes(obs_ids, reward_ids),

@@ -98,7 +98,7 @@ def prior_mask(params: BayesParams, obs0: chex.Array) -> chex.Array:
   return bayes.stones_consistent(params.indicators, obs0)
 
 
-def _new_trial(t_next) -> chex.Array:
+def new_trial(t_next) -> chex.Array:
   """bool []: the observation at step t_next shows a new trial's fresh items."""
   return (t_next % C.STEPS_PER_TRIAL == 0) & (t_next < C.EPISODE_LENGTH)
 
@@ -106,7 +106,7 @@ def _new_trial(t_next) -> chex.Array:
 def update_mask(params: BayesParams, mask, obs, action, next_obs, t_next) -> chex.Array:
   """bool[H]: `mask` cut to the hypotheses that explain obs -(action)-> next_obs at step t_next."""
   return mask & bayes.consistent(params.dips, params.indicators, obs, action, next_obs,
-                                 _new_trial(t_next))
+                                 new_trial(t_next))
 
 
 def particles(params: BayesParams, key: chex.PRNGKey, mask: chex.Array,
@@ -194,7 +194,7 @@ def bayes_model(env_params: aenv.EnvParams, distinct_only: bool = True,
     cdf = jnp.cumsum(particle_probs(context, node.payload.mask))
     u = jax.random.uniform(k_pick, (num_samples,)) * cdf[-1]
     slot = jnp.minimum(jnp.searchsorted(cdf, u, side="right"), cdf.shape[0] - 1)
-    start = _new_trial(node.step + 1)
+    start = new_trial(node.step + 1)
 
     def sample(n, k):
       state = state_under(params, context.index[n], k, obs, node.step)

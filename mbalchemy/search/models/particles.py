@@ -1,0 +1,98 @@
+"""Chemistry particles drawn from the learned belief head once per search, conditioned inside the
+tree by the rules (the learned model's revealed leaf values; not in the paper).
+
+`SearchConfig.leaf_value="revealed"` prices a child by the optimum of the rest of its trial
+under one chemistry drawn from the posterior after the child's history. The learned model can
+draw it from the belief head at every child (`mbalchemy.model.belief`), which runs the head's
+first layer on each child's outcome memory: 44 % of a learned expansion. Here the head runs once
+per search instead, at the root:
+
+* root: N chemistries drawn from the head's posterior after the real history (the search's
+  particles, with their dip and indicator tables, `mbalchemy.model.bayes.hypotheses_of`), and a
+  bit mask of all N;
+* expansion: each sampled child's mask is its parent's cut to the particles that explain the
+  sampled step (`bayes.consistent`: inside a trial a dip's outcome is a function of the
+  chemistry), and its value is the trial optimum under one particle of its mask.
+
+What is learned: the real history reaches the particles only through the head (no particle is
+checked against the real history); the rules only condition them on the tree's own
+hypothetical steps, which the learned transition model drew. When the model draws a step that
+no particle explains (the model and its belief head disagree), the child keeps its parent's
+mask. Cost per expansion: K N integer compares, against the head's K dense layers.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import chex
+import jax
+import jax.numpy as jnp
+
+from mbalchemy.env import optimum
+from mbalchemy.model import bayes
+from mbalchemy.model import belief as belief_lib
+from mbalchemy.search.models import posterior
+
+
+class BeliefParticles(NamedTuple):
+  """N chemistries of one search (a leading B axis when batched).
+
+  Attributes:
+    factors: the chemistries' indices in the latent frame (`belief.Factors`, int32[N] each).
+    dips: int8[6 * 27, N], their columns of `bayes.dip_table`.
+    indicators: int8[27, N], their columns of `bayes.indicator_table`.
+  """
+  factors: belief_lib.Factors
+  dips: chex.Array
+  indicators: chex.Array
+
+
+def check_count(num: int) -> None:
+  if not isinstance(num, int) or num < 32 or num % 32:
+    raise ValueError(f"belief_particles={num!r}; expected a positive multiple of 32 (0: draw "
+                     "from the belief head at every child).")
+
+
+def draw(logits: belief_lib.Factors, key: chex.PRNGKey, num: int,
+         frame: str = "latent") -> BeliefParticles:
+  """`num` independent draws from the head's factored posterior (logits unbatched, in `frame`)."""
+  check_count(num)
+  factors = jax.vmap(lambda k: belief_lib.in_frame(belief_lib.sample(logits, k), frame))(
+      jax.random.split(key, num))
+  hyp = bayes.hypotheses_of(belief_lib.chemistry_of(factors))
+  return BeliefParticles(factors=factors, dips=bayes.dip_table(hyp),
+                         indicators=bayes.indicator_table(hyp))
+
+
+def all_mask(num: int) -> chex.Array:
+  """uint32[num / 32]: every particle."""
+  check_count(num)
+  return jnp.full((num // 32,), 0xFFFFFFFF, jnp.uint32)
+
+
+def condition(particles: BeliefParticles, mask: chex.Array, obs: chex.Array, action,
+              next_obs: chex.Array, t_next) -> chex.Array:
+  """uint32[N / 32]: `mask` cut to the particles that explain obs -(action)-> next_obs (floats
+  [39]) at step t_next; `mask` itself if none of them does."""
+  ok = bayes.consistent(particles.dips, particles.indicators, obs, action, next_obs,
+                        posterior.new_trial(t_next))
+  cut = mask & posterior.pack_mask(ok)
+  return jnp.where(jnp.any(cut != 0), cut, mask)
+
+
+def pick(mask: chex.Array, key: chex.PRNGKey) -> chex.Array:
+  """int32 []: one particle drawn uniformly among the set bits of `mask` (which has one)."""
+  counts = jnp.cumsum(posterior.unpack_mask(mask).astype(jnp.int32))
+  u = jax.random.uniform(key) * counts[-1]
+  return jnp.minimum(jnp.searchsorted(counts, u, side="right"), counts.shape[0] - 1)
+
+
+def revealed_value(particles: BeliefParticles, mask: chex.Array, key: chex.PRNGKey,
+                   obs: chex.Array, t, discount: float) -> chex.Array:
+  """float32 []: the optimum of the rest of the trial from observation `obs` (floats [39]) at
+  step t under one particle of `mask`."""
+  k_pick, k_items = jax.random.split(key)
+  chem = belief_lib.chemistry_of(jax.tree.map(lambda x: x[pick(mask, k_pick)],
+                                              particles.factors))
+  return optimum.trial_value(belief_lib.state_showing(chem, k_items, obs, t), discount)

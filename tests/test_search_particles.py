@@ -1,0 +1,170 @@
+"""Belief particles of the learned model: tables of drawn chemistries equal the level's, the
+conditioning and the draw by hand, and in a real search every node's mask is its parent's cut by
+the step into it and every leaf value the trial optimum under one of its particles."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mbalchemy import data
+from mbalchemy import env as aenv
+from mbalchemy import model as wm
+from mbalchemy import search as S
+from mbalchemy.agents import adapters
+from mbalchemy.env import optimum
+from mbalchemy.model import bayes, belief, inference, memory as M, testing
+from mbalchemy.search.models import learned
+from mbalchemy.search.models import particles as P
+from mbalchemy.search.models import posterior
+
+GAMMA = 0.99
+NET = wm.WorldModel(testing.tiny_config(outcome_memory=True, copy_edit_head=True,
+                                        action_features=True, value_hidden=8, belief_head=True,
+                                        belief_inputs="memory", belief_frame="perceived"))
+HYP = bayes.hypotheses(aenv.make_params())
+
+
+def test_tables_of_drawn_chemistries_equal_the_levels():
+  """`hypotheses_of` on the level's own chemistries gives the level's tables, entry by entry."""
+  mine = jax.jit(bayes.hypotheses_of)(HYP.chemistry)
+  for name in ("latent_of_code", "code_of_latent", "latent_of_colour", "edges"):
+    np.testing.assert_array_equal(getattr(mine, name), getattr(HYP, name), err_msg=name)
+  np.testing.assert_array_equal(bayes.dip_table(mine), bayes.dip_table(HYP))
+  np.testing.assert_array_equal(bayes.indicator_table(mine), bayes.indicator_table(HYP))
+
+
+@jax.jit
+def _particles(index):
+  """Particles that are the level's hypotheses `index` (through their factors, as `draw`)."""
+  factors = belief.chemistry_factors(jax.tree.map(lambda x: x[jnp.asarray(index)],
+                                                  HYP.chemistry))
+  hyp = bayes.hypotheses_of(belief.chemistry_of(factors))
+  return P.BeliefParticles(factors=factors, dips=bayes.dip_table(hyp),
+                           indicators=bayes.indicator_table(hyp))
+
+
+def _a_dip():
+  """(obs, action, next_obs, t + 1, true hypothesis) of the first dip of a validation episode
+  whose stone changes."""
+  spec = data.DatasetSpec()
+  batch = jax.device_get(data.validation_batch(spec, 0, 1))
+  true = bayes.chemistry_index(HYP, jax.tree.map(lambda x: x[0], batch.chemistry))
+  for t in range(199):
+    o, a, o2 = batch.obs[0, t], batch.actions[0, t], batch.obs[0, t + 1]
+    is_dip = np.any(o[:15] != o2[:15])
+    if is_dip and (t + 1) % 20:
+      return jnp.asarray(o), a, jnp.asarray(o2), t + 1, true
+  raise AssertionError("no informative dip in the episode")
+
+
+def test_condition_cuts_the_mask_to_the_particles_that_explain_the_step():
+  obs, action, next_obs, t, true = _a_dip()
+  full = np.asarray(jax.jit(bayes.consistent, static_argnums=5)(
+      bayes.dip_table(HYP), bayes.indicator_table(HYP), obs, action, next_obs, False))
+  assert full[true]
+  explain, other = np.flatnonzero(full), np.flatnonzero(~full)
+  index = np.concatenate([[true], explain[1:20], other[:44]])[:64]
+  p = _particles(index)
+  mask = posterior.pack_mask(jnp.arange(64) % 3 != 1)  # A parent that holds two in three.
+  condition = jax.jit(P.condition)
+  got = posterior.unpack_mask(condition(p, mask, obs, action, next_obs, t))
+  want = full[index] & (np.arange(64) % 3 != 1)
+  np.testing.assert_array_equal(got, want)
+  assert 0 < want.sum() < 64
+  # No particle explains it: the parent's mask is kept.
+  none = _particles(other[:32])
+  parent = posterior.pack_mask(jnp.arange(32) < 20)
+  np.testing.assert_array_equal(condition(none, parent, obs, action, next_obs, t), parent)
+
+
+def test_pick_is_uniform_over_the_set_bits():
+  """3,000 picks from a mask of three particles: only those, each 1/3 (±0.03, 4 s.e.)."""
+  bits = np.zeros(64, bool)
+  bits[[3, 7, 40]] = True
+  picks = np.asarray(jax.vmap(lambda k: P.pick(posterior.pack_mask(jnp.asarray(bits)), k))(
+      jax.random.split(jax.random.key(0), 3000)))
+  assert set(np.unique(picks)) == {3, 7, 40}
+  np.testing.assert_allclose(np.bincount(picks, minlength=64)[[3, 7, 40]] / 3000, 1 / 3, atol=0.03)
+
+
+def test_draws_follow_the_heads_marginals_in_the_latent_frame():
+  """A head peaked on one chemistry in the perceived frame: every draw is that chemistry
+  (mapped back to the latent frame); flat logits: the stone map's 8 values about equally."""
+  target = jax.tree.map(lambda x: x[12_345], HYP.chemistry)
+  perceived = belief.targets(target, "perceived")
+  peaked = belief.Factors(*(jax.nn.one_hot(i, n) * 1e4
+                            for i, n in zip(perceived, belief.FACTOR_SIZES)))
+  draw = jax.jit(P.draw, static_argnums=(2, 3))
+  p = draw(peaked, jax.random.key(1), 64, "perceived")
+  for got, want in zip(p.factors, belief.chemistry_factors(target)):
+    np.testing.assert_array_equal(got, np.full(64, int(want)))
+  np.testing.assert_array_equal(p.dips, np.repeat(np.asarray(bayes.dip_table(HYP))[:, [12_345]],
+                                                  64, axis=1))
+  flat = belief.Factors(*(jnp.zeros(n) for n in belief.FACTOR_SIZES))
+  counts = np.bincount(np.asarray(draw(flat, jax.random.key(2), 2048, "latent").factors.stone_map),
+                       minlength=8)
+  np.testing.assert_allclose(counts / 2048, 1 / 8, atol=0.03)
+
+
+@pytest.mark.slow
+def test_in_the_tree_masks_follow_the_path_and_values_come_from_the_mask():
+  """A real search of the tiny model with 64 particles of its (untrained, spread) belief head:
+  every node's mask is `condition` of its parent's by the step into it, some masks are cut,
+  and every leaf value is the trial optimum under one particle of the node's mask."""
+  params = testing.peaked_params(NET)
+  batch = data.validation_batch(data.DatasetSpec(), 0, 2)
+  obs = np.asarray(inference.as_obs_ids(batch.obs))
+  rew = np.asarray(inference.as_reward_ids(batch.rewards))
+  act = np.asarray(batch.actions)
+  hist = 24
+  lengths = np.array([hist, hist - 3])
+  _, cache = testing.fast_jit(lambda p, o, r, a: wm.prefill(NET, p, o, r, a, max_len=30))(
+      params, obs[:, :hist], rew[:, :hist], act[:, :hist])
+  cache = wm.KVCache(kv=cache.kv, length=jnp.asarray(lengths, jnp.int32))
+  table = M.sequence_memory(jax.nn.one_hot(obs[:, :hist + 1], wm.MAX_VOCAB), act[:, :hist + 1])
+  b = np.arange(2)
+  root = learned.learned_root(cache, obs[b, lengths], rew[b, lengths], table[b, lengths])
+  root = learned.with_belief_particles(NET, params, jax.random.key(3), root, 64)
+  model = learned.learned_model(NET, distinct_only=False, leaf_values="revealed",
+                                belief_particles=64)
+  config = S.SearchConfig(max_depth=4, c1=0.0, c2=1e6, leaf_value="revealed", horizon="trial")
+  out = testing.fast_jit(S.search, static_argnames=("model", "config", "num_expansions"))(
+      params, jax.random.key(0), root, model, config, 24)
+  tree = jax.tree.map(np.asarray, out.tree)
+  condition = jax.jit(P.condition)
+  values_under = jax.jit(jax.vmap(
+      lambda f, o, t: optimum.trial_value(belief.state_showing(belief.chemistry_of(f),
+                                                               jax.random.key(0), o, t), GAMMA),
+      in_axes=(0, None, None)))
+  checked = cut = 0
+  for bb in range(2):
+    p = jax.tree.map(lambda x: x[bb], root.context.particles)
+    for d in np.flatnonzero(tree.decision_parent[bb] != S.Tree.NO_PARENT):
+      c = tree.decision_parent[bb, d]
+      parent = tree.chance_parent[bb, c]
+      t = lengths[bb] + tree.decision_depth[bb, d]
+      o, o2 = (wm.decode_obs(tree.decision_payload.obs[bb, n]) for n in (parent, d))
+      want = condition(p, tree.decision_payload.mask[bb, parent], o, tree.chance_action[bb, c],
+                       o2, t)
+      mask = tree.decision_payload.mask[bb, d]
+      np.testing.assert_array_equal(mask, want)
+      cut += int(not np.array_equal(mask, tree.decision_payload.mask[bb, parent]))
+      if tree.decision_depth[bb, d] < 4 and (t % 20):
+        held = np.asarray(posterior.unpack_mask(jnp.asarray(mask)))
+        options = np.asarray(values_under(p.factors, o2, t))[held]
+        assert np.min(np.abs(options - tree.decision_value[bb, d])) < 1e-4
+      checked += 1
+  assert checked >= 20 and cut >= 3
+
+
+def test_particle_switches_refuse_what_they_cannot_price():
+  plain = wm.WorldModel(testing.tiny_config(outcome_memory=True, belief_head=True, value_hidden=8))
+  config = S.SearchConfig(max_depth=2, leaf_value="revealed")
+  with pytest.raises(ValueError, match="belief_inputs='memory'"):
+    adapters.learned_planner(plain, config, 2, belief_particles=64)
+  with pytest.raises(ValueError, match="multiple of 32"):
+    adapters.learned_planner(NET, config, 2, belief_particles=48)
+  with pytest.raises(ValueError, match="leaf_value='revealed'"):
+    adapters.learned_planner(NET, S.SearchConfig(max_depth=2, leaf_value="cash_in"), 2,
+                             belief_particles=64)
