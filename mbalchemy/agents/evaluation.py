@@ -112,7 +112,9 @@ def run(output_dir: str, settings: dict, rows, *, progress=True, stop_after_chun
   depths = sorted({r["max_depth"] for r in learned})
   caption = (f"Mean episode return ± s.e. on {episodes}; seed {settings['seed']}; "
              f"checkpoint {', '.join(ckpts) or '–'}; search {settings.get('search')}"
-             + (f" (learned model: max_depth {', '.join(map(str, depths))})" if learned else "")
+             + (f" (learned model: max_depth {', '.join(map(str, depths))}"
+                + (f", {settings['belief_particles']:,} belief particles per search"
+                   if settings.get("belief_particles") else "") + ")" if learned else "")
              + "; "
              f"distinct actions only: {settings.get('distinct_actions', False)}.")
   title = (f"{episodes}, seed {settings['seed']}"
