@@ -37,11 +37,8 @@ def test_tables_of_drawn_chemistries_equal_the_levels():
 @jax.jit
 def _particles(index):
   """Particles that are the level's hypotheses `index` (through their factors, as `draw`)."""
-  factors = belief.chemistry_factors(jax.tree.map(lambda x: x[jnp.asarray(index)],
-                                                  HYP.chemistry))
-  hyp = bayes.hypotheses_of(belief.chemistry_of(factors))
-  return P.BeliefParticles(factors=factors, dips=bayes.dip_table(hyp),
-                           indicators=bayes.indicator_table(hyp))
+  return P.of_factors(belief.chemistry_factors(jax.tree.map(lambda x: x[jnp.asarray(index)],
+                                                            HYP.chemistry)))
 
 
 def _a_dip():

@@ -58,8 +58,12 @@ def draw(logits: belief_lib.Factors, key: chex.PRNGKey, num: int,
          frame: str = "latent") -> BeliefParticles:
   """`num` independent draws from the head's factored posterior (logits unbatched, in `frame`)."""
   check_count(num)
-  factors = jax.vmap(lambda k: belief_lib.in_frame(belief_lib.sample(logits, k), frame))(
-      jax.random.split(key, num))
+  return of_factors(jax.vmap(lambda k: belief_lib.in_frame(belief_lib.sample(logits, k), frame))(
+      jax.random.split(key, num)))
+
+
+def of_factors(factors: belief_lib.Factors) -> BeliefParticles:
+  """The particles that are the chemistries `factors` (latent frame, int32[N] each)."""
   hyp = bayes.hypotheses_of(belief_lib.chemistry_of(factors))
   return BeliefParticles(factors=factors, dips=bayes.dip_table(hyp),
                          indicators=bayes.indicator_table(hyp))
