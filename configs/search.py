@@ -30,11 +30,14 @@ BUILD.md has the commands and the paired deltas):
 * `best_oracle`: the trial horizon, revealed leaf values, the Bellman backup and the action of
   highest Q played: 288.5 ± 1.5 at
   500 on all 1,000 (2026-12-15), the exact oracle's return on 99.6 % of the episodes.
-* `best_learned`: the trial horizon, revealed leaf values drawn from the belief head, T = 0 (a
-  checkpoint with `ModelConfig.belief_head`: `artifacts/cpu_world_model_icl_belief`, or the
-  earlier `artifacts/cpu_world_model_icl_value`): with the perceived belief head 259.8 ± 5.3 at
-  500 on the first 100 (2026-12-17; on the first 40, +3.4 ± 3.1 paired over the earlier head,
-  which was +17.2 ± 5.4 over cash-in on the first 20).
+* `best_learned`: the trial horizon, revealed leaf values drawn from 1,024 particles of the
+  belief head per search, T = 0 and the C1, C2 of `best_bayes` (a checkpoint with
+  `ModelConfig.belief_head`: `artifacts/cpu_world_model_icl_belief`). At 500 on the first 40
+  (2026-12-22): 259.9 ± 10.1, +6.05 ± 2.43 paired over the paper's C1, C2 with particles, whose
+  particles score as the head at every child (−0.25 ± 3.29) and search 1.2× faster. The setting
+  before it (the head at every child, the paper's C1, C2: `--search.belief_particles=0
+  --search.c1=0.57 --search.c2=16.15`, which resumes the sweeps committed with it) gets
+  259.8 ± 5.3 at 500 and 263.9 ± 5.5 at 1,250 on the first 100 (2026-12-17, 2026-12-22).
 """
 
 from __future__ import annotations
@@ -75,6 +78,8 @@ def get_config(preset: str = "default") -> ml_collections.ConfigDict:
     c.horizon, c.leaf_value, c.backup, c.played_action = "trial", "revealed", "max", "value"
   elif preset == "best_learned":
     c.horizon, c.leaf_value, c.temperature = "trial", "revealed", 0.0
+    c.c1, c.c2 = 7.78, 7.07
+    c.belief_particles = 1024
   return c
 
 

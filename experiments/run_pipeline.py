@@ -9,11 +9,14 @@
 Stages: [1/4] training data generated on the device by episode index; [2/4] a world model
 trained from scratch with --config (the `smoke` preset by default: 60 steps, a demonstration of
 the chain, whose planner is far below the baselines); [3/4] the learned-model planner with that
-model at --expansions; [4/4] the learned-model planner with the committed trained model --model
-(default `artifacts/cpu_world_model_icl`, the `cpu_icl` preset's run) at --model_expansions, the
-Bayes-model planner (the exact posterior predictive, `mbalchemy.search.models.posterior`; --nobayes_planner
-to skip) and the oracle-model planner at the same budgets, the random heuristic and the exact oracle, all on the
-first --first evaluation-set episodes. The table (`<workdir>/evaluation/results.md`) labels each
+model at --expansions, searching with --search (default `main_job`: the trial horizon and
+cash-in leaf values, which need no belief head); [4/4] the learned-model planner with the
+committed trained model --model (default `artifacts/cpu_world_model_icl_belief`, the `cpu_icl`
+model under its belief head) at --model_expansions, the Bayes-model planner (the exact posterior
+predictive, `mbalchemy.search.models.posterior`; --nobayes_planner to skip) and the oracle-model
+planner at the same budgets, all searching with --model_search (default `best_learned`: revealed
+leaf values from 1,024 belief particles, T = 0, the tuned C1, C2), then the random heuristic and
+the exact oracle, all on the first --first evaluation-set episodes. The table (`<workdir>/evaluation/results.md`) labels each
 planner row with its model. Every stage resumes: rerunning with the same --workdir continues
 training from its last checkpoint and each evaluation from its last finished chunk.
 """
@@ -40,13 +43,14 @@ _CONFIG = cli.config_flag(config_flags.DEFINE_config_file, "config",
 _WORKDIR = flags.DEFINE_string("workdir", "runs/pipeline", "Pipeline directory.")
 _EXPANSIONS = flags.DEFINE_list("expansions", ["25"], "Planner budgets with the model trained "
                                 "here (expansions per step).")
-_MODEL = flags.DEFINE_string("model", "artifacts/cpu_world_model_icl", "A committed trained model "
+_MODEL = flags.DEFINE_string("model", "artifacts/cpu_world_model_icl_belief", "A committed trained model "
                              "(training run directory) to plan with too; empty: none.")
 _MODEL_EXPANSIONS = flags.DEFINE_list("model_expansions", ["100"], "Planner budgets with --model "
                                       "(and the oracle-model planner).")
 _BAYES = flags.DEFINE_bool("bayes_planner", True, "Also plan with the exact Bayesian model at "
                            "--model_expansions.")
-_SEARCH = search_flags.define("main_job")
+_SEARCH = search_flags.define("main_job")  # the model trained here (no belief head)
+_MODEL_SEARCH = search_flags.define("best_learned", name="model_search")
 _FIRST = flags.DEFINE_integer("first", 50, "Evaluation-set episodes to play.", lower_bound=1,
                               upper_bound=1000)
 _BATCH = flags.DEFINE_integer("batch", 50, "Episodes per lockstep batch.", lower_bound=1)
@@ -63,8 +67,19 @@ def _budgets(flag, values) -> list[int]:
   return out
 
 
-def _search_config():
-  return search_flags.read(_SEARCH, switches=False).config
+def _search():
+  """The settings of the model trained here (stage 3)."""
+  return search_flags.read(_SEARCH, switches=False)
+
+
+def _model_search():
+  """The settings of the committed model and of the reference planners (stage 4)."""
+  return search_flags.read(_MODEL_SEARCH, switches=False, belief_particles=True, flag="model_search")
+
+
+def _has_belief_head(model_dir) -> bool:
+  with open(os.path.join(model_dir, "config.json")) as f:
+    return bool(train.upgrade_saved_config(json.load(f))["model"].get("belief_head"))
 
 
 def _validation(net, params, spec, step, config, model_dir) -> dict:
@@ -86,13 +101,14 @@ def _validation(net, params, spec, step, config, model_dir) -> dict:
   return entropy
 
 
-def _evaluate(out_dir, checkpoint, step, expansions, rows):
+def _evaluate(out_dir, checkpoint, step, expansions, rows, search):
   bayes = [r.info.capacity for r in rows if r.info.kind == "bayes_planner"]
   settings = evaluation.settings_for(
       evaluation_set=True, first=_FIRST.value, episodes=None, level=aenv.DEFAULT_LEVEL,
       seed=_SEED.value, batch=_BATCH.value, expansions=expansions, checkpoint=checkpoint,
-      checkpoint_step=step, search_config=_search_config(),
-      bayes_capacity=bayes[0] if bayes else None)
+      checkpoint_step=step, search_config=search.config,
+      bayes_capacity=bayes[0] if bayes else None,
+      belief_particles=search.belief_particles if checkpoint else 0)
   evaluation.run(out_dir, settings, rows)
 
 
@@ -101,9 +117,15 @@ def main(argv):
     raise app.UsageError(f"unexpected arguments: {argv[1:]}")
   expansions = _budgets("expansions", _EXPANSIONS.value)
   model_expansions = _budgets("model_expansions", _MODEL_EXPANSIONS.value)
+  search, model_search = _search(), _model_search()
   if _MODEL.value and not os.path.isdir(os.path.join(_MODEL.value, "checkpoints")):
     raise app.UsageError(f"--model={_MODEL.value}: no checkpoints/ there; expected a training run "
-                         "directory (e.g. artifacts/cpu_world_model_icl), or --model= for none")
+                         "directory (e.g. artifacts/cpu_world_model_icl_belief), or --model= for none")
+  if _MODEL.value and model_search.config.leaf_value == "revealed" and not _has_belief_head(_MODEL.value):
+    raise app.UsageError(
+        f"--model={_MODEL.value} has no belief head, which the revealed leaf values of "
+        f"--model_search ({model_search.label}) need: a model with one "
+        "(artifacts/cpu_world_model_icl_belief), or --model_search=configs/search.py:main_job")
   train.quiet_checkpoint_logs()
   config, workdir = _CONFIG.value, _WORKDIR.value
   t0 = time.perf_counter()
@@ -131,9 +153,9 @@ def main(argv):
   print(f"[3/4] the planner with that model at {expansions} expansions on the first "
         f"{_FIRST.value} evaluation-set episodes")
   _evaluate(os.path.join(eval_dir, "trained_here"), model_dir, step, expansions,
-            evaluation.planner_rows(expansions, _search_config(), checkpoint=model_dir,
+            evaluation.planner_rows(expansions, search.config, checkpoint=model_dir,
                                     checkpoint_step=step, oracle_planner=False,
-                                    model_name=trained_name))
+                                    model_name=trained_name), search)
   parts = {"trained_here/": os.path.join(eval_dir, "trained_here")}
   model_name = "–"
   if _MODEL.value:
@@ -143,22 +165,25 @@ def main(argv):
           + (", the Bayes-model planner" if _BAYES.value else "")
           + f" and the oracle-model planner at {model_expansions} expansions, the random "
           "heuristic and the exact oracle, same episodes")
-    rows = evaluation.planner_rows(model_expansions, _search_config(), checkpoint=_MODEL.value,
+    rows = evaluation.planner_rows(model_expansions, model_search.config, checkpoint=_MODEL.value,
                                    checkpoint_step=model_step, env_params=aenv.make_params(),
-                                   model_name=model_name, bayes_planner=_BAYES.value)
+                                   model_name=model_name, bayes_planner=_BAYES.value,
+                                   belief_particles=model_search.belief_particles)
     _evaluate(os.path.join(eval_dir, "committed"), _MODEL.value, model_step, model_expansions,
-              rows + evaluation.baseline_rows())
+              rows + evaluation.baseline_rows(), model_search)
   else:
     print("[4/4] " + ("the Bayes-model planner and " if _BAYES.value else "")
           + "baselines on the same episodes (no --model)")
-    rows = evaluation.planner_rows(model_expansions, _search_config(), checkpoint=None,
+    rows = evaluation.planner_rows(model_expansions, model_search.config, checkpoint=None,
                                    oracle_planner=False, env_params=aenv.make_params(),
                                    bayes_planner=_BAYES.value)
     _evaluate(os.path.join(eval_dir, "committed"), None, None,
-              model_expansions if _BAYES.value else [], rows + evaluation.baseline_rows())
+              model_expansions if _BAYES.value else [], rows + evaluation.baseline_rows(),
+              model_search)
   parts[""] = os.path.join(eval_dir, "committed")
   caption = (f"Mean episode return ± s.e. on the first {_FIRST.value} evaluation-set episodes, seed "
-             f"{_SEED.value}; search: {search_flags.read(_SEARCH).label}. Planner rows "
+             f"{_SEED.value}; search: {search.label} for the model trained here, "
+             f"{model_search.label} for the others. Planner rows "
              f"are labelled with their model: '{trained_name}' is this run's demonstration model, "
              f"'{model_name}' the committed trained one, the Bayes model the exact posterior "
              "predictive (no learning), the oracle model the true chemistry (privileged).")

@@ -47,17 +47,26 @@ def define(default: str = "default", name: str = "search"):
       lock_config=True)
 
 
-def read(holder, switches: bool = True) -> Search:
+def read(holder, switches: bool = True, belief_particles: bool | None = None,
+         flag: str = "search") -> Search:
   """The selection of `--search`; with `switches=False` the binary's planners have no
-  distinct-actions, subtree-reuse or belief-particle switch, and a preset that changes them is
-  refused."""
+  distinct-actions or subtree-reuse switch, and a preset that changes them is refused; the
+  belief-particle switch follows `switches` unless `belief_particles` says otherwise. `flag`
+  names the flag in the messages."""
   c = holder.value
-  if not switches and (not c.distinct_actions or c.reuse_subtree or c.belief_particles):
-    raise app.UsageError(f"{os.path.basename(sys.argv[0])} searches distinct actions without "
-                         "subtree reuse or belief particles: --search.distinct_actions=True "
-                         "--search.reuse_subtree=False --search.belief_particles=0")
+  particles_ok = switches if belief_particles is None else belief_particles
+  wanted = []
+  if not switches and (not c.distinct_actions or c.reuse_subtree):
+    wanted += [f"--{flag}.distinct_actions=True", f"--{flag}.reuse_subtree=False"]
+  if not particles_ok and c.belief_particles:
+    wanted.append(f"--{flag}.belief_particles=0")
+  if wanted:
+    kinds = "distinct actions without subtree reuse" if not switches else "without belief particles"
+    if not switches and not particles_ok:
+      kinds = "distinct actions without subtree reuse or belief particles"
+    raise app.UsageError(f"{os.path.basename(sys.argv[0])} searches {kinds}: {' '.join(wanted)}")
   if c.belief_particles < 0 or c.belief_particles % 32:
-    raise app.UsageError(f"--search.belief_particles={c.belief_particles}: expected 0 or a "
+    raise app.UsageError(f"--{flag}.belief_particles={c.belief_particles}: expected 0 or a "
                          "positive multiple of 32")
   return Search(config=presets.search_config(c), distinct_actions=bool(c.distinct_actions),
                 reuse_subtree=bool(c.reuse_subtree), preset=str(c.get("preset", "custom")),

@@ -5,7 +5,7 @@
       --expansions=1250 --episodes=50 --trials=20
   # C1 and C2 only, with T = 0, the trial horizon and revealed leaf values held fixed:
   python experiments/tune_search.py --study_dir=results/tune_bayes_500 --model=bayes \
-      --expansions=500 --tune=c1 --tune=c2 --search=configs/search.py:best_learned --trials=20
+      --expansions=500 --tune=c1 --tune=c2 --search=configs/search.py:best_bayes --trials=20
 
 The fields that are not tuned keep the values of the `--search` preset (configs/search.py,
 default `default`; `--search.<field>=` overrides one).

@@ -11,7 +11,7 @@ status=0
 for kind in "${kinds[@]}"; do
   case $kind in
     bayes)    sweep=best_bayes_all; row=bayes_planner_500
-              flags="--search=configs/search.py:best_learned --bayes_planner --nooracle_planner --nobaselines --expansions=500 --first=50 --batch=50" ;;
+              flags="--search=configs/search.py:best_learned --search.c1=0.57 --search.c2=16.15 --search.belief_particles=0 --bayes_planner --nooracle_planner --nobaselines --expansions=500 --first=50 --batch=50" ;;
     oracle)   sweep=best_oracle_all; row=oracle_planner_500
               flags="--search=configs/search.py:best_oracle --nobayes_planner --oracle_planner --nobaselines --expansions=500 --first=50 --batch=50" ;;
     cash_in)  sweep=table1_bayes_ours; row="bayes_planner_100 oracle random_heuristic"

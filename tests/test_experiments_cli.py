@@ -47,6 +47,8 @@ def test_bench_search_names_the_missing_mctx_extra(monkeypatch, capsys):
     (["tune_search.py", "--search=configs/search.py:nosuch", "--study_dir=/tmp/never"],
      "unknown search preset 'nosuch'"),
     (["run_pipeline.py", "--search=configs/search.py:nosuch"], "unknown search preset 'nosuch'"),
+    (["run_pipeline.py", "--model=artifacts/cpu_world_model_icl"],
+     "--model=artifacts/cpu_world_model_icl has no belief head"),
     (["bench_search.py", "--search=configs/search.py:nosuch"], "unknown search preset 'nosuch'"),
     (["combine_sweeps.py", "--part=nodir", "--output_dir=/tmp/never"], "expected NAME=SWEEP_DIR"),
     (["compare_sweeps.py", "--baseline=a=/nonexistent"], "/nonexistent/results.json not found"),

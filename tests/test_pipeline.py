@@ -13,9 +13,9 @@ from tests.conftest import ROOT, fast_compile_env
 
 @pytest.mark.slow
 def test_tiny_pipeline_end_to_end(tmp_path):
-  """data -> 2 training steps -> the planner with that model and with the committed cpu_icl
-  model, the Bayes- and oracle-model planners and the baselines on 2 episodes; one labelled table; a rerun
-  resumes and gives the same table."""
+  """data -> 2 training steps -> the planner with that model and with the committed belief-head
+  model, the Bayes- and oracle-model planners and the baselines on 2 episodes; one labelled
+  table; a rerun resumes and gives the same table."""
   workdir = tmp_path / "pipe"
   cmd = [sys.executable, os.path.join(ROOT, "experiments", "run_pipeline.py"),
          f"--workdir={workdir}", "--config.train.num_steps=2", "--config.train.eval_episodes=4",
@@ -31,10 +31,18 @@ def test_tiny_pipeline_end_to_end(tmp_path):
   for row in rows.values():
     assert row["n"] == 2 and len(row["per_trial"]) == 10
   assert rows["trained_here/planner_4"]["checkpoint"].endswith("@2")
-  assert rows["planner_3"]["checkpoint"].endswith("cpu_world_model_icl@6000")
+  assert rows["planner_3"]["checkpoint"].endswith("cpu_world_model_icl_belief@2500")
   md = (workdir / "evaluation" / "results.md").read_text()
   assert "Model trained here (smoke, 2 steps) (# expansions 4)" in md
-  assert "Committed model cpu_world_model_icl (step 6000) (# expansions 3)" in md
+  assert "Committed model cpu_world_model_icl_belief (step 2500) (# expansions 3)" in md
+  # Each stage's search: the model trained here (no belief head) with `main_job`, the committed
+  # model and the reference planners with `best_learned` (its belief particles for the former).
+  trained = json.loads((workdir / "evaluation" / "trained_here" / "settings.json").read_text())
+  committed = json.loads((workdir / "evaluation" / "committed" / "settings.json").read_text())
+  assert (trained["search"]["leaf_value"], trained.get("belief_particles")) == ("cash_in", None)
+  assert (committed["search"]["leaf_value"], committed["search"]["c1"],
+          committed["belief_particles"]) == ("revealed", 7.78, 1024)
+  assert "best_learned (c1=7.78" in md and "main_job (horizon=trial" in md
   assert "Bayes-model planner (# expansions 3)" in md
   assert rows["bayes_planner_3"]["capacity"] == 2048
   assert (workdir / "evaluation" / "results.png").exists()

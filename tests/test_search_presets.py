@@ -36,6 +36,8 @@ def test_the_presets_hold_the_measured_settings():
   oracle = presets.search_config(presets.get_config("best_oracle"))
   assert ((oracle.horizon, oracle.leaf_value, oracle.backup, oracle.played_action)
           == ("trial", "revealed", "max", "value"))
+  learned = presets.get_config("best_learned")
+  assert (presets.search_config(learned), learned.belief_particles) == (bayes, 1024)
   job = presets.search_config(presets.get_config("main_job"))
   assert (job.horizon, job.leaf_value, job.temperature) == ("trial", "cash_in", 0.55)
 
@@ -65,28 +67,33 @@ def _settings(search_name, **extra):
       evaluation_set=True, first=20, episodes=100, level="perceptual_mapping_randomized_with_random_bottleneck",
       seed=0, batch=20, expansions=[500], checkpoint="artifacts/cpu_world_model_icl_value",
       checkpoint_step=None, search_config=presets.search_config(c), distinct_only=c.distinct_actions,
-      bayes_capacity=2048, search_preset=presets.describe(c))
+      bayes_capacity=2048, search_preset=presets.describe(c), belief_particles=c.belief_particles)
 
 
 def test_a_sweep_saved_before_the_presets_resumes_under_its_preset(tmp_path):
   """The committed sweep of the belief head's revealed values (saved without a preset label)
-  resumes with `best_learned` and the same episodes; the label is kept, never compared, and
-  any other value is still refused."""
+  resumes with `best_learned` and the overrides of its earlier setting (the head at every child,
+  the paper's C1, C2) on the same episodes; the label is kept, never compared, and any other
+  value, `best_learned` as it stands included, is refused."""
+  earlier = {"c1": 0.57, "c2": 16.15, "belief_particles": 0}
   committed = os.path.join(ROOT, "docs", "sweeps", "learned_leaf_revealed", sweep.SETTINGS_FILE)
   out = tmp_path / "sweep"
   out.mkdir()
   shutil.copy(committed, out / sweep.SETTINGS_FILE)
-  sweep.check_settings(str(out), _settings("best_learned"))
+  sweep.check_settings(str(out), _settings("best_learned", **earlier))
   saved = json.loads((out / sweep.SETTINGS_FILE).read_text())
   assert "search_preset" not in saved  # Unchanged: only the label differed.
-  with pytest.raises(ValueError, match="other settings"):
-    sweep.check_settings(str(out), _settings("best_learned", c1=1.0))
+  for other in ({**earlier, "c1": 1.0}, {}):
+    with pytest.raises(ValueError, match="other settings"):
+      sweep.check_settings(str(out), _settings("best_learned", **other))
   fresh = tmp_path / "fresh"
   sweep.check_settings(str(fresh), _settings("best_learned"))
   saved = json.loads((fresh / sweep.SETTINGS_FILE).read_text())
-  assert saved["search_preset"] == "best_learned (temperature=0.0, horizon=trial, leaf_value=revealed)"
+  assert saved["search_preset"] == ("best_learned (c1=7.78, c2=7.07, temperature=0.0, horizon=trial, "
+                                    "leaf_value=revealed, belief_particles=1024)")
+  assert saved["belief_particles"] == 1024
   assert saved["search"] == dataclasses.asdict(presets.search_config(presets.get_config("best_learned")))
   # Another preset with the same values is the same sweep (its label is not compared).
   same = _settings("best_learned")
-  same["search_preset"] = "custom (temperature=0.0, horizon=trial, leaf_value=revealed)"
+  same["search_preset"] = "custom (the same values)"
   sweep.check_settings(str(fresh), same)
