@@ -51,9 +51,9 @@ _BAYES = flags.DEFINE_bool("bayes_planner", True, "Also plan with the exact Baye
                            "--model_expansions.")
 _SEARCH = search_flags.define("main_job")  # the model trained here (no belief head)
 _MODEL_SEARCH = search_flags.define("best_learned", name="model_search")
-_FIRST = flags.DEFINE_integer("first", 50, "Evaluation-set episodes to play.", lower_bound=1,
+_FIRST = flags.DEFINE_integer("first", 30, "Evaluation-set episodes to play.", lower_bound=1,
                               upper_bound=1000)
-_BATCH = flags.DEFINE_integer("batch", 50, "Episodes per lockstep batch.", lower_bound=1)
+_BATCH = flags.DEFINE_integer("batch", 30, "Episodes per lockstep batch.", lower_bound=1)
 _SEED = flags.DEFINE_integer("seed", 0, "Evaluation seed.")
 
 
