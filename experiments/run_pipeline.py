@@ -37,6 +37,7 @@ from ml_collections import config_flags
 from mbalchemy import data, train
 from mbalchemy import env as aenv
 from mbalchemy.agents import evaluation
+from mbalchemy.train import loop as train_loop
 
 _CONFIG = cli.config_flag(config_flags.DEFINE_config_file, "config",
                           "configs/world_model.py:smoke", "World-model training config[:preset].", lock_config=True)
@@ -78,8 +79,8 @@ def _model_search():
 
 
 def _has_belief_head(model_dir) -> bool:
-  with open(os.path.join(model_dir, "config.json")) as f:
-    return bool(train.upgrade_saved_config(json.load(f))["model"].get("belief_head"))
+  saved = train_loop.read_json_file(os.path.join(model_dir, "config.json"), "the run's config")
+  return bool(train.upgrade_saved_config(saved)["model"].get("belief_head"))
 
 
 def _validation(net, params, spec, step, config, model_dir) -> dict:

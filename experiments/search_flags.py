@@ -55,16 +55,15 @@ def read(holder, switches: bool = True, belief_particles: bool | None = None,
   names the flag in the messages."""
   c = holder.value
   particles_ok = switches if belief_particles is None else belief_particles
-  wanted = []
-  if not switches and (not c.distinct_actions or c.reuse_subtree):
-    wanted += [f"--{flag}.distinct_actions=True", f"--{flag}.reuse_subtree=False"]
-  if not particles_ok and c.belief_particles:
-    wanted.append(f"--{flag}.belief_particles=0")
+  # (field, the value a binary without that switch needs, whether this binary has the switch)
+  fixed = [("distinct_actions", True, switches), ("reuse_subtree", False, switches),
+           ("belief_particles", 0, particles_ok)]
+  wanted = [f"--{flag}.{name}={value}" for name, value, has_switch in fixed
+            if not has_switch and c[name] != value]
   if wanted:
-    kinds = "distinct actions without subtree reuse" if not switches else "without belief particles"
-    if not switches and not particles_ok:
-      kinds = "distinct actions without subtree reuse or belief particles"
-    raise app.UsageError(f"{os.path.basename(sys.argv[0])} searches {kinds}: {' '.join(wanted)}")
+    missing = [name for name, _, has_switch in fixed if not has_switch]
+    raise app.UsageError(f"the planners of {os.path.basename(sys.argv[0])} have no "
+                         f"{', '.join(missing)} switch: {' '.join(wanted)}")
   if c.belief_particles < 0 or c.belief_particles % 32:
     raise app.UsageError(f"--{flag}.belief_particles={c.belief_particles}: expected 0 or a "
                          "positive multiple of 32")

@@ -110,12 +110,14 @@ def run(output_dir: str, settings: dict, rows, *, progress=True, stop_after_chun
   learned = [r for r in results.values() if r.get("checkpoint")]
   ckpts = sorted({r["checkpoint"] for r in learned})
   depths = sorted({r["max_depth"] for r in learned})
+  learned_note = ""
+  if learned:
+    notes = [f"max_depth {', '.join(map(str, depths))}"]
+    if settings.get("belief_particles"):
+      notes.append(f"{settings['belief_particles']:,} belief particles per search")
+    learned_note = f" (learned model: {', '.join(notes)})"
   caption = (f"Mean episode return ± s.e. on {episodes}; seed {settings['seed']}; "
-             f"checkpoint {', '.join(ckpts) or '–'}; search {settings.get('search')}"
-             + (f" (learned model: max_depth {', '.join(map(str, depths))}"
-                + (f", {settings['belief_particles']:,} belief particles per search"
-                   if settings.get("belief_particles") else "") + ")" if learned else "")
-             + "; "
+             f"checkpoint {', '.join(ckpts) or '–'}; search {settings.get('search')}{learned_note}; "
              f"distinct actions only: {settings.get('distinct_actions', False)}.")
   title = (f"{episodes}, seed {settings['seed']}"
            + "".join(f", model {os.path.basename(c)}" for c in ckpts))
