@@ -15,6 +15,16 @@ if os.environ.get("MBALCHEMY_TEST_XLA_OPTIMIZE") != "1":
   if _FLAG not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + _FLAG).strip()
 
+# One persistent compilation cache for the whole run, shared by the pytest workers and every
+# binary they start: the same programs (a smoke model's initialisers dispatched op by op, its
+# training step, the searches) are otherwise compiled again in each process. Fresh for each run
+# (CI starts cold either way), removed at the end by the process that made it.
+if os.environ.get("MBALCHEMY_TEST_JAX_CACHE", "1") == "1" and "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+  import tempfile  # pylint: disable=g-import-not-at-top
+  os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="mbalchemy-test-jax-cache-")
+  os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
+  os.environ["MBALCHEMY_TEST_JAX_CACHE_OWNER"] = str(os.getpid())
+
 import jax  # pylint: disable=wrong-import-position
 import numpy as np
 import pytest
@@ -32,6 +42,14 @@ def pytest_collection_modifyitems(config, items):
   short, as workers free up, so the workers finish together."""
   del config
   items.sort(key=lambda item: item.get_closest_marker("slow") is None)
+
+
+def pytest_unconfigure(config):
+  """The run's compilation cache goes with the process that made it."""
+  del config
+  if os.environ.get("MBALCHEMY_TEST_JAX_CACHE_OWNER") == str(os.getpid()):
+    import shutil  # pylint: disable=g-import-not-at-top
+    shutil.rmtree(os.environ["JAX_COMPILATION_CACHE_DIR"], ignore_errors=True)
 
 
 def fast_compile_env(num_devices: int | None = None, **overrides) -> dict:
