@@ -37,7 +37,6 @@ from ml_collections import config_flags
 from mbalchemy import data, train
 from mbalchemy import env as aenv
 from mbalchemy.agents import evaluation
-from mbalchemy.train import loop as train_loop
 
 _CONFIG = cli.config_flag(config_flags.DEFINE_config_file, "config",
                           "configs/world_model.py:smoke", "World-model training config[:preset].", lock_config=True)
@@ -79,8 +78,7 @@ def _model_search():
 
 
 def _has_belief_head(model_dir) -> bool:
-  saved = train_loop.read_json_file(os.path.join(model_dir, "config.json"), "the run's config")
-  return bool(train.upgrade_saved_config(saved)["model"].get("belief_head"))
+  return bool(train.saved_config(model_dir)["model"].get("belief_head"))
 
 
 def _validation(net, params, spec, step, config, model_dir) -> dict:

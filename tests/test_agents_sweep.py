@@ -162,13 +162,13 @@ def test_two_processes_of_a_job_array_equal_one_process(tmp_path):
 
   # The one-process run first: the two tasks then find its programs in the suite's compilation
   # cache (tests/conftest.py) and spend their time on running concurrently, not on compiling.
-  one = launch(tmp_path / "one")
-  _, err = one.communicate(timeout=600)
-  assert one.returncode == 0, err[-3000:]
-  tasks = [launch(tmp_path / "split", f"--task_index={i}", "--num_tasks=2") for i in range(2)]
-  for proc in tasks:
-    _, err = proc.communicate(timeout=600)
-    assert proc.returncode == 0, err[-3000:]
+  def finish(*procs):
+    for proc in procs:
+      _, err = proc.communicate(timeout=600)
+      assert proc.returncode == 0, err[-3000:]
+
+  finish(launch(tmp_path / "one"))
+  finish(*[launch(tmp_path / "split", f"--task_index={i}", "--num_tasks=2") for i in range(2)])
   if not (tmp_path / "split" / "results.json").exists():  # both finished before the other
     final = launch(tmp_path / "split")
     assert final.wait(timeout=600) == 0

@@ -275,8 +275,7 @@ def restore_params(workdir: str, config=None, step: int | None = None):
   if not os.path.isdir(ckpt_dir):
     raise FileNotFoundError(f"no checkpoints under {workdir} (expected {ckpt_dir})")
   if config is None:
-    config = ml_collections.ConfigDict(upgrade_saved_config(
-        read_json_file(os.path.join(workdir, CONFIG_FILE), "the run's config")))
+    config = ml_collections.ConfigDict(saved_config(workdir))
   net, tx, _ = build(config)
   mngr = checkpoint_manager(workdir)
   step = mngr.latest_step() if step is None else step
@@ -290,6 +289,11 @@ def restore_params(workdir: str, config=None, step: int | None = None):
                           jax.eval_shape(lambda: init_state(net, tx, jax.random.key(0))))
   restored = restore_checkpoint(mngr, step, abstract, config)
   return net, restored.params, step
+
+
+def saved_config(workdir: str) -> dict:
+  """The config a run was trained with (its config.json), upgraded to today's fields."""
+  return upgrade_saved_config(read_json_file(os.path.join(workdir, CONFIG_FILE), "the run's config"))
 
 
 def read_json_file(path: str, what: str):
