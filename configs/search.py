@@ -10,7 +10,9 @@ part of the search's static config: `distinct_actions` (search only distinct act
 `reuse_subtree` (Bayes and oracle models: start from the last search's subtree) and
 `belief_particles` (learned model with revealed leaf values: N > 0 draws the chemistries from N
 particles of the belief head drawn once per search, `mbalchemy.search.models.particles`; 0 runs
-the head on every child).
+the head on every child). `SearchConfig.first_trial_budget=k` gives the searches of the
+first trial k times the budget (`--search.first_trial_budget=8`: +1.8 ± 1.0 paired with
+`best_bayes` at 500 on the first 100, 2026-12-22; in no preset yet).
 
 Presets (figures: mean episode return on DeepMind's evaluation episodes, seed 0, 2 CPU cores;
 BUILD.md has the commands and the paired deltas):

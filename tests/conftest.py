@@ -52,6 +52,15 @@ def pytest_unconfigure(config):
     shutil.rmtree(os.environ["JAX_COMPILATION_CACHE_DIR"], ignore_errors=True)
 
 
+@pytest.fixture(scope="session")
+def launch():
+  """`launch(argv, env=None)`: runs `python argv...` in a fresh process forked from one that has
+  imported JAX and the package (tests/binary_launcher.py); returncode, stdout, stderr."""
+  from tests.binary_launcher import Launcher  # pylint: disable=import-outside-toplevel
+  with Launcher(cwd=ROOT) as launcher:
+    yield launcher
+
+
 def fast_compile_env(num_devices: int | None = None, **overrides) -> dict:
   """`os.environ` for a subprocess that runs a binary or a script on a few episodes: the test
   processes' XLA flags (backend optimisations off, set above; for tests that check the plumbing,

@@ -2,8 +2,6 @@
 
 import json
 import os
-import subprocess
-import sys
 
 import jax
 import jax.numpy as jnp
@@ -107,18 +105,18 @@ def test_uniform_random_policy(level, target, seed):
 
 
 @pytest.mark.slow
-def test_evaluate_baselines_cli(tmp_path):
+def test_evaluate_baselines_cli(launch, tmp_path):
   out = tmp_path / "r.json"
-  cmd = [sys.executable, os.path.join(ROOT, "experiments", "evaluate_baselines.py"), "--agent=oracle",
+  cmd = [os.path.join(ROOT, "experiments", "evaluate_baselines.py"), "--agent=oracle",
          "--evaluation_set", "--first=20", f"--output={out}"]
-  proc = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
+  proc = launch(cmd)
   assert proc.returncode == 0, proc.stderr
   data = json.loads(out.read_text())
   assert {"agent", "level", "n", "mean", "se", "per_trial", "wall_s"} <= data.keys()
   es = evaluation_set.load(20)
   assert data["n"] == 20 and data["mean"] == pytest.approx(float(es.search_oracle.sum(1).mean()))
   # Existing output is not overwritten silently; bad flag values are named.
-  proc = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
+  proc = launch(cmd)
   assert proc.returncode != 0 and "exists" in proc.stderr
-  proc = subprocess.run(cmd[:2] + ["--agent=nope"], capture_output=True, text=True, cwd=ROOT)
+  proc = launch(cmd[:1] + ["--agent=nope"])
   assert proc.returncode != 0 and "nope" in proc.stderr and "oracle" in proc.stderr

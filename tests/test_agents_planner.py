@@ -202,3 +202,54 @@ def test_bayes_planner_keeps_the_exact_posterior_of_the_real_history():
   swapped = jax.tree.map(lambda x: x[::-1], states)
   _, _, act_swapped, _ = _play_jit(policy, tables, key, swapped, jnp.arange(2)[::-1])
   np.testing.assert_array_equal(np.asarray(act_swapped)[::-1], act)
+
+
+def _scan_lengths_under_cond(jaxpr):
+  """The lengths of the scans (fori_loops of static bounds) inside each `cond` branch."""
+  found = []
+
+  def walk(jx, in_cond):
+    for eqn in jx.eqns:
+      if eqn.primitive.name == "scan" and in_cond:
+        found.append(eqn.params["length"])
+      for value in eqn.params.values():
+        for inner in value if isinstance(value, (list, tuple)) else [value]:
+          inner = inner.jaxpr if isinstance(inner, jex_core.ClosedJaxpr) else inner
+          if isinstance(inner, jex_core.Jaxpr):
+            walk(inner, in_cond or eqn.primitive.name == "cond")
+
+  walk(jaxpr.jaxpr, False)
+  return found
+
+
+@pytest.mark.slow
+def test_first_trial_budget_spends_its_multiple_in_the_first_trial_only():
+  """`first_trial_budget=3` at 4 expansions: at a step of trial 1 the planner plays as one of
+  12 expansions, at a later step as one of 4 (the same keys and states); the vmapped act holds
+  the two searches as the branches of a real cond (the step is shared), not a select."""
+  batch = 16
+  states = _states(batch)
+  obs = jax.vmap(aenv.observation, in_axes=(0, None))(states, ENV)
+  keys = jax.random.split(jax.random.key(3), batch)
+  sched = adapters.oracle_planner(ENV, S.SearchConfig(first_trial_budget=3), 4)
+  big, small = (adapters.oracle_planner(ENV, S.SearchConfig(), e) for e in (12, 4))
+  assert sched.name == "oracle_planner_4_first_trial_x3"
+
+  def actions(policy, t):
+    agent = jax.vmap(policy.init, in_axes=(None, 0, None))(None, keys, ENV)
+    act = jax.vmap(policy.act, in_axes=(None, 0, 0, 0, 0, None, 0, None))
+    return np.asarray(jax.jit(act, static_argnums=7)(None, keys, agent, obs, jnp.zeros(batch),
+                                                     jnp.int32(t), states, ENV)[0])
+
+  for t, reference in ((5, big), (19, big), (20, small), (133, small)):
+    np.testing.assert_array_equal(actions(sched, t), actions(reference, t), err_msg=f"t={t}")
+  assert (actions(big, 5) != actions(small, 5)).any()  # The budgets play differently here.
+  agent = jax.vmap(sched.init, in_axes=(None, 0, None))(None, keys, ENV)
+  act = jax.vmap(sched.act, in_axes=(None, 0, 0, 0, 0, None, 0, None))
+  jaxpr = jax.make_jaxpr(lambda *a: act(*a, ENV))(None, keys, agent, obs, jnp.zeros(batch),
+                                                  jnp.int32(3), states)
+  assert sorted(_scan_lengths_under_cond(jaxpr)) == [4, 12]
+  with pytest.raises(ValueError, match="first_trial_budget=0"):
+    S.SearchConfig(first_trial_budget=0)
+  with pytest.raises(ValueError, match="reuse_subtree and search_config.first_trial_budget=3"):
+    adapters.oracle_planner(ENV, S.SearchConfig(first_trial_budget=3), 4, reuse_subtree=True)

@@ -129,13 +129,11 @@ print(json.dumps(out))
 
 
 @pytest.mark.slow
-def test_sweep_on_four_devices_equals_one_device(tmp_path):
+def test_sweep_on_four_devices_equals_one_device(launch, tmp_path):
   """Episodes split over 4 fake CPU devices (shard_map; a chunk of 6 padded to 8) give the same
   returns as 1 device, in a sweep and in `evaluate_fixed`."""
-  import subprocess
-  import sys
-  proc = subprocess.run([sys.executable, "-c", _SHARDED_SWEEP.format(root=ROOT, tmp=str(tmp_path))],
-                        capture_output=True, text=True, env=fast_compile_env(num_devices=4), cwd=ROOT)
+  proc = launch(["-c", _SHARDED_SWEEP.format(root=ROOT, tmp=str(tmp_path))],
+                env=fast_compile_env(num_devices=4))
   assert proc.returncode == 0, proc.stderr[-3000:]
   out = json.loads(proc.stdout.strip().splitlines()[-1])
   for name in ("learned", "oracle", "evaluate_fixed"):
@@ -207,16 +205,17 @@ def test_settings_saved_before_a_search_field_existed_still_resume(tmp_path):
     sweep.check_settings(str(tmp_path), other)
 
 
-def test_settings_carry_their_format_version_and_only_version_1_is_filled_in(tmp_path):
+def test_settings_carry_their_format_version_and_older_versions_are_upgraded(tmp_path):
   """A new settings.json holds the current format version and reads back as the settings; the
-  version-1 defaults fill only an unversioned file (a version-2 file lacking a field is another
-  sweep), and a version from the future is refused naming the file."""
+  version-1 defaults fill only an unversioned file (a version-3 file lacking a field is another
+  sweep), a version-2 file spent the same budget at every step, and a version from the future
+  is refused naming the file."""
   import dataclasses
   from mbalchemy.search import SearchConfig
   settings = {"seed": 0, "batch": 2, "search": dataclasses.asdict(SearchConfig())}
   sweep.check_settings(str(tmp_path / "new"), settings)
   saved = json.loads((tmp_path / "new" / sweep.SETTINGS_FILE).read_text())
-  assert saved[sweep.FORMAT_KEY] == sweep.FORMAT_VERSION == 2
+  assert saved[sweep.FORMAT_KEY] == sweep.FORMAT_VERSION == 3
   assert sweep.upgrade_settings(saved) == settings
   sweep.check_settings(str(tmp_path / "new"), settings)  # Resumes.
   lacking = dict(saved, search={k: v for k, v in saved["search"].items() if k != "backup"})
@@ -235,10 +234,18 @@ def test_settings_carry_their_format_version_and_only_version_1_is_filled_in(tmp
   with pytest.raises(ValueError, match="other settings"):
     sweep.check_settings(str(tmp_path / "max"), dict(settings, search=dict(
         bellman, played_action="visits")))
-  (tmp_path / "v3").mkdir()
-  (tmp_path / "v3" / sweep.SETTINGS_FILE).write_text(json.dumps({**saved, sweep.FORMAT_KEY: 3}))
-  with pytest.raises(ValueError, match=r"v3/settings.json has format_version=3.*versions 1 to 2"):
-    sweep.check_settings(str(tmp_path / "v3"), settings)
+  # Version 2 had no budget schedule: its sweeps resume as first_trial_budget=1 only.
+  v2 = dict(saved, search={k: v for k, v in saved["search"].items() if k != "first_trial_budget"})
+  (tmp_path / "sched").mkdir()
+  (tmp_path / "sched" / sweep.SETTINGS_FILE).write_text(json.dumps({**v2, sweep.FORMAT_KEY: 2}))
+  sweep.check_settings(str(tmp_path / "sched"), settings)
+  with pytest.raises(ValueError, match="first_trial_budget"):
+    sweep.check_settings(str(tmp_path / "sched"), dict(settings, search=dataclasses.asdict(
+        SearchConfig(first_trial_budget=4))))
+  (tmp_path / "v4").mkdir()
+  (tmp_path / "v4" / sweep.SETTINGS_FILE).write_text(json.dumps({**saved, sweep.FORMAT_KEY: 4}))
+  with pytest.raises(ValueError, match=r"v4/settings.json has format_version=4.*versions 1 to 3"):
+    sweep.check_settings(str(tmp_path / "v4"), settings)
 
 
 def test_a_sweep_grows_by_budgets_and_nothing_else(tmp_path):

@@ -40,6 +40,8 @@ def test_bench_search_names_the_missing_mctx_extra(monkeypatch, capsys):
      "--config.model.bogus: no such field"),
     (["evaluate_planner.py", "--search.horizon=forever", "--output_dir=/tmp/never"],
      "SearchConfig.horizon='forever'"),
+    (["evaluate_planner.py", "--search.first_trial_budget=0", "--output_dir=/tmp/never"],
+     "SearchConfig.first_trial_budget=0: expected an int >= 1"),
     (["evaluate_planner.py", "--search.belief_particles=48", "--output_dir=/tmp/never"],
      "--search.belief_particles=48: expected 0 or a positive multiple of 32"),
     (["tune_search.py", "--search.belief_particles=64", "--study_dir=/tmp/never"],
@@ -57,15 +59,27 @@ def test_bench_search_names_the_missing_mctx_extra(monkeypatch, capsys):
      "/nonexistent/chunks/planner_500: no such sweep row"),
 ])
 @pytest.mark.slow
-def test_binaries_report_bad_input_in_one_line_with_status_2(args, expected):
+def test_binaries_report_bad_input_in_one_line_with_status_2(launch, args, expected):
   """A bad argument gives `<binary>: error: <message naming the value>` on stderr, no
   traceback, exit status 2 (experiments/cli.py)."""
-  proc = subprocess.run([sys.executable, os.path.join(ROOT, "experiments", args[0]), *args[1:]],
-                        capture_output=True, text=True, cwd=ROOT, timeout=300)
+  proc = launch([os.path.join(ROOT, "experiments", args[0]), *args[1:]])
   errors = [l for l in proc.stderr.splitlines() if ": error: " in l]
   assert proc.returncode == 2, proc.stderr[-2000:]
   assert len(errors) == 1 and expected in errors[0], proc.stderr[-2000:]
   assert "Traceback" not in proc.stderr
+
+
+@pytest.mark.parametrize("args", [
+    ["eval_world_model.py", "--episodes=abc"],
+    ["combine_sweeps.py", "--helpfull"],
+])
+def test_launcher_runs_a_binary_as_python_does(launch, args):
+  """The launcher's fork of a binary prints and exits as `python <binary>` in a new process."""
+  argv = [os.path.join(ROOT, "experiments", args[0]), *args[1:]]
+  want = subprocess.run([sys.executable, *argv], capture_output=True, text=True, cwd=ROOT,
+                        timeout=300)
+  got = launch(argv)
+  assert (got.returncode, got.stdout, got.stderr) == (want.returncode, want.stdout, want.stderr)
 
 
 def test_compare_sweeps_pairs_the_episodes(monkeypatch):

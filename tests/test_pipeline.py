@@ -3,8 +3,6 @@ validation-entropy CLI."""
 
 import json
 import os
-import subprocess
-import sys
 
 import pytest
 
@@ -12,16 +10,16 @@ from tests.conftest import ROOT, fast_compile_env
 
 
 @pytest.mark.slow
-def test_tiny_pipeline_end_to_end(tmp_path):
+def test_tiny_pipeline_end_to_end(launch, tmp_path):
   """data -> 2 training steps -> the planner with that model and with the committed belief-head
   model, the Bayes- and oracle-model planners and the baselines on 2 episodes; one labelled
   table; a rerun resumes and gives the same table."""
   workdir = tmp_path / "pipe"
-  cmd = [sys.executable, os.path.join(ROOT, "experiments", "run_pipeline.py"),
+  cmd = [os.path.join(ROOT, "experiments", "run_pipeline.py"),
          f"--workdir={workdir}", "--config.train.num_steps=2", "--config.train.eval_episodes=4",
          "--config.train.eval_batch_size=4", "--expansions=4", "--model_expansions=3",
          "--first=2", "--batch=2"]
-  proc = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env=fast_compile_env())
+  proc = launch(cmd, env=fast_compile_env())
   assert proc.returncode == 0, proc.stderr[-4000:]
   assert "| method | paper / quoted | ours |" in proc.stdout
   results = json.loads((workdir / "evaluation" / "results.json").read_text())
@@ -52,20 +50,19 @@ def test_tiny_pipeline_end_to_end(tmp_path):
   # table.
   (workdir / "model" / "validation.json").write_text(json.dumps(
       {**validation, "entropy": {**validation["entropy"], "total": 12.345}}))
-  again = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env=fast_compile_env())
+  again = launch(cmd, env=fast_compile_env())
   assert again.returncode == 0, again.stderr[-4000:]
   assert "total 12.345" in again.stdout  # read back, not recomputed
   assert json.loads((workdir / "evaluation" / "results.json").read_text())["rows"] == rows
 
 
 @pytest.mark.slow
-def test_eval_world_model_cli_per_trial_table_json_and_plot(tmp_path):
+def test_eval_world_model_cli_per_trial_table_json_and_plot(launch, tmp_path):
   """The validation-entropy CLI on the committed `cpu` model: table per trial, JSON, plot."""
   out, png = tmp_path / "eval.json", tmp_path / "by_trial.png"
-  ev = subprocess.run([sys.executable, os.path.join(ROOT, "experiments", "eval_world_model.py"),
-                       f"--workdir={os.path.join(ROOT, 'artifacts', 'cpu_world_model_v3')}",
-                       "--episodes=2", "--batch=2", f"--output={out}", f"--plot={png}"],
-                      capture_output=True, text=True, cwd=ROOT)
+  ev = launch([os.path.join(ROOT, "experiments", "eval_world_model.py"),
+              f"--workdir={os.path.join(ROOT, 'artifacts', 'cpu_world_model_v3')}",
+              "--episodes=2", "--batch=2", f"--output={out}", f"--plot={png}"])
   assert ev.returncode == 0, ev.stderr[-4000:]
   assert "| 10 |" in ev.stdout and png.exists()
   result = json.loads(out.read_text())
@@ -73,6 +70,5 @@ def test_eval_world_model_cli_per_trial_table_json_and_plot(tmp_path):
   for part in ("total", "trial_start", "chemistry", "rest"):
     assert abs(sum(result["by_trial"][part]) - result[part]) < 1e-4 * abs(result[part]) + 1e-6
   # Neither a checkpoint nor --bayes: a usage error naming both.
-  bad = subprocess.run([sys.executable, os.path.join(ROOT, "experiments", "eval_world_model.py")],
-                       capture_output=True, text=True, cwd=ROOT)
+  bad = launch([os.path.join(ROOT, "experiments", "eval_world_model.py")])
   assert bad.returncode != 0 and "--workdir=DIR or --bayes" in bad.stderr + bad.stdout

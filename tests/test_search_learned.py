@@ -288,16 +288,12 @@ print(json.dumps({{k: [np.asarray(getattr(o, k)).tolist() for o in (plain, shard
 
 
 @pytest.mark.slow
-def test_sharded_search_on_four_devices_equals_search():
+def test_sharded_search_on_four_devices_equals_search(launch):
   """`sharded_search` over 4 fake CPU devices == `search` on one (same key)."""
   import json
   import os
-  import subprocess
-  import sys
   root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-  env = fast_compile_env(num_devices=4)
-  proc = subprocess.run([sys.executable, "-c", _SHARDED_SEARCH.format(root=root)],
-                        capture_output=True, text=True, env=env, cwd=root)
+  proc = launch(["-c", _SHARDED_SEARCH.format(root=root)], env=fast_compile_env(num_devices=4))
   assert proc.returncode == 0, proc.stderr[-3000:]
   out = json.loads(proc.stdout.strip().splitlines()[-1])
   for name, (plain, sharded) in out.items():

@@ -2,8 +2,6 @@
 
 import json
 import os
-import subprocess
-import sys
 
 import jax
 import jax.numpy as jnp
@@ -209,14 +207,13 @@ print(json.dumps(out))
 
 
 @pytest.mark.slow
-def test_four_devices_equal_one_device_and_their_checkpoint_restores_on_one(tmp_path):
+def test_four_devices_equal_one_device_and_their_checkpoint_restores_on_one(launch, tmp_path):
   """Data parallelism over 4 fake CPU devices (also with 2 micro-batches) gives the same losses
   and gradients as 1 device; a run trained on the 4 devices restores its params in a 1-device
   process (no topology error). One subprocess for both: each start and compile costs."""
   workdir = str(tmp_path / "run4")
-  proc = subprocess.run([sys.executable, "-c", _SHARDED.format(root=ROOT, workdir=workdir)],
-                        capture_output=True, text=True, env=fast_compile_env(num_devices=4),
-                        cwd=ROOT)
+  proc = launch(["-c", _SHARDED.format(root=ROOT, workdir=workdir)],
+                env=fast_compile_env(num_devices=4))
   assert proc.returncode == 0, proc.stderr[-3000:]
   out = json.loads(proc.stdout.strip().splitlines()[-1])
   for run in ("4x1", "4x2"):

@@ -3,8 +3,6 @@ pinned optuna study whose first trial is the paper's settings."""
 
 import json
 import os
-import subprocess
-import sys
 
 import pytest
 
@@ -25,13 +23,12 @@ def test_tuning_episodes_avoid_the_evaluation_chemistries():
 
 
 @pytest.mark.slow
-def test_study_resumes_and_pins_its_settings(tmp_path):
+def test_study_resumes_and_pins_its_settings(launch, tmp_path):
   study = tmp_path / "study"
-  base = [sys.executable, os.path.join(ROOT, "experiments", "tune_search.py"),
+  base = [os.path.join(ROOT, "experiments", "tune_search.py"),
           f"--study_dir={study}", "--model=oracle", "--expansions=2", "--episodes=2", "--batch=2",
           "--search=configs/search.py:main_job", "--search.backup=max"]
-  first = subprocess.run(base + ["--trials=2"], capture_output=True, text=True, cwd=ROOT,
-                         env=fast_compile_env())
+  first = launch(base + ["--trials=2"], env=fast_compile_env())
   assert first.returncode == 0, first.stderr[-3000:]
   rows = [l for l in (study / "trials.md").read_text().splitlines()[2:] if l.startswith("|")]
   assert len(rows) == 2 and (study / "history.png").exists()
@@ -44,12 +41,11 @@ def test_study_resumes_and_pins_its_settings(tmp_path):
   # Trial 0 is the paper's settings.
   paper = [l for l in rows if l.startswith("| 0 |")][0]
   assert "0.57" in paper and "16.1" in paper and "0.55" in paper
-  resumed = subprocess.run(base + ["--trials=0"], capture_output=True, text=True, cwd=ROOT)
+  resumed = launch(base + ["--trials=0"])
   assert resumed.returncode == 0, resumed.stderr[-3000:]
   assert resumed.stdout.count("\n| ") >= 2  # The two trials are still there.
-  other = subprocess.run(base[:5] + ["--expansions=3", "--episodes=2", "--batch=2", "--trials=0"],
-                         capture_output=True, text=True, cwd=ROOT)
+  other = launch(base[:4] + ["--expansions=3", "--episodes=2", "--batch=2", "--trials=0"])
   assert other.returncode == 2 and "other settings" in other.stderr
   # The same study under another base backup is another objective.
-  backup = subprocess.run(base[:-1] + ["--trials=0"], capture_output=True, text=True, cwd=ROOT)
+  backup = launch(base[:-1] + ["--trials=0"])
   assert backup.returncode == 2 and "'backup'" in backup.stderr

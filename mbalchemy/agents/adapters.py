@@ -84,8 +84,7 @@ def _learned_leaf_values(net: WorldModel, search_config: SearchConfig) -> str | 
   return leaf_values
 
 
-def learned_adapter(net: WorldModel, search_config: SearchConfig, num_expansions: int,
-                    distinct_only: bool = True, root_buckets: int = 4,
+def learned_adapter(net: WorldModel, search_config: SearchConfig, distinct_only: bool = True, root_buckets: int = 4,
                     belief_particles: int = 0) -> ModelAdapter:
   """The learned world model `net` as a `ModelAdapter` (see `learned_planner`)."""
   leaf_values = _learned_leaf_values(net, search_config)
@@ -125,7 +124,7 @@ def learned_adapter(net: WorldModel, search_config: SearchConfig, num_expansions
     return LearnedBelief(history=history, prev_obs=obs_ids, prev_reward=reward_id,
                          memory=memory), root, key
 
-  def search(params, key, root, tree, t):
+  def search(params, key, root, tree, t, num_expansions):
     del tree  # The learned planner does not continue trees.
 
     def plan(capacity, root):
@@ -176,7 +175,7 @@ def learned_planner(net: WorldModel, search_config: SearchConfig = SearchConfig(
   Returns:
     A `Policy` named "learned_planner_{num_expansions}".
   """
-  return model_planner(learned_adapter(net, search_config, num_expansions, distinct_only,
+  return model_planner(learned_adapter(net, search_config, distinct_only,
                                        root_buckets, belief_particles),
                        search_config, num_expansions)
 

@@ -52,9 +52,10 @@ class ModelAdapter(NamedTuple):
     observe: `(params, key, belief, prev_action, obs, reward, t, env_state) -> (belief, root,
       search_key)`: the belief after o_t (a_{t-1} = `prev_action`, ignored at t = 0), the root of
       the search from it, and the key the search draws from.
-    search: optional `(params, key, root, tree, t) -> SearchOutput`; None: `search.search` with
-      the planner's settings (`tree` None or the tree to continue; `t` the rollout's shared,
-      unbatched step counter, which may choose a `lax.switch` branch).
+    search: optional `(params, key, root, tree, t, num_expansions) -> SearchOutput`; None:
+      `search.search` with the planner's settings (`tree` None or the tree to continue; `t` the
+      rollout's shared, unbatched step counter, which may choose a `lax.switch` branch;
+      `num_expansions` the static budget of this step's search).
     template_root: with reuse only, `(params, key, env_params) -> Root`, any root of the right
       shapes (the first step never reuses).
     reusable: with reuse only, `(belief, root) -> bool []`: whether a tree searched from `root`
@@ -121,12 +122,26 @@ def model_planner(adapter: ModelAdapter, search_config: SearchConfig, num_expans
   if reuse_subtree and (adapter.reusable is None or adapter.template_root is None):
     raise ValueError(f"{adapter.name}: reuse_subtree=True, but this model's planner cannot "
                      "continue a tree; expected reuse_subtree=False.")
+  first_trial = search_config.first_trial_budget * num_expansions
+  if reuse_subtree and first_trial != num_expansions:
+    raise ValueError(f"{adapter.name}: reuse_subtree and search_config.first_trial_budget="
+                     f"{search_config.first_trial_budget} do not combine (a continued tree has "
+                     "one capacity); expected first_trial_budget=1.")
   model, capacity = adapter.model, 2 * num_expansions
 
-  def search(params, key, root, t, tree=None):
+  def search(params, key, root, t, tree=None, budget=num_expansions):
     if adapter.search is not None:
-      return adapter.search(params, key, root, tree, t)
-    return run_search(params, key, root, model, search_config, num_expansions, tree=tree)
+      return adapter.search(params, key, root, tree, t, budget)
+    return run_search(params, key, root, model, search_config, budget, tree=tree)
+
+  def scheduled_action(params, key, root, t):
+    """The played action; with a budget schedule, the first trial's searches get `first_trial`
+    expansions. `t` is the rollout's shared, unbatched step counter, so the vmapped cond stays
+    a real branch: one search runs per step, not both under a select."""
+    play = lambda budget: lambda: search(params, key, root, t, budget=budget).action[0]
+    if first_trial == num_expansions:
+      return play(num_expansions)()
+    return jax.lax.cond(t < search_config.trial_length, play(first_trial), play(num_expansions))
 
   def init(params, key, env_params):
     state = PlannerState(belief=adapter.init(params, key, env_params), prev_action=jnp.int32(0))
@@ -142,7 +157,7 @@ def model_planner(adapter: ModelAdapter, search_config: SearchConfig, num_expans
     belief, root, key = adapter.observe(params, key, state.belief, state.prev_action, obs, reward,
                                         t, env_state)
     if not reuse_subtree:
-      action = search(params, key, root, t).action[0]
+      action = scheduled_action(params, key, root, t)
       return action, PlannerState(belief=belief, prev_action=action)
     fresh = only_of_batch(init_trees(params, root, model, search_config, capacity))
     tree, reused = reuse_lib.next_tree(state.tree, state.prev_action, obs, model.observation,
@@ -157,6 +172,7 @@ def model_planner(adapter: ModelAdapter, search_config: SearchConfig, num_expans
                                 reusable=jnp.where(reused, state.reusable,
                                                    adapter.reusable(belief, root)))
 
-  suffix = "_reuse" if reuse_subtree else ""
+  suffix = ("_reuse" if reuse_subtree else "") + (
+      f"_first_trial_x{search_config.first_trial_budget}" if first_trial != num_expansions else "")
   return Policy(name=f"{adapter.name}_{num_expansions}{suffix}", init=init, act=act,
                 privileged=adapter.privileged)

@@ -67,6 +67,10 @@ class SearchConfig:
       "visits" (Algorithm 1: drawn from N^(1/T); T = 0 is the most visited,
       ties uniform) or "value" (the visited root action of highest Q, ties
       uniform; the temperature is then unused).
+    first_trial_budget: a planner's budget schedule (`search` itself does not
+      read it): the searches of the first trial (steps before `trial_length`),
+      where the chemistry is least known, get this many times the planner's
+      expansions; 1 spends the same budget at every step.
   """
   num_samples: int = 3
   discount: float = 0.99
@@ -87,6 +91,7 @@ class SearchConfig:
   gumbel_c_scale: float = 0.1
   backup: str = "mean"
   played_action: str = "visits"
+  first_trial_budget: int = 1
 
   BACKUPS = ("mean", "max")
   PLAYED_ACTIONS = ("visits", "value")
@@ -126,6 +131,8 @@ class SearchConfig:
     _check(self.leaf_value in self.LEAF_VALUES, "leaf_value", f"one of {self.LEAF_VALUES}")
     _check(isinstance(self.trial_length, int) and self.trial_length >= 1, "trial_length",
            "an int >= 1")
+    _check(isinstance(self.first_trial_budget, int) and self.first_trial_budget >= 1,
+           "first_trial_budget", "an int >= 1")
 
   @property
   def path_length(self) -> int:
