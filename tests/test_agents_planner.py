@@ -222,32 +222,44 @@ def _scan_lengths_under_cond(jaxpr):
   return found
 
 
-@pytest.mark.slow
+def _toy_planner(config, num_expansions):
+  """`model_planner` over the tabular toy MDP (`search.testing`): every root is state 0 at the
+  real step; the agent's params are the MDP's tables."""
+  from mbalchemy.agents.planner import ModelAdapter, model_planner
+  from mbalchemy.search import testing as toy
+  rng = np.random.default_rng(0)
+  p = rng.dirichlet(np.ones(4), size=(4, 3)).astype(np.float32)
+  mdp = toy.TabularMDP(jnp.asarray(p), jnp.asarray(rng.normal(size=(4, 3, 4)), jnp.float32))
+
+  def observe(params, key, belief, prev_action, obs, reward, t, env_state):
+    del params, prev_action, obs, reward, env_state
+    return belief, S.Root(payload=jnp.zeros(1, jnp.int32), step=jnp.full(1, t, jnp.int32),
+                          context=()), key
+
+  adapter = ModelAdapter(name="toy_planner", model=toy.toy_model(3),
+                         init=lambda params, key, env_params: jnp.int32(0), observe=observe)
+  return model_planner(adapter, config, num_expansions), mdp
+
+
 def test_first_trial_budget_spends_its_multiple_in_the_first_trial_only():
   """`first_trial_budget=3` at 4 expansions: at a step of trial 1 the planner plays as one of
-  12 expansions, at a later step as one of 4 (the same keys and states); the vmapped act holds
-  the two searches as the branches of a real cond (the step is shared), not a select."""
-  batch = 16
-  states = _states(batch)
-  obs = jax.vmap(aenv.observation, in_axes=(0, None))(states, ENV)
+  12 expansions, at a later step as one of 4 (the same keys); the vmapped act holds the two
+  searches as the branches of a real cond (the step is shared), not a select."""
+  batch = 64
   keys = jax.random.split(jax.random.key(3), batch)
-  sched = adapters.oracle_planner(ENV, S.SearchConfig(first_trial_budget=3), 4)
-  big, small = (adapters.oracle_planner(ENV, S.SearchConfig(), e) for e in (12, 4))
-  assert sched.name == "oracle_planner_4_first_trial_x3"
-
-  def actions(policy, t):
-    agent = jax.vmap(policy.init, in_axes=(None, 0, None))(None, keys, ENV)
-    act = jax.vmap(policy.act, in_axes=(None, 0, 0, 0, 0, None, 0, None))
-    return np.asarray(jax.jit(act, static_argnums=7)(None, keys, agent, obs, jnp.zeros(batch),
-                                                     jnp.int32(t), states, ENV)[0])
+  sched, mdp = _toy_planner(S.SearchConfig(first_trial_budget=3), 4)
+  big, small = (_toy_planner(S.SearchConfig(), e)[0] for e in (12, 4))
+  assert sched.name == "toy_planner_4_first_trial_x3"
+  args = lambda policy, t: (mdp, keys, jax.vmap(policy.init, in_axes=(None, 0, None))(
+      mdp, keys, None), jnp.zeros(batch), jnp.zeros(batch), jnp.int32(t), jnp.zeros(batch))
+  vmapped = lambda policy: jax.vmap(policy.act, in_axes=(None, 0, 0, 0, 0, None, 0, None))
+  play = {p.name: jax.jit(lambda *a, p=p: vmapped(p)(*a, None)[0]) for p in (sched, big, small)}
+  actions = lambda policy, t: np.asarray(play[policy.name](*args(policy, t)))
 
   for t, reference in ((5, big), (19, big), (20, small), (133, small)):
     np.testing.assert_array_equal(actions(sched, t), actions(reference, t), err_msg=f"t={t}")
   assert (actions(big, 5) != actions(small, 5)).any()  # The budgets play differently here.
-  agent = jax.vmap(sched.init, in_axes=(None, 0, None))(None, keys, ENV)
-  act = jax.vmap(sched.act, in_axes=(None, 0, 0, 0, 0, None, 0, None))
-  jaxpr = jax.make_jaxpr(lambda *a: act(*a, ENV))(None, keys, agent, obs, jnp.zeros(batch),
-                                                  jnp.int32(3), states)
+  jaxpr = jax.make_jaxpr(lambda *a: vmapped(sched)(*a, None))(*args(sched, 3))
   assert sorted(_scan_lengths_under_cond(jaxpr)) == [4, 12]
   with pytest.raises(ValueError, match="first_trial_budget=0"):
     S.SearchConfig(first_trial_budget=0)
