@@ -115,7 +115,8 @@ def only_of_batch(tree):
 
 def model_planner(adapter: ModelAdapter, search_config: SearchConfig, num_expansions: int,
             reuse_subtree: bool = False) -> Policy:
-  """The tree-search `Policy` over `adapter`, named "{adapter.name}_{E}[_reuse]"."""
+  """The tree-search `Policy` over `adapter`, named "{adapter.name}_{E}[_reuse]" (and
+  "_first_trial_x{k}" with `search_config.first_trial_budget` k > 1)."""
   check_settings(search_config, num_expansions, adapter.name)
   if reuse_subtree and search_config.root_selection == "gumbel":
     raise ValueError(f"{adapter.name}: reuse_subtree and root_selection='gumbel' do not combine.")
