@@ -84,8 +84,8 @@ def _learned_leaf_values(net: WorldModel, search_config: SearchConfig) -> str | 
   return leaf_values
 
 
-def learned_adapter(net: WorldModel, search_config: SearchConfig, distinct_only: bool = True, root_buckets: int = 4,
-                    belief_particles: int = 0) -> ModelAdapter:
+def learned_adapter(net: WorldModel, search_config: SearchConfig, distinct_only: bool = True,
+                    root_buckets: int = 4, belief_particles: int = 0) -> ModelAdapter:
   """The learned world model `net` as a `ModelAdapter` (see `learned_planner`)."""
   leaf_values = _learned_leaf_values(net, search_config)
   if belief_particles and leaf_values != "revealed":

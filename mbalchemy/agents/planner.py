@@ -124,7 +124,8 @@ def model_planner(adapter: ModelAdapter, search_config: SearchConfig, num_expans
     raise ValueError(f"{adapter.name}: reuse_subtree=True, but this model's planner cannot "
                      "continue a tree; expected reuse_subtree=False.")
   first_trial = search_config.first_trial_budget * num_expansions
-  if reuse_subtree and first_trial != num_expansions:
+  scheduled = first_trial != num_expansions
+  if reuse_subtree and scheduled:
     raise ValueError(f"{adapter.name}: reuse_subtree and search_config.first_trial_budget="
                      f"{search_config.first_trial_budget} do not combine (a continued tree has "
                      "one capacity); expected first_trial_budget=1.")
@@ -140,7 +141,7 @@ def model_planner(adapter: ModelAdapter, search_config: SearchConfig, num_expans
     expansions. `t` is the rollout's shared, unbatched step counter, so the vmapped cond stays
     a real branch: one search runs per step, not both under a select."""
     play = lambda budget: lambda: search(params, key, root, t, budget=budget).action[0]
-    if first_trial == num_expansions:
+    if not scheduled:
       return play(num_expansions)()
     return jax.lax.cond(t < search_config.trial_length, play(first_trial), play(num_expansions))
 
@@ -174,6 +175,6 @@ def model_planner(adapter: ModelAdapter, search_config: SearchConfig, num_expans
                                                    adapter.reusable(belief, root)))
 
   suffix = ("_reuse" if reuse_subtree else "") + (
-      f"_first_trial_x{search_config.first_trial_budget}" if first_trial != num_expansions else "")
+      f"_first_trial_x{search_config.first_trial_budget}" if scheduled else "")
   return Policy(name=f"{adapter.name}_{num_expansions}{suffix}", init=init, act=act,
                 privileged=adapter.privileged)
