@@ -207,15 +207,16 @@ def test_settings_saved_before_a_search_field_existed_still_resume(tmp_path):
 
 def test_settings_carry_their_format_version_and_older_versions_are_upgraded(tmp_path):
   """A new settings.json holds the current format version and reads back as the settings; the
-  version-1 defaults fill only an unversioned file (a version-3 file lacking a field is another
-  sweep), a version-2 file spent the same budget at every step, and a version from the future
-  is refused naming the file."""
+  version-1 defaults fill only an unversioned file (a current file lacking a field is another
+  sweep), a version-2 file spent the same budget at every step, a version-3 file priced revealed
+  leaves by their revealed value alone, and a version from the future is refused naming the
+  file."""
   import dataclasses
   from mbalchemy.search import SearchConfig
   settings = {"seed": 0, "batch": 2, "search": dataclasses.asdict(SearchConfig())}
   sweep.check_settings(str(tmp_path / "new"), settings)
   saved = json.loads((tmp_path / "new" / sweep.SETTINGS_FILE).read_text())
-  assert saved[sweep.FORMAT_KEY] == sweep.FORMAT_VERSION == 3
+  assert saved[sweep.FORMAT_KEY] == sweep.FORMAT_VERSION == 4
   assert sweep.upgrade_settings(saved) == settings
   sweep.check_settings(str(tmp_path / "new"), settings)  # Resumes.
   lacking = dict(saved, search={k: v for k, v in saved["search"].items() if k != "backup"})
@@ -242,10 +243,20 @@ def test_settings_carry_their_format_version_and_older_versions_are_upgraded(tmp
   with pytest.raises(ValueError, match="first_trial_budget"):
     sweep.check_settings(str(tmp_path / "sched"), dict(settings, search=dataclasses.asdict(
         SearchConfig(first_trial_budget=4))))
-  (tmp_path / "v4").mkdir()
-  (tmp_path / "v4" / sweep.SETTINGS_FILE).write_text(json.dumps({**saved, sweep.FORMAT_KEY: 4}))
-  with pytest.raises(ValueError, match=r"v4/settings.json has format_version=4.*versions 1 to 3"):
-    sweep.check_settings(str(tmp_path / "v4"), settings)
+  # Version 3 had no open-loop mixture: its sweeps resume as open_loop_weight=0 only.
+  revealed = dict(settings, search=dataclasses.asdict(SearchConfig(leaf_value="revealed")))
+  v3 = {k: v for k, v in revealed["search"].items() if k != "open_loop_weight"}
+  (tmp_path / "mix").mkdir()
+  (tmp_path / "mix" / sweep.SETTINGS_FILE).write_text(json.dumps(
+      dict(revealed, search=v3, **{sweep.FORMAT_KEY: 3})))
+  sweep.check_settings(str(tmp_path / "mix"), revealed)
+  with pytest.raises(ValueError, match="open_loop_weight"):
+    sweep.check_settings(str(tmp_path / "mix"), dict(settings, search=dataclasses.asdict(
+        SearchConfig(leaf_value="revealed", open_loop_weight=0.5))))
+  (tmp_path / "v5").mkdir()
+  (tmp_path / "v5" / sweep.SETTINGS_FILE).write_text(json.dumps({**saved, sweep.FORMAT_KEY: 5}))
+  with pytest.raises(ValueError, match=r"v5/settings.json has format_version=5.*versions 1 to 4"):
+    sweep.check_settings(str(tmp_path / "v5"), settings)
 
 
 def test_a_sweep_grows_by_budgets_and_nothing_else(tmp_path):

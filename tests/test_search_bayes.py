@@ -375,3 +375,57 @@ def test_bayes_model_revealed_values_equal_the_oracles_when_the_chemistry_is_kno
   np.testing.assert_allclose(got.values, want.values, rtol=1e-6)
   np.testing.assert_array_equal(got.child_payloads.obs, want.merge_keys)
   assert np.asarray(want.values).max() > 0
+
+
+
+def _child_values(roots, steps, actions, num_samples, open_loop_weight):
+  """float32[roots, actions, num_samples]: the children's values under a weight (one program)."""
+  model = B.bayes_model(PARAMS, True, 0.99, open_loop_weight)
+
+  def one(root, step, a):
+    node = S.NodeView(payload=root.payload, step=step, depth=jnp.int32(0), ancestor_chance=(),
+                      ancestor_mask=jnp.zeros((1,), bool))
+    return model.expand(_bp(), jax.random.key(2), root.context, node, a, num_samples).values
+
+  per_root = lambda root, step: jax.vmap(lambda a: one(root, step, a))(actions)
+  return np.asarray(_fast(jax.vmap(per_root))(roots, steps))
+
+
+@pytest.mark.slow
+def test_open_loop_mixture_is_linear_in_its_weight_revealed_when_certain_and_lower_when_not():
+  """`open_loop_weight=w`: on the same keys each child's value is (1 - w) times its revealed
+  value plus w times the open-loop one; with the true chemistry alone in the posterior the
+  open-loop value is the revealed one (the plan is played under the chemistry it was made for);
+  at trial 1's first step (the prior) it is lower on average and never negative."""
+  from mbalchemy.agents import adapters
+  from mbalchemy.model import WorldModel, testing
+  obs, state = aenv.reset(jax.random.key(8), PARAMS)
+  for a in jax.random.randint(jax.random.key(9), (6,), 0, C.NUM_ACTIONS):
+    obs, state, _, _, _ = aenv.step(None, state, a, PARAMS)
+  bp = _bp()
+  mask = np.zeros(bp.hypotheses.size, bool)
+  mask[bayes.chemistry_index(bp.hypotheses, state.chemistry)] = True
+  certain = jax.tree.map(lambda x: x[0], B.bayes_root(bp, jax.random.key(1), mask[None],
+                                                      obs[None], state.t[None]))
+  _, prior = _root_at(3, 0)
+  roots = jax.tree.map(lambda a, b: jnp.stack([a, b]), certain, prior)
+  steps = jnp.stack([state.t, jnp.int32(0)])
+  dips = jnp.array([2, 5, 9, 16, 30])
+  revealed, half, open_loop = (_child_values(roots, steps, dips, 64, w) for w in (0.0, 0.5, 1.0))
+  # The true chemistry alone: the three values are one.
+  assert revealed[0].max() > 0
+  np.testing.assert_allclose(open_loop[0], revealed[0], atol=1e-4)
+  np.testing.assert_allclose(half[0], revealed[0], atol=1e-4)
+  # The prior: half-way on the same keys; the open-loop value pays for not knowing.
+  np.testing.assert_allclose(half, 0.5 * revealed + 0.5 * open_loop, rtol=1e-5, atol=1e-4)
+  assert open_loop[1].mean() < revealed[1].mean() - 1.0, (open_loop[1].mean(), revealed[1].mean())
+  assert (open_loop >= 0).all()
+  with pytest.raises(ValueError, match="open_loop_weight=0.5 prices the children"):
+    B.bayes_model(PARAMS, True, None, 0.5)
+  with pytest.raises(ValueError, match="open_loop_weight=0.5: expected 0 unless leaf_value"):
+    S.SearchConfig(open_loop_weight=0.5)
+  with pytest.raises(ValueError, match="open_loop_weight=1.5: expected a float in"):
+    S.SearchConfig(leaf_value="revealed", open_loop_weight=1.5)
+  with pytest.raises(ValueError, match="open_loop_weight=0.5 is the Bayes model's"):
+    adapters.learned_planner(WorldModel(testing.tiny_config()), S.SearchConfig(
+        leaf_value="revealed", open_loop_weight=0.5), 4)

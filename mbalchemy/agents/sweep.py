@@ -146,8 +146,10 @@ def _read_json(path: str, what: str):
 #   2: the settings of 2026-12-17, with "format_version": 2 (and `played_action`, which
 #      version 1 tied to the backup);
 #   3: the settings of 2026-12-22, with the search's `first_trial_budget` (version 2 spent the
-#      same budget at every step: 1).
-FORMAT_VERSION = 3
+#      same budget at every step: 1);
+#   4: the settings of 2026-12-22 (evening), with the search's `open_loop_weight` (version 3
+#      priced a revealed leaf by its revealed value alone: 0).
+FORMAT_VERSION = 4
 FORMAT_KEY = formats.FORMAT_KEY
 
 # Version 1 -> 2: what a search ran with before each of these `SearchConfig` fields existed
@@ -172,7 +174,13 @@ def _upgrade_from_v2(saved: dict) -> dict:
   return saved
 
 
-_UPGRADES = {1: _upgrade_from_v1, 2: _upgrade_from_v2}  # version v -> the step that makes it v + 1.
+def _upgrade_from_v3(saved: dict) -> dict:
+  if isinstance(saved.get("search"), dict):
+    saved["search"] = {"open_loop_weight": 0.0, **saved["search"]}
+  return saved
+
+
+_UPGRADES = {1: _upgrade_from_v1, 2: _upgrade_from_v2, 3: _upgrade_from_v3}  # version v -> the step that makes it v + 1.
 
 
 def upgrade_settings(saved: dict, path: str = SETTINGS_FILE) -> dict:

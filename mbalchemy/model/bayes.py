@@ -122,6 +122,7 @@ def stone_code(features, indicator, xp=jnp):
 NUM_DIPS = C.NUM_POTION_TYPES * _NUM_CODES  # (perceived colour, perceived stone) pairs.
 
 
+@jax.jit  # One program: dispatched op by op it compiles each primitive (3.4 s against 0.7 s).
 def dip_table(hyp: Hypotheses) -> jax.Array:
   """int8[6 * 27, H]: `stone_code` of the stone after each dip, by hypothesis.
 
@@ -143,6 +144,7 @@ def dip_table(hyp: Hypotheses) -> jax.Array:
   return jnp.where(z >= 0, after, -1).T.astype(jnp.int8)
 
 
+@jax.jit
 def indicator_table(hyp: Hypotheses) -> jax.Array:
   """int8[27, H]: indicator index of the stone with perceived features `code` (-1: none)."""
   z = hyp.latent_of_code                                                     # [H, 27]

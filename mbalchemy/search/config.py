@@ -71,6 +71,14 @@ class SearchConfig:
       read it): the searches of the first trial (steps before `trial_length`),
       where the chemistry is least known, get this many times the planner's
       expansions; 1 spends the same budget at every step.
+    open_loop_weight: w in [0, 1], with `leaf_value="revealed"` and the Bayes
+      model: a child's value is (1 - w) times its revealed value plus w times
+      an open-loop one (the revealed optimum's plan played under a second draw
+      of the child's posterior), a value between the full-information one,
+      which over-prices a leaf whose chemistry is still open, and a committed
+      plan's, which under-prices it. 0 is the revealed value. The learned
+      model refuses w > 0; the true-chemistry model's posterior is certain, so
+      the two values are one there and it ignores w.
   """
   num_samples: int = 3
   discount: float = 0.99
@@ -92,6 +100,7 @@ class SearchConfig:
   backup: str = "mean"
   played_action: str = "visits"
   first_trial_budget: int = 1
+  open_loop_weight: float = 0.0
 
   BACKUPS = ("mean", "max")
   PLAYED_ACTIONS = ("visits", "value")
@@ -133,6 +142,9 @@ class SearchConfig:
            "an int >= 1")
     _check(isinstance(self.first_trial_budget, int) and self.first_trial_budget >= 1,
            "first_trial_budget", "an int >= 1")
+    _check(0.0 <= self.open_loop_weight <= 1.0, "open_loop_weight", "a float in [0, 1]")
+    _check(self.open_loop_weight == 0.0 or self.leaf_value == "revealed", "open_loop_weight",
+           "0 unless leaf_value='revealed' (it mixes into the revealed leaf value)")
 
   @property
   def path_length(self) -> int:

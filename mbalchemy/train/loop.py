@@ -52,6 +52,14 @@ def init_state(net, tx, key) -> state_lib.TrainState:
   return state_lib.TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=tx.init(params))
 
 
+def abstract_state(net, tx, mesh):
+  """The `TrainState`'s shapes and dtypes, replicated on `mesh`: the target a checkpoint is
+  restored onto, traced without running the initialisers."""
+  rep = sharding.replicated(mesh)
+  return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=rep),
+                      jax.eval_shape(lambda: init_state(net, tx, jax.random.key(0))))
+
+
 def loss_parts(net, params, batch: data.Trajectories, dropout_key=None, train_config=None):
   """The training loss and its parts.
 
@@ -284,10 +292,8 @@ def restore_params(workdir: str, config=None, step: int | None = None):
   # Restore onto this process's devices (replicated), whatever device count saved it: a run
   # trained on 2 devices is evaluated on 1 (without a target sharding orbax refuses the
   # "topology mismatch").
-  rep = sharding.replicated(sharding.data_mesh())
-  abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=rep),
-                          jax.eval_shape(lambda: init_state(net, tx, jax.random.key(0))))
-  restored = restore_checkpoint(mngr, step, abstract, config)
+  restored = restore_checkpoint(mngr, step, abstract_state(net, tx, sharding.data_mesh()),
+                                config)
   return net, restored.params, step
 
 
@@ -365,12 +371,13 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, mesh=None, progres
   key = jax.random.key(tc.seed)
   k_init, k_train = jax.random.split(key)
   mngr = checkpoint_manager(workdir, config)
-  state = jax.device_put(init_state(net, tx, k_init), sharding.replicated(mesh))
-  if mngr.latest_step() is not None:
-    state = restore_checkpoint(mngr, mngr.latest_step(), state, config)
+  if mngr.latest_step() is not None:  # Resumed: the initialisers need not run.
+    state = restore_checkpoint(mngr, mngr.latest_step(), abstract_state(net, tx, mesh), config)
     logging.info("resumed from step %d", int(state.step))
-  elif tc.get("init_from", ""):
-    state = _initialised_from(state, tc.init_from, tx, mesh)
+  else:
+    state = jax.device_put(init_state(net, tx, k_init), sharding.replicated(mesh))
+    if tc.get("init_from", ""):
+      state = _initialised_from(state, tc.init_from, tx, mesh)
   start = int(state.step)
   if saved_config is not None:
     run_config.check_schedule_history(saved_config, config, start)
