@@ -42,6 +42,8 @@ def test_bench_search_names_the_missing_mctx_extra(monkeypatch, capsys):
      "SearchConfig.horizon='forever'"),
     (["evaluate_planner.py", "--search.first_trial_budget=0", "--output_dir=/tmp/never"],
      "SearchConfig.first_trial_budget=0: expected an int >= 1"),
+    (["evaluate_planner.py", "--search.open_loop_weight=0.5", "--output_dir=/tmp/never"],
+     "SearchConfig.open_loop_weight=0.5: expected 0 unless leaf_value='revealed'"),
     (["evaluate_planner.py", "--search.belief_particles=48", "--output_dir=/tmp/never"],
      "--search.belief_particles=48: expected 0 or a positive multiple of 32"),
     (["tune_search.py", "--search.belief_particles=64", "--study_dir=/tmp/never"],
