@@ -377,7 +377,6 @@ def test_bayes_model_revealed_values_equal_the_oracles_when_the_chemistry_is_kno
   assert np.asarray(want.values).max() > 0
 
 
-
 def _child_values(roots, steps, actions, num_samples, open_loop_weight):
   """float32[roots, actions, num_samples]: the children's values under a weight (one program)."""
   model = B.bayes_model(PARAMS, True, 0.99, open_loop_weight)

@@ -180,7 +180,8 @@ def _upgrade_from_v3(saved: dict) -> dict:
   return saved
 
 
-_UPGRADES = {1: _upgrade_from_v1, 2: _upgrade_from_v2, 3: _upgrade_from_v3}  # version v -> the step that makes it v + 1.
+# Version v -> the step that makes it v + 1.
+_UPGRADES = {1: _upgrade_from_v1, 2: _upgrade_from_v2, 3: _upgrade_from_v3}
 
 
 def upgrade_settings(saved: dict, path: str = SETTINGS_FILE) -> dict:

@@ -201,7 +201,8 @@ def _allocation(worth, paths, groups) -> Allocation:
                     final_value=final)
 
 
-def trial_value(state, discount: float, options: int | None = SEARCH_OPTIONS) -> chex.Array:
+def trial_value(state, discount: float, options: int | None = SEARCH_OPTIONS,
+                alloc: Allocation | None = None) -> chex.Array:
   """float32 []: the discounted return of the rest of the trial from `state` if the chemistry
   is known: the optimal allocation's dips (one per step), then its positive stones cashed
   best first, discounted from the state's step.
@@ -215,9 +216,11 @@ def trial_value(state, discount: float, options: int | None = SEARCH_OPTIONS) ->
     state: an `mbalchemy.env.EnvState` (its chemistry, present items and step).
     discount: gamma.
     options: `allocate`'s options (None: exact).
+    alloc: the state's `allocate(..., options)`, when the caller has it already.
   """
-  alloc = allocate(state.chemistry, state.stones, state.potions, state.stone_exists,
-                   state.potion_exists, options)
+  if alloc is None:
+    alloc = allocate(state.chemistry, state.stones, state.potions, state.stone_exists,
+                     state.potion_exists, options)
   left = steps_left(state.t)
   dips = jnp.sum(jnp.asarray(PATH_TYPES)[state.stones, alloc.paths] >= 0)
   planned = cash_in_return(alloc.final_value, dips, left, discount)

@@ -172,6 +172,14 @@ def particle_probs(context: Particles, mask: chex.Array) -> chex.Array:
   return jax.nn.softmax(jnp.where(unpack_mask(mask), context.log_weight, -jnp.inf))
 
 
+def draw_particles(context: Particles, mask: chex.Array, key: chex.PRNGKey,
+                   shape: tuple[int, ...] = ()) -> chex.Array:
+  """int32[*shape]: slots of particles drawn from the posterior of a node (packed `mask`)."""
+  cdf = jnp.cumsum(particle_probs(context, mask))
+  u = jax.random.uniform(key, shape) * cdf[-1]
+  return jnp.minimum(jnp.searchsorted(cdf, u, side="right"), cdf.shape[0] - 1)
+
+
 @functools.lru_cache(maxsize=None)
 def bayes_model(env_params: aenv.EnvParams, distinct_only: bool = True,
                 value_discount: float | None = None, open_loop_weight: float = 0.0
@@ -203,25 +211,24 @@ def bayes_model(env_params: aenv.EnvParams, distinct_only: bool = True,
     raise ValueError(f"bayes_model: open_loop_weight={open_loop_weight}; expected a weight in "
                      "[0, 1]")
 
-  def open_loop_value(params, context, mask, next_obs, next_state, step, k):
-    """The return of `next_state`'s optimal plan under another draw of the child's posterior."""
-    actions, _ = plans.plan_actions(
+  def child_value(params, context, mask, next_obs, next_state, step, k):
+    """The revealed value of `next_state`, mixed with its optimal plan's return under another
+    draw of the child's posterior (one allocation for both)."""
+    actions, alloc = plans.plan_actions(
         next_state.chemistry, next_state.stones, next_state.potions, env_params,
         next_state.stone_exists, next_state.potion_exists, optimum.SEARCH_OPTIONS)
+    revealed = optimum.trial_value(next_state, value_discount, alloc=alloc)
     k_other, k_items = jax.random.split(jax.random.fold_in(k, 1))
-    cdf = jnp.cumsum(particle_probs(context, mask))
-    m = jnp.minimum(jnp.searchsorted(cdf, jax.random.uniform(k_other) * cdf[-1], side="right"),
-                    cdf.shape[0] - 1)
+    m = draw_particles(context, mask, k_other)
     other = state_under(params, context.index[m], k_items, next_obs, step)
-    return plans.plan_return(actions, other, value_discount, env_params)
+    open_loop = plans.plan_return(actions, other, value_discount, env_params)
+    return (1.0 - open_loop_weight) * revealed + open_loop_weight * open_loop
 
   def expand(params: BayesParams, key, context: Particles, node: protocol.NodeView, action,
              num_samples: int) -> protocol.Expansion:
     obs = node.payload.obs
     k_pick, k_items = jax.random.split(key)
-    cdf = jnp.cumsum(particle_probs(context, node.payload.mask))
-    u = jax.random.uniform(k_pick, (num_samples,)) * cdf[-1]
-    slot = jnp.minimum(jnp.searchsorted(cdf, u, side="right"), cdf.shape[0] - 1)
+    slot = draw_particles(context, node.payload.mask, k_pick, (num_samples,))
     start = new_trial(node.step + 1)
 
     def sample(n, k):
@@ -231,11 +238,10 @@ def bayes_model(env_params: aenv.EnvParams, distinct_only: bool = True,
       mask = node.payload.mask & pack_mask(ok)
       if value_discount is None:
         value = jnp.float32(0)
-      else:
+      elif not open_loop_weight:
         value = optimum.trial_value(next_state, value_discount)
-        if open_loop_weight:
-          value = (1.0 - open_loop_weight) * value + open_loop_weight * open_loop_value(
-              params, context, mask, next_obs, next_state, node.step + 1, k)
+      else:
+        value = child_value(params, context, mask, next_obs, next_state, node.step + 1, k)
       return next_obs, reward, done, mask, value
 
     next_obs, rewards, done, masks, values = jax.vmap(sample)(
