@@ -14,7 +14,8 @@ the head on every child). `SearchConfig.first_trial_budget=k` gives the searches
 first trial k times the budget (`--search.first_trial_budget=8`: +1.8 ± 1.0 paired with
 `best_bayes` at 500 on the first 100, 2026-12-22; in no preset yet), and
 `SearchConfig.open_loop_weight=w` mixes an open-loop value into the Bayes model's revealed leaf
-values (`--search.open_loop_weight=0.5`: +1.4 ± 1.2 paired on the same 100; in no preset).
+values (`--search.open_loop_weight=0.5`: +1.4 ± 1.2 paired on the same 100; in no preset;
+with `first_trial_budget=8` +0.2 ± 0.9 over that switch alone, 2026-12-23).
 
 Presets (figures: mean episode return on DeepMind's evaluation episodes, seed 0, 2 CPU cores;
 BUILD.md has the commands and the paired deltas):

@@ -205,6 +205,7 @@ def _log_normalise(log_w):
   return log_w - total, total
 
 
+@jax.jit  # Called on concrete arrays too (evaluation, tests): one program, not op by op.
 def episode_nll(hyp: Hypotheses, obs, actions) -> tuple[jax.Array, jax.Array]:
   """NLL of each predicted step of one episode under the exact posterior predictive.
 
@@ -234,6 +235,7 @@ def episode_nll(hyp: Hypotheses, obs, actions) -> tuple[jax.Array, jax.Array]:
   return nll, log_w
 
 
+@jax.jit
 def sequence_nll(hyp: Hypotheses, obs, actions) -> tuple[jax.Array, jax.Array]:
   """Batched `episode_nll` in the layout of `mbalchemy.model.sequence_nll`'s (obs, reward).
 

@@ -32,6 +32,7 @@ depend on the order of context entries) and `d` is the number of ancestors.
 
 from __future__ import annotations
 
+import functools
 from typing import Optional, Union
 
 import numpy as np
@@ -96,8 +97,13 @@ def _rngs(dropout_key):
 # ---------------------------------------------------------------------------- training
 
 
+@functools.partial(jax.jit, static_argnums=0)
 def init_params(model: WorldModel, key: jax.Array):
-  """Initial parameters ({'params': ...}) of `model`."""
+  """Initial parameters ({'params': ...}) of `model`.
+
+  Jitted: the initialisers and the dummy forward pass compile as one program instead of being
+  dispatched op by op, each op compiled on its own (smoke model 7.6 s against 2.7 s on one
+  core, `cpu_icl` 12.0 s against 4.7 s, 2026-12-23)."""
   o = jnp.zeros((1, _DUMMY_T, enc.OBS_DIM), jnp.int32)
   z = jnp.zeros((1, _DUMMY_T), jnp.int32)
   if model.config.value_head or model.config.belief_head:  # Module paths fix each init.

@@ -90,6 +90,7 @@ def _not_trial_start(positions):
   return (jnp.asarray(positions) % C.STEPS_PER_TRIAL) != 0
 
 
+@jax.jit  # Called on concrete arrays too (prefill, tests): one program, not op by op.
 def sequence_memory(obs_onehot: jax.Array, actions: jax.Array) -> jax.Array:
   """The tables after each token of whole sequences.
 

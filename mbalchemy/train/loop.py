@@ -47,7 +47,9 @@ def build(config: ml_collections.ConfigDict):
   return net, tx, spec
 
 
+@functools.partial(jax.jit, static_argnums=(0, 1))
 def init_state(net, tx, key) -> state_lib.TrainState:
+  """The step-0 `TrainState`, as one compiled program (the optimiser's zeros included)."""
   params = wm.init_params(net, key)
   return state_lib.TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=tx.init(params))
 
