@@ -330,21 +330,28 @@ def restore_checkpoint(mngr, step: int, target, config):
                      f"{fallback} ({type(e).__name__}: {str(e)[:300]})") from e
 
 
-def _initialised_from(state, source: str, tx, mesh) -> state_lib.TrainState:
-  """A fresh state whose parameters are those of run `source`'s latest checkpoint wherever it
-  has them (e.g. a trained world model, under a new value head): same names, same shapes."""
+def _source_params(abstract_params, source: str):
+  """Run `source`'s latest parameters, checked against this model's (`abstract_params`, shapes
+  only, so that a mismatch is refused before anything compiles): the same names and shapes
+  wherever `source` has them (e.g. a trained world model, under a new value head)."""
   _, loaded, step = restore_params(source)
-  flat, src = traverse_util.flatten_dict(state.params), traverse_util.flatten_dict(loaded)
+  flat, src = traverse_util.flatten_dict(abstract_params), traverse_util.flatten_dict(loaded)
   missing = sorted("/".join(k) for k in src if k not in flat)
   wrong = sorted("/".join(k) for k in src if k in flat and flat[k].shape != src[k].shape)
   if missing or wrong:
     raise ValueError(f"train.init_from={source!r}: its parameters {missing or wrong} are not in "
                      "this model or have other shapes; expected the same architecture (plus new "
                      "heads)")
-  params = traverse_util.unflatten_dict({**flat, **src})
-  logging.info("initialised %d of %d parameter arrays from %s (step %d)", len(src), len(flat),
+  logging.info("initialising %d of %d parameter arrays from %s (step %d)", len(src), len(flat),
                source, step)
-  return jax.device_put(state.replace(params=params, opt_state=tx.init(params)),
+  return src
+
+
+def _initialised_from(state, src, tx, mesh) -> state_lib.TrainState:
+  """`state` with the flat parameters `src` (`_source_params`) in place of its own and a fresh
+  optimiser state for them."""
+  params = traverse_util.unflatten_dict({**traverse_util.flatten_dict(state.params), **src})
+  return jax.device_put(state.replace(params=params, opt_state=jax.jit(tx.init)(params)),
                         sharding.replicated(mesh))
 
 
@@ -377,9 +384,11 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, mesh=None, progres
     state = restore_checkpoint(mngr, mngr.latest_step(), abstract_state(net, tx, mesh), config)
     logging.info("resumed from step %d", int(state.step))
   else:
+    src = (_source_params(abstract_state(net, tx, mesh).params, tc.init_from)
+           if tc.get("init_from", "") else None)
     state = jax.device_put(init_state(net, tx, k_init), sharding.replicated(mesh))
-    if tc.get("init_from", ""):
-      state = _initialised_from(state, tc.init_from, tx, mesh)
+    if src is not None:
+      state = _initialised_from(state, src, tx, mesh)
   start = int(state.step)
   if saved_config is not None:
     run_config.check_schedule_history(saved_config, config, start)
