@@ -7,13 +7,15 @@ import os
 
 # The suite compiles many small programs and runs each briefly, so XLA's backend optimisations
 # cost more than they save: off, a smoke-model training step compiles in 9 s instead of 20 s,
-# and the suite's searches run about as fast. Set here, before JAX starts, for every test process
-# and the binaries they start (which inherit the environment). MBALCHEMY_TEST_XLA_OPTIMIZE=1 keeps
-# XLA's defaults, e.g. to check a figure made under them.
+# and the suite's searches run about as fast. XLA CPU's MLIR fusion emitters are off too: its
+# classic emitters compile the suite's programs in less than half the time (BUILD.md, "The
+# suite's time"). Set here, before JAX starts, for every test process and the binaries they
+# start (which inherit the environment). MBALCHEMY_TEST_XLA_OPTIMIZE=1 keeps XLA's defaults,
+# e.g. to check a figure made under them.
 if os.environ.get("MBALCHEMY_TEST_XLA_OPTIMIZE") != "1":
-  _FLAG = "--xla_backend_optimization_level=0"
-  if _FLAG not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + _FLAG).strip()
+  for _flag in ("--xla_backend_optimization_level=0", "--xla_cpu_use_fusion_emitters=false"):
+    if _flag.split("=")[0] not in os.environ.get("XLA_FLAGS", ""):
+      os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + _flag).strip()
 
 # One persistent compilation cache for the whole run, shared by the pytest workers and every
 # binary they start: the same programs (a smoke model's initialisers dispatched op by op, its

@@ -102,8 +102,20 @@ def test_cool_down_added_on_resume_equals_a_run_planned_with_it(tmp_path):
   planned = train.train(smoke(num_steps=6, decay_steps=2), str(tmp_path / "a"), progress=False)
   train.train(smoke(num_steps=4), str(tmp_path / "b"), progress=False)
   resumed = train.train(smoke(num_steps=6, decay_steps=2), str(tmp_path / "b"), progress=False)
-  for x, y in zip(_params(planned), _params(resumed)):
-    np.testing.assert_array_equal(x, y)
+  # Equal to float rounding: the first 4 steps of the resumed run ran under the constant-rate
+  # config's program, whose fusions XLA may choose differently. A step at a wrong rate moves the
+  # parameters by the order of the rate (Adam's update is ~lr = 1e-3 per entry), three orders
+  # above the tolerance. The attention keys' bias is the exception, as in the two-process test
+  # (tests/test_train_distributed.py): the softmax cancels it, so its gradient is rounding noise,
+  # which Adam rescales to a step of up to lr either way; only that bound holds for it.
+  lr = smoke().train.learning_rate
+  flat = jax.tree_util.tree_flatten_with_path(jax.device_get(planned.params))[0]
+  for (path, x), y in zip(flat, _params(resumed)):
+    name = jax.tree_util.keystr(path)
+    if name.endswith("['key']['bias']"):
+      assert np.abs(np.asarray(y) - np.asarray(x)).max() <= 2 * lr * 6, name
+    else:
+      np.testing.assert_allclose(y, x, rtol=1e-5, atol=1e-6, err_msg=name)
   # A cool-down that would have started before the restored step is refused, config untouched.
   saved = open(tmp_path / "b" / "config.json").read()
   with pytest.raises(ValueError, match="changes the learning rate of step 5"):

@@ -138,6 +138,12 @@ def _run_batches(policy, key, env_params, make_states, num_episodes, batch_size,
   return jax.tree.map(lambda *x: np.concatenate(x), *results)
 
 
+# Batched resets, jitted once per process: a `jax.jit` made inside a call compiles again at each
+# call (one per evaluation row of a sweep).
+reset_batch = jax.jit(jax.vmap(alchemy.reset, in_axes=(0, None)), static_argnums=1)
+reset_fixed_batch = jax.jit(jax.vmap(alchemy.reset_fixed, in_axes=(0, 0, None)), static_argnums=2)
+
+
 def evaluate_random(policy: Policy, key: chex.PRNGKey, env_params: EnvParams, num_episodes: int,
                     batch_size: int = 1000, progress: bool = False,
                     policy_params=None, mesh: Mesh | None = None) -> EpisodeResults:
@@ -149,7 +155,7 @@ def evaluate_random(policy: Policy, key: chex.PRNGKey, env_params: EnvParams, nu
   if num_episodes < 1:
     raise ValueError(f"num_episodes must be >= 1, got {num_episodes}")
   k_env, k_policy = jax.random.split(key)
-  reset = jax.jit(jax.vmap(alchemy.reset, in_axes=(0, None)), static_argnums=1)
+  reset = reset_batch
 
   def make_states(start, n):
     keys = jax.vmap(lambda i: jax.random.fold_in(k_env, i))(jnp.arange(start, start + n))
@@ -165,7 +171,7 @@ def evaluate_fixed(policy: Policy, key: chex.PRNGKey, env_params: EnvParams, che
   """Runs `policy` on fixed episodes (batched `Chemistry` and `Items`, e.g. the evaluation set),
   each batch split over `mesh` (default: all local devices; `rollout_on_mesh`)."""
   num_episodes = int(items.stones.shape[0])
-  reset = jax.jit(jax.vmap(alchemy.reset_fixed, in_axes=(0, 0, None)), static_argnums=2)
+  reset = reset_fixed_batch
 
   def make_states(start, n):
     take = lambda tree: jax.tree.map(lambda x: x[start:start + n], tree)

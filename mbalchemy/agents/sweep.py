@@ -33,7 +33,7 @@ from jax.sharding import Mesh
 from mbalchemy import env as aenv
 from mbalchemy import formats
 from mbalchemy import sharding
-from mbalchemy.agents.rollout import rollout_on_mesh
+from mbalchemy.agents.rollout import reset_batch, reset_fixed_batch, rollout_on_mesh
 from mbalchemy.agents.base import Policy
 from mbalchemy.agents.report import summarize
 from mbalchemy.env import evaluation_set
@@ -94,7 +94,7 @@ def episodes_from_settings(settings: dict):
     return aenv.make_params(evaluation_set.LEVEL), es.chemistry, es.items
   params = aenv.make_params(settings["level"])
   keys = jax.random.split(jax.random.key(settings["episode_seed"]), settings["episodes"])
-  _, states = jax.jit(jax.vmap(aenv.reset, in_axes=(0, None)), static_argnums=1)(keys, params)
+  _, states = reset_batch(keys, params)
   return params, jax.device_get(states.chemistry), jax.device_get(states.items)
 
 
@@ -255,7 +255,7 @@ def run_rows(output_dir: str, settings: dict, rows: list[Row], *, progress: bool
   n, batch = int(items.stones.shape[0]), settings["batch"]
   mesh = mesh or sharding.data_mesh()
   replicated = sharding.replicated(mesh)
-  reset = jax.jit(jax.vmap(aenv.reset_fixed, in_axes=(0, 0, None)), static_argnums=2)
+  reset = reset_fixed_batch
   computed, results, index = 0, {}, -1
   for row in rows:
     # Replicated on the mesh once per row (restored parameters are committed to one device,

@@ -15,7 +15,7 @@ import numpy as np
 from mbalchemy import env as aenv
 from mbalchemy.agents import adapters
 from mbalchemy.agents.report import summarize
-from mbalchemy.agents.rollout import evaluate_fixed
+from mbalchemy.agents.rollout import evaluate_fixed, reset_batch
 from mbalchemy.env import evaluation_set
 from mbalchemy.search.config import SearchConfig
 
@@ -38,7 +38,7 @@ def tuning_episodes(seed: int, num: int):
     raise ValueError(f"num={num}; expected an int >= 1.")
   params = aenv.make_params(evaluation_set.LEVEL)
   held_out = set(chemistry_keys(evaluation_set.load().chemistry))
-  reset = jax.jit(jax.vmap(aenv.reset, in_axes=(0, None)), static_argnums=1)
+  reset = reset_batch
   chems, items, drawn = [], [], 0
   while sum(len(c.rotation) for c in chems) < num:
     keys = jax.random.split(jax.random.fold_in(jax.random.key(seed), drawn), 2 * num)

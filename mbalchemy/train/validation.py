@@ -18,7 +18,8 @@ def _parts(obs_nll, reward_nll):
   return losses.split_nll(obs_nll, reward_nll), losses.split_by_trial(obs_nll, reward_nll)
 
 
-@functools.partial(jax.jit, static_argnums=(0, 2, 3, 4))
+# `start` is traced: one program serves every batch of a validation set.
+@functools.partial(jax.jit, static_argnums=(0, 2, 4))
 def _model_sums(net, params, spec, start, batch_size):
   c = net.config
   if not (c.value_head or c.belief_head):
@@ -37,7 +38,7 @@ def _model_sums(net, params, spec, start, batch_size):
   return total, by_trial
 
 
-@functools.partial(jax.jit, static_argnums=(1, 2, 3))
+@functools.partial(jax.jit, static_argnums=(1, 3))
 def _bayes_sums(hyp, spec, start, batch_size):
   batch = data.validation_batch(spec, start, batch_size)
   return _parts(*bayes.sequence_nll(hyp, batch.obs, batch.actions))
