@@ -60,7 +60,13 @@ def test_root_q_approaches_exact_q(q_transform, tolerance):
   assert errors[3000] < tolerance
   assert errors[3000] < 0.6 * errors[30]
   np.testing.assert_array_equal(np.argmax(out.root_visits, -1), best)
-  np.testing.assert_array_equal(out.action, best)  # N^(1/T) is peaked.
+  # N^(1/T) peaks at the best action in every search (P(best) about 0.8 at T = 0.55); the played
+  # action is a draw from it, so only its support is checked (all 8 draws best would be a
+  # property of the seeds, which XLA's rounding of the values can move).
+  probs = np.asarray(out.action_probs)
+  np.testing.assert_array_equal(np.argmax(probs, -1), best)
+  assert (probs[:, best] > 0.5).all(), probs[:, best]
+  assert (probs[np.arange(len(probs)), np.asarray(out.action)] > 0).all()
   # The stored chance weights are exactly 4 P at every expanded root action.
   t = jax.tree.map(lambda x: np.asarray(x[0]), out.tree)
   p = np.asarray(_mdp().transition_probs)
