@@ -8,8 +8,8 @@ import os
 # The suite compiles many small programs and runs each briefly, so XLA's backend optimisations
 # cost more than they save: off, a smoke-model training step compiles in 9 s instead of 20 s,
 # and the suite's searches run about as fast. XLA CPU's MLIR fusion emitters are off too: its
-# classic emitters compile the suite's programs in less than half the time (BUILD.md, "The
-# suite's time"). Set here, before JAX starts, for every test process and the binaries they
+# classic emitters compile the suite's programs in less than half the time (BUILD.md, "The test
+# suite: timings"). Set here, before JAX starts, for every test process and the binaries they
 # start (which inherit the environment). MBALCHEMY_TEST_XLA_OPTIMIZE=1 keeps XLA's defaults,
 # e.g. to check a figure made under them.
 if os.environ.get("MBALCHEMY_TEST_XLA_OPTIMIZE") != "1":
