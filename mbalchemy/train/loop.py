@@ -48,9 +48,12 @@ def build(config: ml_collections.ConfigDict):
 
 
 @functools.partial(jax.jit, static_argnums=(0, 1))
-def init_state(net, tx, key) -> state_lib.TrainState:
-  """The step-0 `TrainState`, as one compiled program (the optimiser's zeros included)."""
+def init_state(net, tx, key, init_from=None) -> state_lib.TrainState:
+  """The step-0 `TrainState`, as one compiled program (the optimiser's zeros included); with
+  `init_from` (flat parameters from `_source_params`), those in place of the fresh ones."""
   params = wm.init_params(net, key)
+  if init_from is not None:
+    params = traverse_util.unflatten_dict({**traverse_util.flatten_dict(params), **init_from})
   return state_lib.TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=tx.init(params))
 
 
@@ -347,14 +350,6 @@ def _source_params(abstract_params, source: str):
   return src
 
 
-def _initialised_from(state, src, tx, mesh) -> state_lib.TrainState:
-  """`state` with the flat parameters `src` (`_source_params`) in place of its own and a fresh
-  optimiser state for them."""
-  params = traverse_util.unflatten_dict({**traverse_util.flatten_dict(state.params), **src})
-  return jax.device_put(state.replace(params=params, opt_state=jax.jit(tx.init)(params)),
-                        sharding.replicated(mesh))
-
-
 def train(config: ml_collections.ConfigDict, workdir: str, *, mesh=None, progress: bool = True,
           stop_at: int | None = None) -> state_lib.TrainState:
   """Trains (or resumes) a world model in `workdir`.
@@ -386,9 +381,7 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, mesh=None, progres
   else:
     src = (_source_params(abstract_state(net, tx, mesh).params, tc.init_from)
            if tc.get("init_from", "") else None)
-    state = jax.device_put(init_state(net, tx, k_init), sharding.replicated(mesh))
-    if src is not None:
-      state = _initialised_from(state, src, tx, mesh)
+    state = jax.device_put(init_state(net, tx, k_init, src), sharding.replicated(mesh))
   start = int(state.step)
   if saved_config is not None:
     run_config.check_schedule_history(saved_config, config, start)
