@@ -57,6 +57,8 @@ def test_bench_search_names_the_missing_mctx_extra(monkeypatch, capsys):
     (["combine_sweeps.py", "--part=nodir", "--output_dir=/tmp/never"], "expected NAME=SWEEP_DIR"),
     (["compare_sweeps.py", "--baseline=a=/nonexistent"], "/nonexistent/results.json not found"),
     (["per_trial_report.py", "--row=nolabel"], "expected LABEL=SWEEP_DIR:ROW"),
+    (["profile_compiles.py"], "no command given"),
+    (["profile_compiles.py", "--top=0", "--", "true"], "--top=0; expected an int >= 1"),
     (["per_trial_report.py", "--row=x=/nonexistent:planner_500"],
      "/nonexistent/chunks/planner_500: no such sweep row"),
 ])
@@ -90,3 +92,21 @@ def test_compare_sweeps_pairs_the_episodes(monkeypatch):
   import compare_sweeps  # pylint: disable=import-outside-toplevel
   mean, se = compare_sweeps.paired([1, 2, 3], [2, 4, 3])
   assert mean == pytest.approx(1.0) and se == pytest.approx(1.0 / 3 ** 0.5)
+
+
+def test_compile_profile_tables_sum_by_test_and_by_program():
+  """`profile_compiles.tables` on three hand-made events: totals per event, per test, per program."""
+  sys.path.insert(0, os.path.join(ROOT, "experiments"))
+  try:
+    import profile_compiles  # pylint: disable=import-outside-toplevel
+  finally:
+    sys.path.pop(0)
+  events = [
+      {"event": "backend_compile_duration", "fun": "jit(step)", "s": 2.0, "test": "t.py::a"},
+      {"event": "backend_compile_duration", "fun": "jit(step)", "s": 3.0, "test": "t.py::b"},
+      {"event": "jaxpr_trace_duration", "fun": "step", "s": 0.5, "test": "t.py::b"},
+  ]
+  lines = profile_compiles.tables(events, top=5).splitlines()
+  assert "| backend compile | 2 | 5.0 |" in lines and "| tracing | 1 | 0.5 |" in lines
+  assert lines.index("| `t.py::b` | 0.5 | 0.0 | 3.0 |") < lines.index("| `t.py::a` | 0.0 | 0.0 | 2.0 |")
+  assert "| `jit(step)` | 2 | 5.0 | 2 |" in lines
