@@ -13,9 +13,9 @@ Then prints three Markdown tables: the totals per event, the tests (pytest's
 function's name) with the most backend-compile time.
 
 The listener imports JAX when a process starts, before the suite's `tests/conftest.py` can set
-the environment JAX reads at import; so this sets it first, as `conftest.py` would (the test
-processes' XLA flags, one fresh persistent compilation cache for the run) unless it is set
-already. Figures are CPU seconds of the processes, so run it alone or on a pinned core
+the one setting JAX reads at import that the suite uses, its per-run persistent compilation
+cache; so this sets a fresh one first (unless one is set or `MBALCHEMY_TEST_JAX_CACHE=0`). XLA's
+flags are read later, when a backend starts, so `conftest.py` still sets the test processes'. Figures are CPU seconds of the processes, so run it alone or on a pinned core
 (`taskset -c 0`) and compare runs made under the same load.
 """
 
@@ -53,8 +53,6 @@ if _OUT:
   monitoring.register_event_duration_secs_listener(_record)
 '''
 
-# What tests/conftest.py sets before JAX starts (kept equal to it).
-_TEST_XLA_FLAGS = ("--xla_backend_optimization_level=0", "--xla_cpu_use_fusion_emitters=false")
 _EVENT_NAMES = {"jaxpr_trace_duration": "tracing", "jaxpr_to_mlir_module_duration": "lowering",
                 "backend_compile_duration": "backend compile",
                 "cache_retrieval_time_sec": "cache reads"}
@@ -63,10 +61,6 @@ _EVENT_NAMES = {"jaxpr_trace_duration": "tracing", "jaxpr_to_mlir_module_duratio
 def environment(events: str, site: str) -> dict:
   env = dict(os.environ, MBALCHEMY_PROFILE_EVENTS=events)
   env["PYTHONPATH"] = os.pathsep.join(p for p in (site, env.get("PYTHONPATH", "")) if p)
-  if env.get("MBALCHEMY_TEST_XLA_OPTIMIZE") != "1":
-    flags_now = env.get("XLA_FLAGS", "")
-    env["XLA_FLAGS"] = " ".join([flags_now] + [f for f in _TEST_XLA_FLAGS
-                                               if f.split("=")[0] not in flags_now]).strip()
   if env.get("MBALCHEMY_TEST_JAX_CACHE", "1") == "1" and "JAX_COMPILATION_CACHE_DIR" not in env:
     env["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="mbalchemy-profile-jax-cache-")
     env["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"

@@ -111,3 +111,16 @@ def random_history(level: str, num_episodes: int, seed: int):
     return jax.tree.map(cat, s0, states), cat(obs0, obs), actions, rewards, dones, infos
 
   return jax.device_get(run(jax.random.key(seed)))
+
+
+def assert_trained_params_close(a, b, lr: float, steps: int, rtol: float, atol: float = 1e-6):
+  """Two trainings' parameters equal to float rounding (`rtol`, `atol`), but for the attention
+  keys' bias: it adds the same q.b to every logit of a query, which the softmax cancels, so its
+  gradient is rounding noise, which Adam rescales to a step of up to the learning rate either
+  way; only that bound (2 lr per step) holds for it."""
+  for (path, x), y in zip(jax.tree_util.tree_flatten_with_path(a)[0], jax.tree.leaves(b)):
+    name = jax.tree_util.keystr(path)
+    if name.endswith("['key']['bias']"):
+      assert np.abs(np.asarray(y) - np.asarray(x)).max() <= 2 * lr * steps, name
+    else:
+      np.testing.assert_allclose(np.asarray(y), np.asarray(x), rtol=rtol, atol=atol, err_msg=name)

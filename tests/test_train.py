@@ -11,7 +11,7 @@ import pytest
 
 from configs.world_model import get_config
 from mbalchemy import data, train
-from tests.conftest import ROOT, fast_compile_env
+from tests.conftest import ROOT, assert_trained_params_close, fast_compile_env
 
 
 def smoke(num_steps=4, **train_overrides):
@@ -105,17 +105,9 @@ def test_cool_down_added_on_resume_equals_a_run_planned_with_it(tmp_path):
   # Equal to float rounding: the first 4 steps of the resumed run ran under the constant-rate
   # config's program, whose fusions XLA may choose differently. A step at a wrong rate moves the
   # parameters by the order of the rate (Adam's update is ~lr = 1e-3 per entry), three orders
-  # above the tolerance. The attention keys' bias is the exception, as in the two-process test
-  # (tests/test_train_distributed.py): the softmax cancels it, so its gradient is rounding noise,
-  # which Adam rescales to a step of up to lr either way; only that bound holds for it.
-  lr = smoke().train.learning_rate
-  flat = jax.tree_util.tree_flatten_with_path(jax.device_get(planned.params))[0]
-  for (path, x), y in zip(flat, _params(resumed)):
-    name = jax.tree_util.keystr(path)
-    if name.endswith("['key']['bias']"):
-      assert np.abs(np.asarray(y) - np.asarray(x)).max() <= 2 * lr * 6, name
-    else:
-      np.testing.assert_allclose(y, x, rtol=1e-5, atol=1e-6, err_msg=name)
+  # above the tolerance.
+  assert_trained_params_close(jax.device_get(planned.params), jax.device_get(resumed.params),
+                              smoke().train.learning_rate, 6, rtol=1e-5)
   # A cool-down that would have started before the restored step is refused, config untouched.
   saved = open(tmp_path / "b" / "config.json").read()
   with pytest.raises(ValueError, match="changes the learning rate of step 5"):

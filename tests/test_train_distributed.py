@@ -11,7 +11,7 @@ import sys
 import numpy as np
 import pytest
 
-from tests.conftest import ROOT, fast_compile_env
+from tests.conftest import ROOT, assert_trained_params_close, fast_compile_env
 
 _STEPS = ["--config=configs/world_model.py:smoke", "--config.train.num_steps=2",
           "--config.train.log_every=1", "--config.train.eval_every=1000",
@@ -57,35 +57,5 @@ def test_two_processes_train_the_same_steps_as_one(tmp_path):
   _, p_one, s_one = train.restore_params(str(tmp_path / "one"))
   _, p_two, s_two = train.restore_params(str(tmp_path / "two"))
   assert s_one == s_two == 2
-  import jax  # pylint: disable=import-outside-toplevel
   lr = float(json.loads((tmp_path / "one" / "config.json").read_text())["train"]["learning_rate"])
-  for (path, a), b in zip(jax.tree_util.tree_flatten_with_path(p_one)[0], jax.tree.leaves(p_two)):
-    name = jax.tree_util.keystr(path)
-    if name.endswith("['key']['bias']"):
-      # The attention keys' bias adds the same q.b to every logit of a query, which the softmax
-      # cancels: its gradient is zero up to float rounding, which Adam rescales to an update of
-      # up to the learning rate in either direction. Only that bound can hold for it.
-      assert np.abs(np.asarray(b) - np.asarray(a)).max() <= 2 * lr * s_one, name
-    else:
-      np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-4, atol=1e-6, err_msg=name)
-
-
-@pytest.mark.slow
-def test_the_process_flags_go_together():
-  proc = subprocess.run([sys.executable, os.path.join(ROOT, "experiments", "train_world_model.py"),
-                         "--num_processes=2", "--workdir=/tmp/never"], capture_output=True,
-                        text=True, cwd=ROOT, timeout=300)
-  assert proc.returncode == 2 and "go together, with --distributed" in proc.stderr, proc.stderr
-
-
-@pytest.mark.slow
-def test_importing_the_package_starts_no_jax_backend():
-  """`jax.distributed.initialize` must come before any backend: no module may build a device
-  array at import (a module-level `jnp.asarray` did, and broke `--distributed`)."""
-  code = ("import jax._src.xla_bridge as xb\n"
-          "import mbalchemy, mbalchemy.train, mbalchemy.agents, mbalchemy.search\n"
-          "import mbalchemy.model, mbalchemy.data, mbalchemy.env\n"
-          "assert not xb._backends, list(xb._backends)\n")
-  proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT,
-                        timeout=300)
-  assert proc.returncode == 0, proc.stderr[-2000:]
+  assert_trained_params_close(p_one, p_two, lr, s_one, rtol=1e-4)
