@@ -59,3 +59,24 @@ def test_two_processes_train_the_same_steps_as_one(tmp_path):
   assert s_one == s_two == 2
   lr = float(json.loads((tmp_path / "one" / "config.json").read_text())["train"]["learning_rate"])
   assert_trained_params_close(p_one, p_two, lr, s_one, rtol=1e-4)
+
+
+@pytest.mark.slow
+def test_the_process_flags_go_together():
+  proc = subprocess.run([sys.executable, os.path.join(ROOT, "experiments", "train_world_model.py"),
+                         "--num_processes=2", "--workdir=/tmp/never"], capture_output=True,
+                        text=True, cwd=ROOT, timeout=300)
+  assert proc.returncode == 2 and "go together, with --distributed" in proc.stderr, proc.stderr
+
+
+@pytest.mark.slow
+def test_importing_the_package_starts_no_jax_backend():
+  """`jax.distributed.initialize` must come before any backend: no module may build a device
+  array at import (a module-level `jnp.asarray` did, and broke `--distributed`)."""
+  code = ("import jax._src.xla_bridge as xb\n"
+          "import mbalchemy, mbalchemy.train, mbalchemy.agents, mbalchemy.search\n"
+          "import mbalchemy.model, mbalchemy.data, mbalchemy.env\n"
+          "assert not xb._backends, list(xb._backends)\n")
+  proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT,
+                        timeout=300)
+  assert proc.returncode == 0, proc.stderr[-2000:]
