@@ -209,14 +209,14 @@ def test_settings_carry_their_format_version_and_older_versions_are_upgraded(tmp
   """A new settings.json holds the current format version and reads back as the settings; the
   version-1 defaults fill only an unversioned file (a current file lacking a field is another
   sweep), a version-2 file spent the same budget at every step, a version-3 file priced revealed
-  leaves by their revealed value alone, and a version from the future is refused naming the
-  file."""
+  leaves by their revealed value alone, a version-4 file backed up every search alike, and a
+  version from the future is refused naming the file."""
   import dataclasses
   from mbalchemy.search import SearchConfig
   settings = {"seed": 0, "batch": 2, "search": dataclasses.asdict(SearchConfig())}
   sweep.check_settings(str(tmp_path / "new"), settings)
   saved = json.loads((tmp_path / "new" / sweep.SETTINGS_FILE).read_text())
-  assert saved[sweep.FORMAT_KEY] == sweep.FORMAT_VERSION == 4
+  assert saved[sweep.FORMAT_KEY] == sweep.FORMAT_VERSION == 5
   assert sweep.upgrade_settings(saved) == settings
   sweep.check_settings(str(tmp_path / "new"), settings)  # Resumes.
   lacking = dict(saved, search={k: v for k, v in saved["search"].items() if k != "backup"})
@@ -253,10 +253,19 @@ def test_settings_carry_their_format_version_and_older_versions_are_upgraded(tmp
   with pytest.raises(ValueError, match="open_loop_weight"):
     sweep.check_settings(str(tmp_path / "mix"), dict(settings, search=dataclasses.asdict(
         SearchConfig(leaf_value="revealed", open_loop_weight=0.5))))
-  (tmp_path / "v5").mkdir()
-  (tmp_path / "v5" / sweep.SETTINGS_FILE).write_text(json.dumps({**saved, sweep.FORMAT_KEY: 5}))
-  with pytest.raises(ValueError, match=r"v5/settings.json has format_version=5.*versions 1 to 4"):
-    sweep.check_settings(str(tmp_path / "v5"), settings)
+  # Version 4 had no certain-search backup: its sweeps resume as max_backup_support=0 only.
+  v4 = {k: v for k, v in settings["search"].items() if k != "max_backup_support"}
+  (tmp_path / "certain").mkdir()
+  (tmp_path / "certain" / sweep.SETTINGS_FILE).write_text(json.dumps(
+      dict(settings, search=v4, **{sweep.FORMAT_KEY: 4})))
+  sweep.check_settings(str(tmp_path / "certain"), settings)
+  with pytest.raises(ValueError, match="max_backup_support"):
+    sweep.check_settings(str(tmp_path / "certain"), dict(settings, search=dataclasses.asdict(
+        SearchConfig(max_backup_support=1))))
+  (tmp_path / "v6").mkdir()
+  (tmp_path / "v6" / sweep.SETTINGS_FILE).write_text(json.dumps({**saved, sweep.FORMAT_KEY: 6}))
+  with pytest.raises(ValueError, match=r"v6/settings.json has format_version=6.*versions 1 to 5"):
+    sweep.check_settings(str(tmp_path / "v6"), settings)
 
 
 def test_a_sweep_grows_by_budgets_and_nothing_else(tmp_path):

@@ -149,6 +149,14 @@ def test_particles_are_the_support_or_systematic_draws():
   assert (np.abs(counts - expected) < 1 + 1e-4).all()
   with pytest.raises(ValueError, match="capacity=100"):
     B.particles(bp, jax.random.key(0), masks[0], 100)
+  # The roots count the whole support, whether it fits the particles or not (what
+  # `SearchConfig.max_backup_support` reads): here 1, a few, and thousands.
+  one = np.zeros_like(masks[0])
+  one[np.flatnonzero(masks[-1])[0]] = True
+  picked = np.stack([one, masks[small], masks[0]])
+  root = B.bayes_root(bp, jax.random.key(2), picked, obs[0, [0, small, 0]],
+                      jnp.array([0, small, 0]), 256)
+  np.testing.assert_array_equal(root.support, [1, masks[small].sum(), masks[0].sum()])
 
 
 def _root_at(i, t, capacity=B.DEFAULT_CAPACITY):

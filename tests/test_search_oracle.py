@@ -40,6 +40,14 @@ def _roots_and_search():
   return states, out
 
 
+def test_the_true_chemistry_roots_are_certain():
+  """The oracle model knows the chemistry: every root's support is 1, so
+  `SearchConfig.max_backup_support` switches all its searches."""
+  root = M.true_chemistry_root(_real_states())
+  np.testing.assert_array_equal(root.support, [1, 1])
+  np.testing.assert_array_equal(root.step, [0, 19])
+
+
 @pytest.mark.slow
 def test_tree_children_are_env_steps():
   """For every chance node (parent d, action a) and every kept sample k:

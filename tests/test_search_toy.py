@@ -119,3 +119,46 @@ def test_the_played_action_is_its_own_choice_of_the_backup():
   assert not np.allclose(by_visits.action_probs, by_value.action_probs)  # ... played otherwise.
   with pytest.raises(ValueError, match="played_action='value'.*'visits' with root_selection"):
     S.SearchConfig(root_selection="gumbel", played_action="value")
+
+
+def test_certain_roots_back_up_by_max_and_play_the_best_q():
+  """`max_backup_support=n`: a search whose root's `support` is at most n is, on the same key,
+  the search with `backup="max"` and `played_action="value"` (every visit and played action
+  exactly, every Q and V to float rounding); the others, and roots without a support, are the
+  configured mean-backup search."""
+  base = S.SearchConfig(num_samples=4, discount=0.9, episode_length=3, temperature=0.0)
+  switched = dataclasses.replace(base, max_backup_support=2)
+  bellman = dataclasses.replace(base, backup="max", played_action="value")
+  model, key = toy.toy_model(3), jax.random.key(4)
+  support = jnp.array([1, 3, 2, 7, 1, 40], jnp.int32)
+  root = S.Root(payload=jnp.array([0, 0, 1, 1, 2, 2], jnp.int32), step=jnp.zeros(6, jnp.int32),
+                context=(), support=support)
+  out = _search(_mdp(), key, root, model, switched, 60)
+  mean = _search(_mdp(), key, root, model, base, 60)
+  best = _search(_mdp(), key, root, model, bellman, 60)
+  certain = np.asarray(support) <= 2
+  fields = lambda o: {"visits": o.root_visits, "values": o.root_values, "probs": o.action_probs,
+                      "action": o.action, "V": o.tree.decision_value,
+                      "Q": o.tree.chance_value, "N": o.tree.chance_visits}
+  # Integers exactly; values to float rounding (the programs differ, so XLA's fusions may).
+  close = lambda a, b, name: np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5,
+                                                        atol=1e-6, err_msg=name)
+  for name, got in fields(out).items():
+    want = np.where(certain.reshape((-1,) + (1,) * (np.ndim(got) - 1)),
+                    np.asarray(fields(best)[name]), np.asarray(fields(mean)[name]))
+    close(got, want, name)
+  # The two backups really differ on these roots, so the test can fail.
+  assert not np.array_equal(np.asarray(best.root_values), np.asarray(mean.root_values))
+  # No support counted (a learned model's root): never certain.
+  blind = _search(_mdp(), key, root._replace(support=None), model, switched, 60)
+  for name, got in fields(blind).items():
+    close(got, fields(mean)[name], name)
+
+
+def test_the_certain_search_switch_refuses_what_it_cannot_switch():
+  for bad in (dict(max_backup_support=-1), dict(max_backup_support=1.5),
+              dict(max_backup_support=1, backup="max", played_action="value"),
+              dict(max_backup_support=1, played_action="value"),
+              dict(max_backup_support=1, root_selection="gumbel")):
+    with pytest.raises(ValueError, match=r"SearchConfig.max_backup_support=.*expected"):
+      S.SearchConfig(**bad)

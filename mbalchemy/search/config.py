@@ -79,6 +79,14 @@ class SearchConfig:
       plan's, which under-prices it. 0 is the revealed value. The learned
       model refuses w > 0; the true-chemistry model's posterior is certain, so
       the two values are one there and it ignores w.
+    max_backup_support: n >= 0: a search whose root belief holds at most n
+      hypotheses (`Root.support`: the Bayes model's posterior support; the
+      true-chemistry model's is 1) backs up by max and plays the visited root
+      action of highest Q, as `backup="max"` with `played_action="value"`
+      does; the other searches keep `backup` and `played_action`. With n = 1
+      the Bellman backup runs exactly where the model is certain, so its leaf
+      values are exact, not one noisy draw. 0: off. Roots without a support
+      (the learned model) are never certain.
   """
   num_samples: int = 3
   discount: float = 0.99
@@ -101,6 +109,7 @@ class SearchConfig:
   played_action: str = "visits"
   first_trial_budget: int = 1
   open_loop_weight: float = 0.0
+  max_backup_support: int = 0
 
   BACKUPS = ("mean", "max")
   PLAYED_ACTIONS = ("visits", "value")
@@ -145,6 +154,13 @@ class SearchConfig:
     _check(0.0 <= self.open_loop_weight <= 1.0, "open_loop_weight", "a float in [0, 1]")
     _check(self.open_loop_weight == 0.0 or self.leaf_value == "revealed", "open_loop_weight",
            "0 unless leaf_value='revealed' (it mixes into the revealed leaf value)")
+    _check(isinstance(self.max_backup_support, int) and self.max_backup_support >= 0,
+           "max_backup_support", "an int >= 0")
+    _check(self.max_backup_support == 0 or (self.backup == "mean"
+                                            and self.played_action == "visits"
+                                            and self.root_selection == "uct"),
+           "max_backup_support", "0 unless backup='mean', played_action='visits' and "
+           "root_selection='uct' (it switches those searches to the max backup and the best Q)")
 
   @property
   def path_length(self) -> int:

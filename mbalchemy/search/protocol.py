@@ -77,10 +77,15 @@ class Root(NamedTuple):
     step: int32 `[B]`, the episode step index `t` of each root history
       (0 <= t < episode_length); a decision node at depth d is step t + d.
     context: root context pytree, `[B, ...]` (use `()` when unused).
+    support: optional int32 `[B]`: how many hypotheses (chemistries) the
+      model's belief at each root still holds; 1 means the model is certain
+      and its samples are the true dynamics'. None: not counted (a learned
+      model). Read only by `SearchConfig.max_backup_support`.
   """
   payload: Payload  # [B, ...]
   step: chex.Array  # [B] int32
   context: Any  # [B, ...]
+  support: Any = None  # [B] int32 or None
 
 
 class NodeView(NamedTuple):

@@ -77,6 +77,16 @@ class _Path(NamedTuple):
   done: chex.Array  # [] bool
 
 
+class _Update(NamedTuple):
+  """A backup's new statistics along one path (O(D)); out-of-range targets are dropped."""
+  chance: chex.Array  # [D] int32, chance nodes to write
+  visits: chex.Array  # [D] int32, their new visit counts
+  value: chex.Array  # [D] float32, their new Q
+  valid: chex.Array  # [D] bool, entries that are real chance nodes
+  decision: chex.Array  # [D] int32, decision nodes whose V changes (max backup only)
+  decision_value: chex.Array  # [D] float32, their new V
+
+
 def _select(seed: chex.Array, tree: Tree, config: config_lib.SearchConfig,
             root_action: chex.Array | None = None) -> _Path:
   """Descends from the root to a leaf (unexpanded action) or a terminal node.
@@ -249,7 +259,7 @@ def _write_expansion(tree: Tree, index: chex.Array, path: _Path,
 
 
 def _backup(tree: Tree, index: chex.Array, path: _Path, first_return: chex.Array,
-            config: config_lib.SearchConfig) -> Tree:
+            config: config_lib.SearchConfig) -> _Update:
   """Algorithm 1's backup along the path, as one O(D) scatter.
 
   Level j < L (L = path.depth) is the chance node path.chance[j] and gets
@@ -286,15 +296,13 @@ def _backup(tree: Tree, index: chex.Array, path: _Path, first_return: chex.Array
   q = tree.chance_value[safe]
   new_q = (q * n + returns) / (n + 1)
   target = jnp.where(valid, chance, tree.num_expansions)  # Out of range: dropped.
-  return tree.replace(
-      chance_visits=tree.chance_visits.at[target].set(n + 1, mode="drop"),
-      chance_value=tree.chance_value.at[target].set(new_q, mode="drop"),
-      value_min=jnp.minimum(tree.value_min, jnp.min(jnp.where(valid, new_q, jnp.inf))),
-      value_max=jnp.maximum(tree.value_max, jnp.max(jnp.where(valid, new_q, -jnp.inf))))
+  no_nodes = jnp.full((path_len,), tree.decision_parent.shape[0], jnp.int32)
+  return _Update(chance=target, visits=n + 1, value=new_q, valid=valid, decision=no_nodes,
+                 decision_value=jnp.zeros((path_len,), jnp.float32))
 
 
 def _max_backup(tree: Tree, index: chex.Array, path: _Path, first_return: chex.Array,
-                config: config_lib.SearchConfig) -> Tree:
+                config: config_lib.SearchConfig) -> _Update:
   """Bellman backup along the path (`SearchConfig.backup="max"`), as one O(D) pass.
 
   Every decision node holds V = max(its leaf value, Q of its expanded actions) and every
@@ -339,12 +347,41 @@ def _max_backup(tree: Tree, index: chex.Array, path: _Path, first_return: chex.A
   nodes = jax.vmap(node_at)(levels)
   node_target = jnp.where(levels <= start, nodes, tree.decision_parent.shape[0])
   visits = tree.chance_visits[jnp.where(valid, chance, 0)]
+  return _Update(chance=target, visits=visits + 1, value=qs, valid=valid,
+                 decision=node_target.astype(jnp.int32), decision_value=vs)
+
+
+def _apply(tree: Tree, update: _Update) -> Tree:
+  """Writes a backup's new statistics into the tree (O(D) scatters)."""
   return tree.replace(
-      chance_visits=tree.chance_visits.at[target].set(visits + 1, mode="drop"),
-      chance_value=tree.chance_value.at[target].set(qs, mode="drop"),
-      decision_value=tree.decision_value.at[node_target].set(vs, mode="drop"),
-      value_min=jnp.minimum(tree.value_min, jnp.min(jnp.where(valid, qs, jnp.inf))),
-      value_max=jnp.maximum(tree.value_max, jnp.max(jnp.where(valid, qs, -jnp.inf))))
+      chance_visits=tree.chance_visits.at[update.chance].set(update.visits, mode="drop"),
+      chance_value=tree.chance_value.at[update.chance].set(update.value, mode="drop"),
+      decision_value=tree.decision_value.at[update.decision].set(update.decision_value,
+                                                                 mode="drop"),
+      value_min=jnp.minimum(tree.value_min,
+                            jnp.min(jnp.where(update.valid, update.value, jnp.inf))),
+      value_max=jnp.maximum(tree.value_max,
+                            jnp.max(jnp.where(update.valid, update.value, -jnp.inf))))
+
+
+def _certain(root: protocol.Root, config: config_lib.SearchConfig):
+  """bool []: the search backs up by max and plays the best Q (`max_backup_support`)."""
+  if config.max_backup_support == 0 or root.support is None:
+    return None
+  return jnp.asarray(root.support) <= config.max_backup_support
+
+
+def _backup_of(config: config_lib.SearchConfig, certain):
+  """The backup of the search: mean, max, or (per search) max where `certain`, else mean."""
+  if config.backup == "max":
+    return lambda tree, *args: _apply(tree, _max_backup(tree, *args))
+  if certain is None:
+    return lambda tree, *args: _apply(tree, _backup(tree, *args))
+
+  def either(tree, *args):  # Both O(D) climbs, one scatter: no tree-sized select.
+    mean, best = _backup(tree, *args), _max_backup(tree, *args)
+    return _apply(tree, jax.tree.map(lambda a, b: jnp.where(certain, b, a), mean, best))
+  return either
 
 
 def _search_one(params: Any, key: chex.PRNGKey, root: protocol.Root,
@@ -378,7 +415,8 @@ def _search_one(params: Any, key: chex.PRNGKey, root: protocol.Root,
     return visits, action_selection.normalize_values(visits, values, tree.value_min,
                                                      tree.value_max)
 
-  backup = _max_backup if config.backup == "max" else _backup
+  certain = _certain(root, config)
+  backup = _backup_of(config, certain)
 
   def body(i, tree):
     root_action = None
@@ -401,12 +439,14 @@ def _search_one(params: Any, key: chex.PRNGKey, root: protocol.Root,
                                      config.gumbel_c_visit, config.gumbel_c_scale)
     probs = jax.nn.one_hot(action, model.num_actions, dtype=jnp.float32)
   else:
+    legal = tree.decision_legal[Tree.ROOT_INDEX]
     if config.played_action == "value":
-      probs = action_selection.best_value_probs(visits, values,
-                                                tree.decision_legal[Tree.ROOT_INDEX])
+      probs = action_selection.best_value_probs(visits, values, legal)
     else:
-      probs = action_selection.root_action_probs(visits, config.temperature,
-                                                 tree.decision_legal[Tree.ROOT_INDEX])
+      probs = action_selection.root_action_probs(visits, config.temperature, legal)
+      if certain is not None:
+        probs = jnp.where(certain, action_selection.best_value_probs(visits, values, legal),
+                          probs)
     u = prng.bits_to_uniform(seeds[num_expansions, 0])
     action = action_selection.sample_weighted(probs, u)
   return SearchOutput(action=action, action_probs=probs, root_visits=visits,

@@ -140,7 +140,8 @@ def bayes_root(params: BayesParams, key: chex.PRNGKey, masks: chex.Array, obs: c
   context = jax.vmap(lambda k, m: particles(params, k, m, capacity))(keys, masks)
   filled = jnp.isfinite(context.log_weight)
   payload = BayesNode(obs=jnp.asarray(obs, jnp.float32), mask=jax.vmap(pack_mask)(filled))
-  return protocol.Root(payload=payload, step=jnp.asarray(steps, jnp.int32), context=context)
+  return protocol.Root(payload=payload, step=jnp.asarray(steps, jnp.int32), context=context,
+                       support=jnp.sum(masks, axis=-1, dtype=jnp.int32))
 
 
 def state_under(params: BayesParams, h: chex.Array, key: chex.PRNGKey, obs: chex.Array,

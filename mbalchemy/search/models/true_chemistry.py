@@ -68,6 +68,7 @@ def true_chemistry_model(env_params: aenv.EnvParams, distinct_only: bool = True,
                               env_params.num_actions)
 
 def true_chemistry_root(states: aenv.EnvState) -> protocol.Root:
-  """`Root` of a batch of real episode states (leading axis B)."""
-  return protocol.Root(payload=states, step=jnp.asarray(states.t, jnp.int32),
-                       context=())
+  """`Root` of a batch of real episode states (leading axis B); the model knows the chemistry,
+  so every root's support is 1."""
+  step = jnp.asarray(states.t, jnp.int32)
+  return protocol.Root(payload=states, step=step, context=(), support=jnp.ones_like(step))
