@@ -12,10 +12,13 @@ part of the search's static config: `distinct_actions` (search only distinct act
 particles of the belief head drawn once per search, `mbalchemy.search.models.particles`; 0 runs
 the head on every child). `SearchConfig.first_trial_budget=k` gives the searches of the
 first trial k times the budget (`--search.first_trial_budget=8`: +1.8 ± 1.0 paired with
-`best_bayes` at 500 on the first 100, 2026-12-22; in no preset yet), and
+`best_bayes` at 500 on the first 100, 2026-12-22; in no preset),
 `SearchConfig.open_loop_weight=w` mixes an open-loop value into the Bayes model's revealed leaf
 values (`--search.open_loop_weight=0.5`: +1.4 ± 1.2 paired on the same 100; in no preset;
-with `first_trial_budget=8` +0.2 ± 0.9 over that switch alone, 2026-12-23).
+with `first_trial_budget=8` +0.2 ± 0.9 over that switch alone, 2026-12-23), and
+`SearchConfig.max_backup_support=n` backs up by max in the searches whose root belief holds at
+most n chemistries (n = 1: +0.30 ± 0.06 on the same 100; n = 16: −1.1 ± 0.8 against n = 1,
+2026-12-23).
 
 Presets (figures: mean episode return on DeepMind's evaluation episodes, seed 0, 2 CPU cores;
 BUILD.md has the commands and the paired deltas):
@@ -32,6 +35,10 @@ BUILD.md has the commands and the paired deltas):
 * `best_bayes`: the trial horizon, revealed leaf values, T = 0 and the C1, C2 of the optuna
   study: 272.0 ± 5.2 at 500 (first 100, 2026-12-16; +4.5 ± 1.5 paired over the paper's C1, C2,
   whose setting gets 271.8 ± 1.6 on all 1,000).
+* `best_bayes_v2`: `best_bayes` with K = 6 outcome samples per chance node and the Bellman
+  backup with the best Q played where one chemistry is left (`max_backup_support=1`): 275.6 ±
+  5.2 at 500 on the first 100 (2026-12-23; +3.55 ± 0.98 paired over `best_bayes`, of which
+  `max_backup_support=1` alone +0.30 ± 0.06). `best_bayes` keeps K = 3, so its sweeps resume.
 * `best_oracle`: the trial horizon, revealed leaf values, the Bellman backup and the action of
   highest Q played: 288.5 ± 1.5 at
   500 on all 1,000 (2026-12-15), the exact oracle's return on 99.6 % of the episodes.
@@ -53,7 +60,8 @@ import ml_collections
 
 from mbalchemy.search.config import SearchConfig
 
-PRESETS = ("paper", "default", "main_job", "best_bayes", "best_oracle", "best_learned")
+PRESETS = ("paper", "default", "main_job", "best_bayes", "best_bayes_v2", "best_oracle",
+           "best_learned")
 
 # The SearchConfig fields a preset sets (the episode and trial lengths are the level's, and
 # max_depth is each model's: 16 for the learned model, the horizon for the others).
@@ -79,6 +87,10 @@ def get_config(preset: str = "default") -> ml_collections.ConfigDict:
   elif preset == "best_bayes":
     c.horizon, c.leaf_value, c.temperature = "trial", "revealed", 0.0
     c.c1, c.c2 = 7.78, 7.07
+  elif preset == "best_bayes_v2":
+    c.horizon, c.leaf_value, c.temperature = "trial", "revealed", 0.0
+    c.c1, c.c2 = 7.78, 7.07
+    c.num_samples, c.max_backup_support = 6, 1
   elif preset == "best_oracle":
     c.horizon, c.leaf_value, c.backup, c.played_action = "trial", "revealed", "max", "value"
   elif preset == "best_learned":

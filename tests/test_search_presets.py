@@ -33,6 +33,8 @@ def test_the_presets_hold_the_measured_settings():
   bayes = presets.search_config(presets.get_config("best_bayes"))
   assert (bayes.horizon, bayes.leaf_value, bayes.temperature, bayes.c1, bayes.c2) == (
       "trial", "revealed", 0.0, 7.78, 7.07)
+  v2 = presets.search_config(presets.get_config("best_bayes_v2"))
+  assert v2 == dataclasses.replace(bayes, num_samples=6, max_backup_support=1)
   oracle = presets.search_config(presets.get_config("best_oracle"))
   assert ((oracle.horizon, oracle.leaf_value, oracle.backup, oracle.played_action)
           == ("trial", "revealed", "max", "value"))
