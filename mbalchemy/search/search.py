@@ -83,8 +83,8 @@ class _Update(NamedTuple):
   visits: chex.Array  # [D] int32, their new visit counts
   value: chex.Array  # [D] float32, their new Q
   valid: chex.Array  # [D] bool, entries that are real chance nodes
-  decision: chex.Array  # [D] int32, decision nodes whose V changes (max backup only)
-  decision_value: chex.Array  # [D] float32, their new V
+  decision: chex.Array | None = None  # [D] int32, decision nodes whose V changes (max backup)
+  decision_value: chex.Array | None = None  # [D] float32, their new V
 
 
 def _select(seed: chex.Array, tree: Tree, config: config_lib.SearchConfig,
@@ -296,9 +296,7 @@ def _backup(tree: Tree, index: chex.Array, path: _Path, first_return: chex.Array
   q = tree.chance_value[safe]
   new_q = (q * n + returns) / (n + 1)
   target = jnp.where(valid, chance, tree.num_expansions)  # Out of range: dropped.
-  no_nodes = jnp.full((path_len,), tree.decision_parent.shape[0], jnp.int32)
-  return _Update(chance=target, visits=n + 1, value=new_q, valid=valid, decision=no_nodes,
-                 decision_value=jnp.zeros((path_len,), jnp.float32))
+  return _Update(chance=target, visits=n + 1, value=new_q, valid=valid)
 
 
 def _max_backup(tree: Tree, index: chex.Array, path: _Path, first_return: chex.Array,
@@ -352,12 +350,14 @@ def _max_backup(tree: Tree, index: chex.Array, path: _Path, first_return: chex.A
 
 
 def _apply(tree: Tree, update: _Update) -> Tree:
-  """Writes a backup's new statistics into the tree (O(D) scatters)."""
+  """Writes a backup's new statistics into the tree (O(D) scatters; V only if it changed)."""
+  decision_value = tree.decision_value
+  if update.decision is not None:
+    decision_value = decision_value.at[update.decision].set(update.decision_value, mode="drop")
   return tree.replace(
       chance_visits=tree.chance_visits.at[update.chance].set(update.visits, mode="drop"),
       chance_value=tree.chance_value.at[update.chance].set(update.value, mode="drop"),
-      decision_value=tree.decision_value.at[update.decision].set(update.decision_value,
-                                                                 mode="drop"),
+      decision_value=decision_value,
       value_min=jnp.minimum(tree.value_min,
                             jnp.min(jnp.where(update.valid, update.value, jnp.inf))),
       value_max=jnp.maximum(tree.value_max,
@@ -380,6 +380,8 @@ def _backup_of(config: config_lib.SearchConfig, certain):
 
   def either(tree, *args):  # Both O(D) climbs, one scatter: no tree-sized select.
     mean, best = _backup(tree, *args), _max_backup(tree, *args)
+    no_nodes = jnp.full_like(best.decision, tree.decision_parent.shape[0])  # Dropped.
+    mean = mean._replace(decision=no_nodes, decision_value=best.decision_value)
     return _apply(tree, jax.tree.map(lambda a, b: jnp.where(certain, b, a), mean, best))
   return either
 
