@@ -205,18 +205,16 @@ def test_settings_saved_before_a_search_field_existed_still_resume(tmp_path):
     sweep.check_settings(str(tmp_path), other)
 
 
-def test_settings_carry_their_format_version_and_older_versions_are_upgraded(tmp_path):
+def test_settings_carry_their_format_version_and_version_1_is_upgraded(tmp_path):
   """A new settings.json holds the current format version and reads back as the settings; the
   version-1 defaults fill only an unversioned file (a current file lacking a field is another
-  sweep), a version-2 file spent the same budget at every step, a version-3 file priced revealed
-  leaves by their revealed value alone, a version-4 file backed up every search alike, and a
-  version from the future is refused naming the file."""
+  sweep); a version from the future is refused naming the file."""
   import dataclasses
   from mbalchemy.search import SearchConfig
   settings = {"seed": 0, "batch": 2, "search": dataclasses.asdict(SearchConfig())}
   sweep.check_settings(str(tmp_path / "new"), settings)
   saved = json.loads((tmp_path / "new" / sweep.SETTINGS_FILE).read_text())
-  assert saved[sweep.FORMAT_KEY] == sweep.FORMAT_VERSION == 5
+  assert saved[sweep.FORMAT_KEY] == sweep.FORMAT_VERSION == 6
   assert sweep.upgrade_settings(saved) == settings
   sweep.check_settings(str(tmp_path / "new"), settings)  # Resumes.
   lacking = dict(saved, search={k: v for k, v in saved["search"].items() if k != "backup"})
@@ -235,37 +233,37 @@ def test_settings_carry_their_format_version_and_older_versions_are_upgraded(tmp
   with pytest.raises(ValueError, match="other settings"):
     sweep.check_settings(str(tmp_path / "max"), dict(settings, search=dict(
         bellman, played_action="visits")))
-  # Version 2 had no budget schedule: its sweeps resume as first_trial_budget=1 only.
-  v2 = dict(saved, search={k: v for k, v in saved["search"].items() if k != "first_trial_budget"})
-  (tmp_path / "sched").mkdir()
-  (tmp_path / "sched" / sweep.SETTINGS_FILE).write_text(json.dumps({**v2, sweep.FORMAT_KEY: 2}))
-  sweep.check_settings(str(tmp_path / "sched"), settings)
-  with pytest.raises(ValueError, match="first_trial_budget"):
-    sweep.check_settings(str(tmp_path / "sched"), dict(settings, search=dataclasses.asdict(
-        SearchConfig(first_trial_budget=4))))
-  # Version 3 had no open-loop mixture: its sweeps resume as open_loop_weight=0 only.
-  revealed = dict(settings, search=dataclasses.asdict(SearchConfig(leaf_value="revealed")))
-  v3 = {k: v for k, v in revealed["search"].items() if k != "open_loop_weight"}
-  (tmp_path / "mix").mkdir()
-  (tmp_path / "mix" / sweep.SETTINGS_FILE).write_text(json.dumps(
-      dict(revealed, search=v3, **{sweep.FORMAT_KEY: 3})))
-  sweep.check_settings(str(tmp_path / "mix"), revealed)
-  with pytest.raises(ValueError, match="open_loop_weight"):
-    sweep.check_settings(str(tmp_path / "mix"), dict(settings, search=dataclasses.asdict(
-        SearchConfig(leaf_value="revealed", open_loop_weight=0.5))))
-  # Version 4 had no certain-search backup: its sweeps resume as max_backup_support=0 only.
-  v4 = {k: v for k, v in settings["search"].items() if k != "max_backup_support"}
-  (tmp_path / "certain").mkdir()
-  (tmp_path / "certain" / sweep.SETTINGS_FILE).write_text(json.dumps(
-      dict(settings, search=v4, **{sweep.FORMAT_KEY: 4})))
-  sweep.check_settings(str(tmp_path / "certain"), settings)
-  with pytest.raises(ValueError, match="max_backup_support"):
-    sweep.check_settings(str(tmp_path / "certain"), dict(settings, search=dataclasses.asdict(
-        SearchConfig(max_backup_support=1))))
-  (tmp_path / "v6").mkdir()
-  (tmp_path / "v6" / sweep.SETTINGS_FILE).write_text(json.dumps({**saved, sweep.FORMAT_KEY: 6}))
-  with pytest.raises(ValueError, match=r"v6/settings.json has format_version=6.*versions 1 to 5"):
-    sweep.check_settings(str(tmp_path / "v6"), settings)
+  (tmp_path / "v7").mkdir()
+  (tmp_path / "v7" / sweep.SETTINGS_FILE).write_text(json.dumps({**saved, sweep.FORMAT_KEY: 7}))
+  with pytest.raises(ValueError, match=r"v7/settings.json has format_version=7.*versions 1 to 6"):
+    sweep.check_settings(str(tmp_path / "v7"), settings)
+
+
+# Version v lacked one search field: its sweeps resume with the value it ran with, and only so.
+# (version, the field, the base settings, a setting of the field that version never ran)
+_FIELD_ADDED = [
+    (2, "first_trial_budget", {}, {"first_trial_budget": 4}),  # One budget at every step.
+    (3, "open_loop_weight", {"leaf_value": "revealed"},  # Revealed values alone.
+     {"leaf_value": "revealed", "open_loop_weight": 0.5}),
+    (4, "max_backup_support", {}, {"max_backup_support": 1}),  # Every search backed up alike.
+    (5, "pool_merged_values", {"leaf_value": "revealed"},  # A merged child's first value.
+     {"leaf_value": "revealed", "pool_merged_values": True}),
+]
+
+
+@pytest.mark.parametrize("version,field,base,never", _FIELD_ADDED,
+                         ids=[f"v{row[0]}" for row in _FIELD_ADDED])
+def test_older_settings_resume_with_the_value_they_ran_with(tmp_path, version, field, base, never):
+  import dataclasses
+  from mbalchemy.search import SearchConfig
+  settings = {"seed": 0, "batch": 2, "search": dataclasses.asdict(SearchConfig(**base))}
+  old = {k: v for k, v in settings["search"].items() if k != field}
+  (tmp_path / sweep.SETTINGS_FILE).write_text(json.dumps(
+      dict(settings, search=old, **{sweep.FORMAT_KEY: version})))
+  sweep.check_settings(str(tmp_path), settings)
+  with pytest.raises(ValueError, match=field):
+    sweep.check_settings(str(tmp_path), dict(settings, search=dataclasses.asdict(
+        SearchConfig(**never))))
 
 
 def test_a_sweep_grows_by_budgets_and_nothing_else(tmp_path):

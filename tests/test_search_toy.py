@@ -162,3 +162,40 @@ def test_the_certain_search_switch_refuses_what_it_cannot_switch():
               dict(max_backup_support=1, root_selection="gumbel")):
     with pytest.raises(ValueError, match=r"SearchConfig.max_backup_support=.*expected"):
       S.SearchConfig(**bad)
+
+
+def _alternating_model(num_samples):
+  """One action, K samples that alternate between states 1 and 2 (two merged groups), reward 1,
+  and sample k's own value k (as a model's posterior draws would differ)."""
+  def expand(params, key, root_context, node, action, k):
+    del params, key, root_context, node, action
+    next_states = jnp.where(jnp.arange(k) % 2 == 0, 1, 2).astype(jnp.int32)
+    return S.Expansion(child_payloads=next_states, rewards=jnp.ones(k, jnp.float32),
+                       chance_payload=(), merge_keys=next_states,
+                       values=jnp.arange(k, dtype=jnp.float32))
+  return S.SearchModel(num_actions=1, expand=expand, init_chance_payload=S.no_chance_payload)
+
+
+@pytest.mark.parametrize("pool", [False, True])
+def test_pooled_merged_values_price_a_child_by_the_mean_of_its_samples(pool):
+  """K = 6 samples in two groups (samples 0, 2, 4 and 1, 3, 5, values k): pooled, the two
+  children are worth 2 and 3 (their samples' means) and the first return is 1 + 0.5 * 2.5;
+  not pooled, 0 and 1 (their first samples') and 1 + 0.5 * 0.5."""
+  config = S.SearchConfig(num_samples=6, discount=0.5, episode_length=5, leaf_value="revealed",
+                          pool_merged_values=pool)
+  root = S.Root(payload=jnp.zeros(1, jnp.int32), step=jnp.zeros(1, jnp.int32), context=())
+  out = _search((), jax.random.key(0), root, _alternating_model(6), config, 1)
+  children = np.asarray(out.tree.decision_value[0, 1:7])
+  weights = np.asarray(out.tree.chance_weights[0, 0])
+  np.testing.assert_array_equal(weights, [3, 3, 0, 0, 0, 0])
+  np.testing.assert_allclose(children[:2], [2.0, 3.0] if pool else [0.0, 1.0])
+  np.testing.assert_allclose(np.asarray(out.root_values)[0, 0],
+                             1.0 + 0.5 * (2.5 if pool else 0.5))
+
+
+def test_pooled_merged_values_need_model_values():
+  for leaf in ("zero", "cash_in"):
+    with pytest.raises(ValueError, match=r"SearchConfig.pool_merged_values=True: expected False"):
+      S.SearchConfig(leaf_value=leaf, pool_merged_values=True)
+  with pytest.raises(ValueError, match=r"pool_merged_values=1: expected a bool"):
+    S.SearchConfig(leaf_value="revealed", pool_merged_values=1)

@@ -150,8 +150,10 @@ def _read_json(path: str, what: str):
 #   4: the settings of 2026-12-22 (evening), with the search's `open_loop_weight` (version 3
 #      priced a revealed leaf by its revealed value alone: 0);
 #   5: the settings of 2026-12-23, with the search's `max_backup_support` (version 4 backed up
-#      every search alike: 0).
-FORMAT_VERSION = 5
+#      every search alike: 0);
+#   6: the settings of 2026-12-23 (night), with the search's `pool_merged_values` (version 5
+#      priced a merged child by its first sample's value: False).
+FORMAT_VERSION = 6
 FORMAT_KEY = formats.FORMAT_KEY
 
 # Version 1 -> 2: what a search ran with before each of these `SearchConfig` fields existed
@@ -188,8 +190,15 @@ def _upgrade_from_v4(saved: dict) -> dict:
   return saved
 
 
+def _upgrade_from_v5(saved: dict) -> dict:
+  if isinstance(saved.get("search"), dict):
+    saved["search"] = {"pool_merged_values": False, **saved["search"]}
+  return saved
+
+
 # Version v -> the step that makes it v + 1.
-_UPGRADES = {1: _upgrade_from_v1, 2: _upgrade_from_v2, 3: _upgrade_from_v3, 4: _upgrade_from_v4}
+_UPGRADES = {1: _upgrade_from_v1, 2: _upgrade_from_v2, 3: _upgrade_from_v3, 4: _upgrade_from_v4,
+             5: _upgrade_from_v5}
 
 
 def upgrade_settings(saved: dict, path: str = SETTINGS_FILE) -> dict:
