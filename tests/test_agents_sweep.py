@@ -214,7 +214,7 @@ def test_settings_carry_their_format_version_and_version_1_is_upgraded(tmp_path)
   settings = {"seed": 0, "batch": 2, "search": dataclasses.asdict(SearchConfig())}
   sweep.check_settings(str(tmp_path / "new"), settings)
   saved = json.loads((tmp_path / "new" / sweep.SETTINGS_FILE).read_text())
-  assert saved[sweep.FORMAT_KEY] == sweep.FORMAT_VERSION == 6
+  assert saved[sweep.FORMAT_KEY] == sweep.FORMAT_VERSION == 7
   assert sweep.upgrade_settings(saved) == settings
   sweep.check_settings(str(tmp_path / "new"), settings)  # Resumes.
   lacking = dict(saved, search={k: v for k, v in saved["search"].items() if k != "backup"})
@@ -233,10 +233,10 @@ def test_settings_carry_their_format_version_and_version_1_is_upgraded(tmp_path)
   with pytest.raises(ValueError, match="other settings"):
     sweep.check_settings(str(tmp_path / "max"), dict(settings, search=dict(
         bellman, played_action="visits")))
-  (tmp_path / "v7").mkdir()
-  (tmp_path / "v7" / sweep.SETTINGS_FILE).write_text(json.dumps({**saved, sweep.FORMAT_KEY: 7}))
-  with pytest.raises(ValueError, match=r"v7/settings.json has format_version=7.*versions 1 to 6"):
-    sweep.check_settings(str(tmp_path / "v7"), settings)
+  (tmp_path / "v8").mkdir()
+  (tmp_path / "v8" / sweep.SETTINGS_FILE).write_text(json.dumps({**saved, sweep.FORMAT_KEY: 8}))
+  with pytest.raises(ValueError, match=r"v8/settings.json has format_version=8.*versions 1 to 7"):
+    sweep.check_settings(str(tmp_path / "v8"), settings)
 
 
 # Version v lacked one search field: its sweeps resume with the value it ran with, and only so.
@@ -246,8 +246,6 @@ _FIELD_ADDED = [
     (3, "open_loop_weight", {"leaf_value": "revealed"},  # Revealed values alone.
      {"leaf_value": "revealed", "open_loop_weight": 0.5}),
     (4, "max_backup_support", {}, {"max_backup_support": 1}),  # Every search backed up alike.
-    (5, "pool_merged_values", {"leaf_value": "revealed"},  # A merged child's first value.
-     {"leaf_value": "revealed", "pool_merged_values": True}),
 ]
 
 
@@ -264,6 +262,22 @@ def test_older_settings_resume_with_the_value_they_ran_with(tmp_path, version, f
   with pytest.raises(ValueError, match=field):
     sweep.check_settings(str(tmp_path), dict(settings, search=dataclasses.asdict(
         SearchConfig(**never))))
+
+
+def test_a_retired_switch_resumes_only_where_it_was_off(tmp_path):
+  """Version 6 held `pool_merged_values` (retired in version 7): a sweep that ran with it off
+  resumes as today's settings; one that ran with it on is refused, naming the switch."""
+  import dataclasses
+  from mbalchemy.search import SearchConfig
+  settings = {"seed": 0, "batch": 2, "search": dataclasses.asdict(SearchConfig())}
+  for on in (False, True):
+    (tmp_path / str(on)).mkdir()
+    (tmp_path / str(on) / sweep.SETTINGS_FILE).write_text(json.dumps(dict(
+        settings, search=dict(settings["search"], pool_merged_values=on),
+        **{sweep.FORMAT_KEY: 6})))
+  sweep.check_settings(str(tmp_path / "False"), settings)
+  with pytest.raises(ValueError, match="pool_merged_values=True, a switch retired"):
+    sweep.check_settings(str(tmp_path / "True"), settings)
 
 
 def test_a_sweep_grows_by_budgets_and_nothing_else(tmp_path):

@@ -152,8 +152,10 @@ def _read_json(path: str, what: str):
 #   5: the settings of 2026-12-23, with the search's `max_backup_support` (version 4 backed up
 #      every search alike: 0);
 #   6: the settings of 2026-12-23 (night), with the search's `pool_merged_values` (version 5
-#      priced a merged child by its first sample's value: False).
-FORMAT_VERSION = 6
+#      priced a merged child by its first sample's value: False);
+#   7: the same night, `pool_merged_values` retired (commit ddcab18 holds it): a version-6 file
+#      that ran it off reads as version 7; one that ran it on cannot be resumed.
+FORMAT_VERSION = 7
 FORMAT_KEY = formats.FORMAT_KEY
 
 # Version 1 -> 2: what a search ran with before each of these `SearchConfig` fields existed
@@ -196,9 +198,17 @@ def _upgrade_from_v5(saved: dict) -> dict:
   return saved
 
 
+def _upgrade_from_v6(saved: dict) -> dict:
+  if isinstance(saved.get("search"), dict):
+    if saved["search"].pop("pool_merged_values", False):
+      raise ValueError("the sweep ran with search.pool_merged_values=True, a switch retired on "
+                       "2026-12-23 (commit ddcab18 holds it); it cannot be resumed by this code")
+  return saved
+
+
 # Version v -> the step that makes it v + 1.
 _UPGRADES = {1: _upgrade_from_v1, 2: _upgrade_from_v2, 3: _upgrade_from_v3, 4: _upgrade_from_v4,
-             5: _upgrade_from_v5}
+             5: _upgrade_from_v5, 6: _upgrade_from_v6}
 
 
 def upgrade_settings(saved: dict, path: str = SETTINGS_FILE) -> dict:

@@ -128,22 +128,12 @@ def sample_weighted(weights: chex.Array, u: chex.Array) -> chex.Array:
   return jnp.minimum(k, last).astype(jnp.int32)
 
 
-def merge_groups(merge_keys: Any, rewards: chex.Array) -> chex.Array:
-  """bool `[K, K]`: entry [j, k] is True iff samples j and k are identical, i.e. every leaf of
-  `merge_keys` is equal at j and k (all trailing entries) and rewards[j] == rewards[k]."""
-  chex.assert_rank(rewards, 1)
-  num = rewards.shape[0]
-  same = rewards[:, None] == rewards[None, :]
-  for leaf in jax.tree.leaves(merge_keys):
-    flat = jnp.reshape(leaf, (num, -1))
-    same &= jnp.all(flat[:, None, :] == flat[None, :, :], axis=-1)
-  return same
-
-
 def merge_weights(merge_keys: Any, rewards: chex.Array) -> chex.Array:
-  """Merges identical samples (`merge_groups`): the count of each first occurrence.
+  """Merges identical samples: the count of each first occurrence.
 
-  The first sample of each group gets the group's size, the others 0, so the weights always sum
+  Samples j and k are identical iff every leaf of `merge_keys` is equal at j
+  and k (all trailing entries) and rewards[j] == rewards[k]. The first sample
+  of each group gets the group's size, the others 0, so the weights always sum
   to K and the weighted mean of anything equals the plain mean over samples.
 
   Args:
@@ -153,17 +143,15 @@ def merge_weights(merge_keys: Any, rewards: chex.Array) -> chex.Array:
   Returns:
     int32 `[K]` weights.
   """
-  same = merge_groups(merge_keys, rewards)
-  num = same.shape[0]
+  chex.assert_rank(rewards, 1)
+  num = rewards.shape[0]
+  same = rewards[:, None] == rewards[None, :]
+  for leaf in jax.tree.leaves(merge_keys):
+    flat = jnp.reshape(leaf, (num, -1))
+    same &= jnp.all(flat[:, None, :] == flat[None, :, :], axis=-1)
   earlier = jnp.tril(jnp.ones((num, num), bool), k=-1)  # earlier[k, j]: j < k.
   is_first = ~jnp.any(same & earlier, axis=1)
   return jnp.where(is_first, jnp.sum(same, axis=1), 0).astype(jnp.int32)
-
-
-def group_means(same: chex.Array, values: chex.Array) -> chex.Array:
-  """float32 `[K]`: each sample's value replaced by the mean over its group (`merge_groups`)."""
-  same = same.astype(jnp.float32)
-  return (same @ values.astype(jnp.float32)) / jnp.sum(same, axis=1)
 
 
 def root_action_probs(visits: chex.Array, temperature: float,

@@ -87,11 +87,6 @@ class SearchConfig:
       the Bellman backup runs exactly where the model is certain, so its leaf
       values are exact, not one noisy draw. 0: off. Roots without a support
       (the learned model) are never certain.
-    pool_merged_values: with `leaf_value="revealed"` or `"learned"`: a child that merges
-      several identical samples (`Expansion.merge_keys`) is priced by the mean of their values
-      (`Expansion.values`: with the Bayes model, one posterior draw each of the same child's
-      revealed value), not by its first sample's alone. No model call is added: the K values
-      are computed either way. False: the first sample's value (as before).
   """
   num_samples: int = 3
   discount: float = 0.99
@@ -115,7 +110,6 @@ class SearchConfig:
   first_trial_budget: int = 1
   open_loop_weight: float = 0.0
   max_backup_support: int = 0
-  pool_merged_values: bool = False
 
   BACKUPS = ("mean", "max")
   PLAYED_ACTIONS = ("visits", "value")
@@ -167,11 +161,6 @@ class SearchConfig:
                                             and self.root_selection == "uct"),
            "max_backup_support", "0 unless backup='mean', played_action='visits' and "
            "root_selection='uct' (it switches those searches to the max backup and the best Q)")
-
-    _check(isinstance(self.pool_merged_values, bool), "pool_merged_values", "a bool")
-    _check(not self.pool_merged_values or self.leaf_value in ("revealed", "learned"),
-           "pool_merged_values", "False unless leaf_value is 'revealed' or 'learned' (it pools "
-           "the model's values of merged samples)")
 
   @property
   def path_length(self) -> int:

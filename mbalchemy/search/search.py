@@ -211,12 +211,8 @@ def _write_expansion(tree: Tree, index: chex.Array, path: _Path,
   _check_expansion(tree, out)
   num_samples = tree.num_samples
   live = ~path.terminal
-  same = action_selection.merge_groups(out.merge_keys, out.rewards)
   weights = action_selection.merge_weights(out.merge_keys, out.rewards)
   weights = jnp.where(live, weights, 0)
-  model_values = out.values
-  if config.pool_merged_values and model_values is not None:
-    model_values = action_selection.group_means(same, model_values)
   rewards = out.rewards.astype(jnp.float32)
   mean_reward = jnp.sum(weights * rewards) / jnp.maximum(jnp.sum(weights), 1)
   first = 1 + index * num_samples
@@ -225,7 +221,7 @@ def _write_expansion(tree: Tree, index: chex.Array, path: _Path,
   else:
     terminal = jnp.asarray(out.terminal, bool)
   leaf = values_lib.leaf_values(tree.root_step, path.depth, out.child_payloads, terminal,
-                                model, config, model_values)
+                                model, config, out.values)
   first_return = mean_reward + config.discount * (
       jnp.sum(weights * leaf) / jnp.maximum(jnp.sum(weights), 1))
 
