@@ -104,6 +104,23 @@ def test_draws_follow_the_heads_marginals_in_the_latent_frame():
   np.testing.assert_allclose(counts / 2048, 1 / 8, atol=0.03)
 
 
+def test_the_distinct_count_of_particles_is_the_number_of_different_chemistries():
+  """By hand (chemistries 5, 9, 5, 2, 9, 9: three), a peaked head's draws (one) and a flat
+  head's (the count of distinct factor rows, computed apart)."""
+  hand = P.of_factors(jax.tree.map(lambda x: x[jnp.array([5, 9, 5, 2, 9, 9] + [2] * 26)],
+                                   belief.chemistry_factors(HYP.chemistry)))
+  assert int(P.distinct_count(hand)) == 3
+  target = jax.tree.map(lambda x: x[777], HYP.chemistry)
+  peaked = belief.Factors(*(jax.nn.one_hot(i, n) * 1e4 for i, n in
+                            zip(belief.targets(target, "perceived"), belief.FACTOR_SIZES)))
+  draw = jax.jit(P.draw, static_argnums=(2, 3))
+  assert int(P.distinct_count(draw(peaked, jax.random.key(1), 64, "perceived"))) == 1
+  flat = belief.Factors(*(jnp.zeros(n) for n in belief.FACTOR_SIZES))
+  p = draw(flat, jax.random.key(2), 256, "latent")
+  rows = np.stack([np.asarray(f) for f in p.factors], -1)
+  assert int(P.distinct_count(p)) == len(np.unique(rows, axis=0)) > 1
+
+
 @pytest.mark.slow
 def test_in_the_tree_masks_follow_the_path_and_values_come_from_the_mask():
   """A real search of the tiny model with 64 particles of its (untrained, spread) belief head:
@@ -123,6 +140,7 @@ def test_in_the_tree_masks_follow_the_path_and_values_come_from_the_mask():
   b = np.arange(2)
   root = learned.learned_root(cache, obs[b, lengths], rew[b, lengths], table[b, lengths])
   root = learned.with_belief_particles(NET, params, jax.random.key(3), root, 64)
+  np.testing.assert_array_equal(root.support, jax.vmap(P.distinct_count)(root.context.particles))
   model = learned.learned_model(NET, distinct_only=False, leaf_values="revealed",
                                 belief_particles=64)
   config = S.SearchConfig(max_depth=4, c1=0.0, c2=1e6, leaf_value="revealed", horizon="trial")

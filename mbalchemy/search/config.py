@@ -81,12 +81,13 @@ class SearchConfig:
       the two values are one there and it ignores w.
     max_backup_support: n >= 0: a search whose root belief holds at most n
       hypotheses (`Root.support`: the Bayes model's posterior support; the
-      true-chemistry model's is 1) backs up by max and plays the visited root
+      true-chemistry model's is 1; the learned model's with belief particles,
+      the distinct chemistries among them) backs up by max and plays the visited root
       action of highest Q, as `backup="max"` with `played_action="value"`
       does; the other searches keep `backup` and `played_action`. With n = 1
       the Bellman backup runs exactly where the model is certain, so its leaf
       values are exact, not one noisy draw. 0: off. Roots without a support
-      (the learned model) are never certain.
+      (the learned model without particles) are never certain.
   """
   num_samples: int = 3
   discount: float = 0.99

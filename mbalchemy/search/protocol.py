@@ -79,8 +79,10 @@ class Root(NamedTuple):
     context: root context pytree, `[B, ...]` (use `()` when unused).
     support: optional int32 `[B]`: how many hypotheses (chemistries) the
       model's belief at each root still holds; 1 means the model is certain
-      and its samples are the true dynamics'. None: not counted (a learned
-      model). Read only by `SearchConfig.max_backup_support`.
+      (the Bayes model: its samples are then the true dynamics'; the learned
+      model with belief particles: every particle is one chemistry, its
+      samples still the network's). None: not counted (the learned model
+      without particles). Read only by `SearchConfig.max_backup_support`.
   """
   payload: Payload  # [B, ...]
   step: chex.Array  # [B] int32

@@ -250,7 +250,8 @@ def learned_root(context, obs, reward, memory=None) -> protocol.Root:
 def with_belief_particles(net: WorldModel, params, key: chex.PRNGKey, root: protocol.Root,
                           num: int) -> protocol.Root:
   """`root` (batched, from `learned_root`) with `num` chemistry particles per search drawn from
-  the belief head after the real history, for `learned_model(..., belief_particles=num)`.
+  the belief head after the real history, for `learned_model(..., belief_particles=num)`,
+  and its `support`: the number of distinct chemistries among them.
 
   The head must read the memory alone (`ModelConfig.belief_inputs="memory"`): it then needs
   no e_{t-1}, which the root does not hold (and which does not exist at t = 0).
@@ -268,7 +269,10 @@ def with_belief_particles(net: WorldModel, params, key: chex.PRNGKey, root: prot
       logits, jax.random.split(key, batch))
   payload = root.payload._replace(mask=jnp.broadcast_to(particles_lib.all_mask(num),
                                                         (batch, num // 32)))
-  return root._replace(payload=payload, context=root.context._replace(particles=draws))
+  # The root's support: the distinct chemistries among its particles (the head's belief, not
+  # the truth; `SearchConfig.max_backup_support` reads it).
+  return root._replace(payload=payload, context=root.context._replace(particles=draws),
+                       support=jax.vmap(particles_lib.distinct_count)(draws))
 
 
 def check_particle_head(net: WorldModel) -> None:

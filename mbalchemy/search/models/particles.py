@@ -69,6 +69,15 @@ def of_factors(factors: belief_lib.Factors) -> BeliefParticles:
                          indicators=bayes.indicator_table(hyp))
 
 
+def distinct_count(particles: BeliefParticles) -> chex.Array:
+  """int32 []: how many different chemistries the N particles hold (1: the belief is certain)."""
+  codes = jnp.stack([jnp.asarray(f, jnp.int32) for f in jax.tree.leaves(particles.factors)], -1)
+  num = codes.shape[0]
+  same = jnp.all(codes[:, None, :] == codes[None, :, :], axis=-1)  # [N, N]
+  earlier = jnp.tril(jnp.ones((num, num), bool), k=-1)  # earlier[k, j]: j < k.
+  return jnp.sum(~jnp.any(same & earlier, axis=1), dtype=jnp.int32)
+
+
 def all_mask(num: int) -> chex.Array:
   """uint32[num / 32]: every particle."""
   check_count(num)
