@@ -183,3 +183,8 @@ def test_particle_switches_refuse_what_they_cannot_price():
   with pytest.raises(ValueError, match="leaf_value='revealed'"):
     adapters.learned_planner(NET, S.SearchConfig(max_depth=2, leaf_value="cash_in"), 2,
                              belief_particles=64)
+  # The certain-search switch needs a support, which only the particles count.
+  certain = S.SearchConfig(max_depth=2, leaf_value="revealed", max_backup_support=1)
+  with pytest.raises(ValueError, match="max_backup_support=1 reads the root's support"):
+    adapters.learned_planner(NET, certain, 2)
+  adapters.learned_planner(NET, certain, 2, belief_particles=64)

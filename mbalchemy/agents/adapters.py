@@ -96,6 +96,11 @@ def learned_adapter(net: WorldModel, search_config: SearchConfig, distinct_only:
     raise ValueError(f"learned_planner: belief_particles={belief_particles} draws the chemistries "
                      "of revealed leaf values; expected search_config.leaf_value='revealed', got "
                      f"{search_config.leaf_value!r}.")
+  if search_config.max_backup_support and not belief_particles:
+    raise ValueError(f"learned_planner: search_config.max_backup_support="
+                     f"{search_config.max_backup_support} reads the root's support, which the "
+                     "learned model counts only among its belief particles; expected "
+                     "belief_particles > 0 (e.g. --search.belief_particles=1024).")
   model = learned.learned_model(net, search_config.episode_length, distinct_only, leaf_values,
                                 belief_particles)
   capacities = root_capacities(root_buckets)
