@@ -12,13 +12,11 @@ part of the search's static config: `distinct_actions` (search only distinct act
 particles of the belief head drawn once per search, `mbalchemy.search.models.particles`; 0 runs
 the head on every child). `SearchConfig.first_trial_budget=k` gives the searches of the
 first trial k times the budget (`--search.first_trial_budget=8`: +1.8 ± 1.0 paired with
-`best_bayes` at 500 on the first 100, 2026-12-22; in no preset),
-`SearchConfig.open_loop_weight=w` mixes an open-loop value into the Bayes model's revealed leaf
-values (`--search.open_loop_weight=0.5`: +1.4 ± 1.2 paired on the same 100; in no preset;
-with `first_trial_budget=8` +0.2 ± 0.9 over that switch alone, 2026-12-23), and
-`SearchConfig.max_backup_support=n` backs up by max in the searches whose root belief holds at
-most n chemistries (n = 1: +0.30 ± 0.06 on the same 100; n = 16: −1.1 ± 0.8 against n = 1,
-2026-12-23).
+`best_bayes` at 500 on the first 100, 2026-12-22; +0.75 ± 0.79 over `best_bayes_v2`,
+2026-12-23; in no preset), and `SearchConfig.max_backup_support=n` backs up by max in the
+searches whose root belief holds at most n chemistries (n = 1: +0.30 ± 0.06 on the same 100;
+n = 16: −1.1 ± 0.8 against n = 1, 2026-12-23; the Bayes root counts its posterior, the learned
+root its distinct belief particles). Retired switches and their figures: BUILD.md.
 
 Presets (figures: mean episode return on DeepMind's evaluation episodes, seed 0, 2 CPU cores;
 BUILD.md has the commands and the paired deltas):

@@ -214,7 +214,7 @@ def test_settings_carry_their_format_version_and_version_1_is_upgraded(tmp_path)
   settings = {"seed": 0, "batch": 2, "search": dataclasses.asdict(SearchConfig())}
   sweep.check_settings(str(tmp_path / "new"), settings)
   saved = json.loads((tmp_path / "new" / sweep.SETTINGS_FILE).read_text())
-  assert saved[sweep.FORMAT_KEY] == sweep.FORMAT_VERSION == 7
+  assert saved[sweep.FORMAT_KEY] == sweep.FORMAT_VERSION == 8
   assert sweep.upgrade_settings(saved) == settings
   sweep.check_settings(str(tmp_path / "new"), settings)  # Resumes.
   lacking = dict(saved, search={k: v for k, v in saved["search"].items() if k != "backup"})
@@ -233,18 +233,16 @@ def test_settings_carry_their_format_version_and_version_1_is_upgraded(tmp_path)
   with pytest.raises(ValueError, match="other settings"):
     sweep.check_settings(str(tmp_path / "max"), dict(settings, search=dict(
         bellman, played_action="visits")))
-  (tmp_path / "v8").mkdir()
-  (tmp_path / "v8" / sweep.SETTINGS_FILE).write_text(json.dumps({**saved, sweep.FORMAT_KEY: 8}))
-  with pytest.raises(ValueError, match=r"v8/settings.json has format_version=8.*versions 1 to 7"):
-    sweep.check_settings(str(tmp_path / "v8"), settings)
+  (tmp_path / "v9").mkdir()
+  (tmp_path / "v9" / sweep.SETTINGS_FILE).write_text(json.dumps({**saved, sweep.FORMAT_KEY: 9}))
+  with pytest.raises(ValueError, match=r"v9/settings.json has format_version=9.*versions 1 to 8"):
+    sweep.check_settings(str(tmp_path / "v9"), settings)
 
 
 # Version v lacked one search field: its sweeps resume with the value it ran with, and only so.
 # (version, the field, the base settings, a setting of the field that version never ran)
 _FIELD_ADDED = [
     (2, "first_trial_budget", {}, {"first_trial_budget": 4}),  # One budget at every step.
-    (3, "open_loop_weight", {"leaf_value": "revealed"},  # Revealed values alone.
-     {"leaf_value": "revealed", "open_loop_weight": 0.5}),
     (4, "max_backup_support", {}, {"max_backup_support": 1}),  # Every search backed up alike.
 ]
 
@@ -264,20 +262,27 @@ def test_older_settings_resume_with_the_value_they_ran_with(tmp_path, version, f
         SearchConfig(**never))))
 
 
-def test_a_retired_switch_resumes_only_where_it_was_off(tmp_path):
-  """Version 6 held `pool_merged_values` (retired in version 7): a sweep that ran with it off
-  resumes as today's settings; one that ran with it on is refused, naming the switch."""
+# (the version that last held a retired switch, the switch, its value when off, a value on)
+_RETIRED = [(6, "pool_merged_values", False, True), (7, "open_loop_weight", 0.0, 0.5)]
+
+
+@pytest.mark.parametrize("version,field,off,on", _RETIRED, ids=[r[1] for r in _RETIRED])
+def test_a_retired_switch_resumes_only_where_it_was_off(tmp_path, version, field, off, on):
+  """A sweep that ran a since-retired switch off resumes as today's settings; one that ran it
+  on is refused, naming the switch; one from before the switch existed resumes too."""
   import dataclasses
   from mbalchemy.search import SearchConfig
   settings = {"seed": 0, "batch": 2, "search": dataclasses.asdict(SearchConfig())}
-  for on in (False, True):
-    (tmp_path / str(on)).mkdir()
-    (tmp_path / str(on) / sweep.SETTINGS_FILE).write_text(json.dumps(dict(
-        settings, search=dict(settings["search"], pool_merged_values=on),
-        **{sweep.FORMAT_KEY: 6})))
-  sweep.check_settings(str(tmp_path / "False"), settings)
-  with pytest.raises(ValueError, match="pool_merged_values=True, a switch retired"):
-    sweep.check_settings(str(tmp_path / "True"), settings)
+  for name, saved in (("off", dict(settings["search"], **{field: off})),
+                       ("on", dict(settings["search"], **{field: on})),
+                       ("before", settings["search"])):
+    (tmp_path / name).mkdir()
+    (tmp_path / name / sweep.SETTINGS_FILE).write_text(json.dumps(dict(
+        settings, search=saved, **{sweep.FORMAT_KEY: version if name != "before" else 2})))
+  sweep.check_settings(str(tmp_path / "off"), settings)
+  sweep.check_settings(str(tmp_path / "before"), settings)
+  with pytest.raises(ValueError, match=f"{field}={on!r}, a switch retired"):
+    sweep.check_settings(str(tmp_path / "on"), settings)
 
 
 def test_a_sweep_grows_by_budgets_and_nothing_else(tmp_path):

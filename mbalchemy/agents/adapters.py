@@ -69,10 +69,6 @@ def root_capacities(num_buckets: int, episode_length: int = C.EPISODE_LENGTH) ->
 
 
 def _learned_leaf_values(net: WorldModel, search_config: SearchConfig) -> str | None:
-  if search_config.open_loop_weight:
-    raise ValueError(f"learned_planner: search_config.open_loop_weight="
-                     f"{search_config.open_loop_weight} is the Bayes model's (it draws a second "
-                     "chemistry from the exact posterior); expected 0 with the learned model.")
   leaf_values = (search_config.leaf_value if search_config.leaf_value in ("learned", "revealed")
                  else None)
   head = {"learned": ("value", net.config.value_head),
@@ -209,8 +205,7 @@ def bayes_adapter(env_params: EnvParams, search_config: SearchConfig,
                   capacity: int = bayes_lib.DEFAULT_CAPACITY) -> ModelAdapter:
   """The exact Bayesian model as a `ModelAdapter` (see `bayes_planner`)."""
   model = bayes_lib.bayes_model(env_params, distinct_only,
-                                values_lib.model_value_discount(search_config),
-                                search_config.open_loop_weight)
+                                values_lib.model_value_discount(search_config))
 
   def root_of(params, key, posterior, obs, t):
     return bayes_lib.bayes_root(params, key, posterior[None], obs[None], jnp.reshape(t, (1,)),

@@ -154,8 +154,10 @@ def _read_json(path: str, what: str):
 #   6: the settings of 2026-12-23 (night), with the search's `pool_merged_values` (version 5
 #      priced a merged child by its first sample's value: False);
 #   7: the same night, `pool_merged_values` retired (commit ddcab18 holds it): a version-6 file
-#      that ran it off reads as version 7; one that ran it on cannot be resumed.
-FORMAT_VERSION = 7
+#      that ran it off reads as version 7; one that ran it on cannot be resumed;
+#   8: the same night, `open_loop_weight` retired (commit 58ccfb0 holds it): likewise, a file
+#      that ran it at 0 reads as version 8, one that mixed open-loop values cannot be resumed.
+FORMAT_VERSION = 8
 FORMAT_KEY = formats.FORMAT_KEY
 
 # Version 1 -> 2: what a search ran with before each of these `SearchConfig` fields existed
@@ -198,17 +200,27 @@ def _upgrade_from_v5(saved: dict) -> dict:
   return saved
 
 
-def _upgrade_from_v6(saved: dict) -> dict:
-  if isinstance(saved.get("search"), dict):
-    if saved["search"].pop("pool_merged_values", False):
-      raise ValueError("the sweep ran with search.pool_merged_values=True, a switch retired on "
-                       "2026-12-23 (commit ddcab18 holds it); it cannot be resumed by this code")
-  return saved
+def _retire(field: str, off, commit: str):
+  """The upgrade step that drops a retired search switch: a file that ran it `off` reads as the
+  next version; one that ran it otherwise is refused, naming the switch and its commit."""
+  def step(saved: dict) -> dict:
+    if isinstance(saved.get("search"), dict) and field in saved["search"]:
+      value = saved["search"].pop(field)
+      if value != off:
+        raise ValueError(f"the sweep ran with search.{field}={value!r}, a switch retired on "
+                         f"2026-12-23 (commit {commit} holds it); it cannot be resumed by this "
+                         "code")
+    return saved
+  return step
+
+
+_upgrade_from_v6 = _retire("pool_merged_values", False, "ddcab18")
+_upgrade_from_v7 = _retire("open_loop_weight", 0.0, "58ccfb0")
 
 
 # Version v -> the step that makes it v + 1.
 _UPGRADES = {1: _upgrade_from_v1, 2: _upgrade_from_v2, 3: _upgrade_from_v3, 4: _upgrade_from_v4,
-             5: _upgrade_from_v5, 6: _upgrade_from_v6}
+             5: _upgrade_from_v5, 6: _upgrade_from_v6, 7: _upgrade_from_v7}
 
 
 def upgrade_settings(saved: dict, path: str = SETTINGS_FILE) -> dict:

@@ -71,14 +71,6 @@ class SearchConfig:
       read it): the searches of the first trial (steps before `trial_length`),
       where the chemistry is least known, get this many times the planner's
       expansions; 1 spends the same budget at every step.
-    open_loop_weight: w in [0, 1], with `leaf_value="revealed"` and the Bayes
-      model: a child's value is (1 - w) times its revealed value plus w times
-      an open-loop one (the revealed optimum's plan played under a second draw
-      of the child's posterior), a value between the full-information one,
-      which over-prices a leaf whose chemistry is still open, and a committed
-      plan's, which under-prices it. 0 is the revealed value. The learned
-      model refuses w > 0; the true-chemistry model's posterior is certain, so
-      the two values are one there and it ignores w.
     max_backup_support: n >= 0: a search whose root belief holds at most n
       hypotheses (`Root.support`: the Bayes model's posterior support; the
       true-chemistry model's is 1; the learned model's with belief particles,
@@ -109,7 +101,6 @@ class SearchConfig:
   backup: str = "mean"
   played_action: str = "visits"
   first_trial_budget: int = 1
-  open_loop_weight: float = 0.0
   max_backup_support: int = 0
 
   BACKUPS = ("mean", "max")
@@ -152,9 +143,6 @@ class SearchConfig:
            "an int >= 1")
     _check(isinstance(self.first_trial_budget, int) and self.first_trial_budget >= 1,
            "first_trial_budget", "an int >= 1")
-    _check(0.0 <= self.open_loop_weight <= 1.0, "open_loop_weight", "a float in [0, 1]")
-    _check(self.open_loop_weight == 0.0 or self.leaf_value == "revealed", "open_loop_weight",
-           "0 unless leaf_value='revealed' (it mixes into the revealed leaf value)")
     _check(isinstance(self.max_backup_support, int) and self.max_backup_support >= 0,
            "max_backup_support", "an int >= 0")
     _check(self.max_backup_support == 0 or (self.backup == "mean"

@@ -38,7 +38,6 @@ import jax.numpy as jnp
 from mbalchemy import env as aenv
 from mbalchemy.env import constants as C
 from mbalchemy.env import optimum
-from mbalchemy.env import plans
 from mbalchemy.env.alchemy import split_observation
 from mbalchemy.model import bayes
 from mbalchemy.search import protocol
@@ -183,8 +182,7 @@ def draw_particles(context: Particles, mask: chex.Array, key: chex.PRNGKey,
 
 @functools.lru_cache(maxsize=None)
 def bayes_model(env_params: aenv.EnvParams, distinct_only: bool = True,
-                value_discount: float | None = None, open_loop_weight: float = 0.0
-                ) -> protocol.SearchModel:
+                value_discount: float | None = None) -> protocol.SearchModel:
   """A `SearchModel` that samples the exact posterior predictive (particles as above).
 
   Cached: equal arguments give the same object, so jitted searches are reused. Pass
@@ -197,34 +195,7 @@ def bayes_model(env_params: aenv.EnvParams, distinct_only: bool = True,
       the rest of its trial (`mbalchemy.env.optimum.trial_value`, at this discount) under the
       particle that produced it, a one-draw estimate of the value of perfect information,
       for `SearchConfig.leaf_value="revealed"`.
-    open_loop_weight: w in [0, 1] (with `value_discount`): each child's value is instead
-      (1 - w) times that revealed value plus w times an open-loop one, the return of the same
-      optimum's plan (`mbalchemy.env.plans`) played under a second particle drawn from the
-      child's own posterior (its dips committed to, its cashing reading the stones). The
-      revealed value over-prices a child whose chemistry is still open, the open-loop one
-      under-prices it; both are the trial's optimum when the posterior is certain.
-      `SearchConfig.open_loop_weight`.
   """
-  if open_loop_weight and value_discount is None:
-    raise ValueError(f"bayes_model: open_loop_weight={open_loop_weight} prices the children, "
-                     "so it needs a value_discount")
-  if not 0.0 <= open_loop_weight <= 1.0:
-    raise ValueError(f"bayes_model: open_loop_weight={open_loop_weight}; expected a weight in "
-                     "[0, 1]")
-
-  def child_value(params, context, mask, next_obs, next_state, step, k):
-    """The revealed value of `next_state`, mixed with its optimal plan's return under another
-    draw of the child's posterior (one allocation for both)."""
-    actions, alloc = plans.plan_actions(
-        next_state.chemistry, next_state.stones, next_state.potions, env_params,
-        next_state.stone_exists, next_state.potion_exists, optimum.SEARCH_OPTIONS)
-    revealed = optimum.trial_value(next_state, value_discount, alloc=alloc)
-    k_other, k_items = jax.random.split(jax.random.fold_in(k, 1))
-    m = draw_particles(context, mask, k_other)
-    other = state_under(params, context.index[m], k_items, next_obs, step)
-    open_loop = plans.plan_return(actions, other, value_discount, env_params)
-    return (1.0 - open_loop_weight) * revealed + open_loop_weight * open_loop
-
   def expand(params: BayesParams, key, context: Particles, node: protocol.NodeView, action,
              num_samples: int) -> protocol.Expansion:
     obs = node.payload.obs
@@ -239,10 +210,8 @@ def bayes_model(env_params: aenv.EnvParams, distinct_only: bool = True,
       mask = node.payload.mask & pack_mask(ok)
       if value_discount is None:
         value = jnp.float32(0)
-      elif not open_loop_weight:
-        value = optimum.trial_value(next_state, value_discount)
       else:
-        value = child_value(params, context, mask, next_obs, next_state, node.step + 1, k)
+        value = optimum.trial_value(next_state, value_discount)
       return next_obs, reward, done, mask, value
 
     next_obs, rewards, done, masks, values = jax.vmap(sample)(
