@@ -1,0 +1,68 @@
+"""How many distinct chemistries the learned belief head's particles hold, at given steps.
+
+    python experiments/belief_support.py --checkpoint=artifacts/cpu_world_model_icl_belief \
+        --episodes=20 --particles=1024
+
+Draws `--particles` chemistries from the head after the first t steps of validation episodes
+(uniform-random histories) for each step t of `--steps`, and prints, per step, the median, min
+and max of the distinct count and the share of roots whose particles are one chemistry: the
+learned root's `support` (`mbalchemy.search.models.particles.distinct_count`), which
+`SearchConfig.max_backup_support` reads.
+"""
+
+from absl import app
+from absl import flags
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mbalchemy import data
+from mbalchemy import model as wm
+from mbalchemy.model import inference
+from mbalchemy.model import memory as M
+from mbalchemy.model.world_model import WorldModel
+from mbalchemy.search.models import learned
+from mbalchemy.search.models import particles as P
+from mbalchemy.train import loop
+
+_CHECKPOINT = flags.DEFINE_string("checkpoint", "artifacts/cpu_world_model_icl_belief",
+                                  "A run directory whose model has a belief head on the memory.")
+_EPISODES = flags.DEFINE_integer("episodes", 20, "Validation episodes.")
+_PARTICLES = flags.DEFINE_integer("particles", 1024, "Particles per root (a multiple of 32).")
+_STEPS = flags.DEFINE_list("steps", ["0", "20", "40", "60", "100", "140", "180", "199"],
+                           "Steps t at which the roots are taken.")
+
+
+def main(argv):
+  del argv
+  if _PARTICLES.value < 32 or _PARTICLES.value % 32:
+    raise app.UsageError(f"--particles={_PARTICLES.value}: expected a positive multiple of 32")
+  try:
+    steps = [int(t) for t in _STEPS.value]
+  except ValueError as e:
+    raise app.UsageError(f"--steps={_STEPS.value}: expected integers ({e})") from e
+  if not all(0 <= t < 200 for t in steps) or _EPISODES.value < 1:
+    raise app.UsageError(f"--steps={_STEPS.value} --episodes={_EPISODES.value}: expected steps "
+                         "in 0..199 and at least one episode")
+  net, params, _ = loop.restore_params(_CHECKPOINT.value)
+  try:
+    learned.check_particle_head(net)
+  except ValueError as e:
+    raise app.UsageError(str(e)) from e
+  batch = data.validation_batch(data.DatasetSpec(), 0, _EPISODES.value)
+  obs = jnp.asarray(inference.as_obs_ids(batch.obs), jnp.int32)
+  table = M.sequence_memory(jax.nn.one_hot(obs[:, :200], wm.MAX_VOCAB),
+                            jnp.asarray(batch.actions)[:, :200])
+  count = jax.jit(jax.vmap(lambda lg, k: P.distinct_count(
+      P.draw(lg, k, _PARTICLES.value, net.config.belief_frame))))
+  print(f"| step | distinct of {_PARTICLES.value}: median | min | max | roots with one |")
+  print("|---:|---:|---:|---:|---:|")
+  for t in steps:
+    step = jnp.full((obs.shape[0],), t, jnp.int32)
+    logits = net.apply(params, None, obs[:, t], table[:, t], step, method=WorldModel.belief)
+    c = np.asarray(count(logits, jax.random.split(jax.random.key(t), obs.shape[0])))
+    print(f"| {t} | {np.median(c):.0f} | {c.min()} | {c.max()} | {(c == 1).mean():.0%} |")
+
+
+if __name__ == "__main__":
+  app.run(main)
