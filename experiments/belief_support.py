@@ -16,6 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+import cli  # one-line errors for bad input (experiments/cli.py)
 from mbalchemy import data
 from mbalchemy import model as wm
 from mbalchemy.model import inference
@@ -65,4 +66,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-  app.run(main)
+  cli.run(main)

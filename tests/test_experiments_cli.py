@@ -57,6 +57,7 @@ def test_bench_search_names_the_missing_mctx_extra(monkeypatch, capsys):
     (["combine_sweeps.py", "--part=nodir", "--output_dir=/tmp/never"], "expected NAME=SWEEP_DIR"),
     (["compare_sweeps.py", "--baseline=a=/nonexistent"], "/nonexistent/results.json not found"),
     (["per_trial_report.py", "--row=nolabel"], "expected LABEL=SWEEP_DIR:ROW"),
+    (["belief_support.py", "--particles=48"], "--particles=48: expected a positive multiple of 32"),
     (["profile_compiles.py"], "no command given"),
     (["profile_compiles.py", "--top=0", "--", "true"], "--top=0; expected an int >= 1"),
     (["per_trial_report.py", "--row=x=/nonexistent:planner_500"],
