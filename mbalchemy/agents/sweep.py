@@ -195,9 +195,7 @@ def _upgrade_from_v4(saved: dict) -> dict:
 
 
 def _upgrade_from_v5(saved: dict) -> dict:
-  if isinstance(saved.get("search"), dict):
-    saved["search"] = {"pool_merged_values": False, **saved["search"]}
-  return saved
+  return saved  # Version 6 only added `pool_merged_values`, which version 7 drops again.
 
 
 def _retire(field: str, off, commit: str):

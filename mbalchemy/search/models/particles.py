@@ -32,6 +32,7 @@ import jax.numpy as jnp
 from mbalchemy.env import optimum
 from mbalchemy.model import bayes
 from mbalchemy.model import belief as belief_lib
+from mbalchemy.search import action_selection
 from mbalchemy.search.models import posterior
 
 
@@ -71,11 +72,10 @@ def of_factors(factors: belief_lib.Factors) -> BeliefParticles:
 
 def distinct_count(particles: BeliefParticles) -> chex.Array:
   """int32 []: how many different chemistries the N particles hold (1: the belief is certain)."""
-  codes = jnp.stack([jnp.asarray(f, jnp.int32) for f in jax.tree.leaves(particles.factors)], -1)
-  num = codes.shape[0]
-  same = jnp.all(codes[:, None, :] == codes[None, :, :], axis=-1)  # [N, N]
-  earlier = jnp.tril(jnp.ones((num, num), bool), k=-1)  # earlier[k, j]: j < k.
-  return jnp.sum(~jnp.any(same & earlier, axis=1), dtype=jnp.int32)
+  num = jax.tree.leaves(particles.factors)[0].shape[0]
+  # The search's own merge of identical samples: one nonzero weight per distinct chemistry.
+  weights = action_selection.merge_weights(particles.factors, jnp.zeros((num,), jnp.float32))
+  return jnp.sum(weights > 0, dtype=jnp.int32)
 
 
 def all_mask(num: int) -> chex.Array:
