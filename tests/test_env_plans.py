@@ -68,3 +68,72 @@ def test_a_plan_returns_the_optimum_under_its_chemistry_and_at_most_it_under_ano
   np.testing.assert_allclose(own, value, atol=1e-4)
   assert (cross >= 0).all() and (cross <= other_value + 1e-4).all()
   assert (cross < other_value - 1).sum() >= 10
+
+
+def _without_edge(state, vertex, axis):
+  """`state` under the first valid graph that lacks the edge at (vertex, axis): the same
+  observation (edges are not seen), other dynamics."""
+  graph = int(np.flatnonzero(~np.asarray(aenv.GRAPHS)[:, vertex, axis])[0])
+  return state.replace(chemistry=state.chemistry.replace(edges=jnp.asarray(aenv.GRAPHS[graph])))
+
+
+@_fast
+def _guess_case(truth, guess):
+  actions = plans.best_actions(guess, 0.99, PARAMS)
+  return actions, plans.guess_return(actions, truth, guess, 0.99, PARAMS)
+
+
+def test_guess_return_by_hand():
+  g = 0.99
+  state = _hand_state()
+  # A right guess: the plan is played to the end, the trial's value.
+  actions, own = map(np.asarray, _guess_case(state, state))
+  np.testing.assert_allclose(own, g ** 3 * 15 + g ** 4, rtol=1e-6)
+  np.testing.assert_allclose(own, optimum.trial_value(state, g), rtol=1e-6)
+  # A wrong guess: the truth lacks the edge of the plan's first dip, so that dip leaves the stone
+  # where it was (the guess sees it move): surprised after one step, the truth's optimum after.
+  stone, slot = np.divmod(int(actions[0]) - 1, C.ACTIONS_PER_STONE)
+  axis = int(np.asarray(state.potions)[slot - 1]) // 2
+  truth = _without_edge(state, int(np.asarray(state.stones)[stone]), axis)
+  _, after, _, _, _ = aenv.step(None, truth, actions[0], PARAMS)
+  np.testing.assert_array_equal(after.stones, truth.stones)  # the dip did nothing
+  _, wrong = _guess_case(truth, state)
+  np.testing.assert_allclose(wrong, g * optimum.trial_value(after, g), rtol=1e-6)
+  assert float(wrong) < float(own)
+
+
+def test_guess_return_ignores_the_next_trials_items_and_cashes_when_the_plan_does_not_fit():
+  # Three steps left: the plan (3 dips, 2 cash) does not fit; the best is stone 2's +1 now.
+  state = _hand_state().replace(t=jnp.int32(17))
+  other_items = state.items.replace(stones=jnp.roll(state.items.stones, 1, axis=-1))
+  guess = state.replace(items=other_items)  # shows the same now; later trials differ
+  actions, value = map(np.asarray, _guess_case(state, guess))
+  assert int(actions[0]) == plans.stone_action(2, -1, PARAMS)
+  np.testing.assert_allclose(value, 1.0)
+  np.testing.assert_allclose(value, optimum.trial_value(state, 0.99))
+
+
+@_fast
+def _guess_bounds(chemistry, items, other_edges):
+  """Trial 0 of one episode, undiscounted and exact: (the plan of a guess that differs only in
+  its graph played open loop, the same played until its first surprise, the truth's value)."""
+  _, truth = aenv.reset_fixed(chemistry, items, PARAMS)
+  guess = truth.replace(chemistry=truth.chemistry.replace(edges=other_edges))
+  actions = plans.best_actions(guess, 1.0, PARAMS, options=None)
+  return (plans.plan_return(actions, truth, 1.0, PARAMS),
+          plans.guess_return(actions, truth, guess, 1.0, PARAMS, options=None),
+          optimum.trial_value(truth, 1.0, None))
+
+
+def test_guess_return_lies_between_the_open_loop_return_and_the_optimum():
+  """40 evaluation episodes, each guessed with the next episode's graph: continuing the plan
+  after a surprise is one way to go on, the optimum another, so plan_return <= guess_return <=
+  trial_value; equal to the optimum when the graphs agree, below it for some episodes."""
+  es = evaluation_set.load(40)
+  other = jnp.roll(es.chemistry.edges, 1, axis=0)
+  open_loop, guessed, value = map(np.asarray, jax.vmap(_guess_bounds)(es.chemistry, es.items,
+                                                                      other))
+  assert (open_loop <= guessed + 1e-4).all() and (guessed <= value + 1e-4).all()
+  same = (np.asarray(other) == np.asarray(es.chemistry.edges)).all(axis=(1, 2))
+  np.testing.assert_allclose(guessed[same], value[same], atol=1e-4)
+  assert (guessed < value - 1).sum() >= 3 and (open_loop < guessed - 1).sum() >= 1
