@@ -214,7 +214,7 @@ def test_settings_carry_their_format_version_and_version_1_is_upgraded(tmp_path)
   settings = {"seed": 0, "batch": 2, "search": dataclasses.asdict(SearchConfig())}
   sweep.check_settings(str(tmp_path / "new"), settings)
   saved = json.loads((tmp_path / "new" / sweep.SETTINGS_FILE).read_text())
-  assert saved[sweep.FORMAT_KEY] == sweep.FORMAT_VERSION == 8
+  assert saved[sweep.FORMAT_KEY] == sweep.FORMAT_VERSION == 9
   assert sweep.upgrade_settings(saved) == settings
   sweep.check_settings(str(tmp_path / "new"), settings)  # Resumes.
   lacking = dict(saved, search={k: v for k, v in saved["search"].items() if k != "backup"})
@@ -233,10 +233,11 @@ def test_settings_carry_their_format_version_and_version_1_is_upgraded(tmp_path)
   with pytest.raises(ValueError, match="other settings"):
     sweep.check_settings(str(tmp_path / "max"), dict(settings, search=dict(
         bellman, played_action="visits")))
-  (tmp_path / "v9").mkdir()
-  (tmp_path / "v9" / sweep.SETTINGS_FILE).write_text(json.dumps({**saved, sweep.FORMAT_KEY: 9}))
-  with pytest.raises(ValueError, match=r"v9/settings.json has format_version=9.*versions 1 to 8"):
-    sweep.check_settings(str(tmp_path / "v9"), settings)
+  (tmp_path / "v10").mkdir()
+  (tmp_path / "v10" / sweep.SETTINGS_FILE).write_text(json.dumps({**saved, sweep.FORMAT_KEY: 10}))
+  with pytest.raises(ValueError,
+                     match=r"v10/settings.json has format_version=10.*versions 1 to 9"):
+    sweep.check_settings(str(tmp_path / "v10"), settings)
 
 
 # Version v lacked one search field: its sweeps resume with the value it ran with, and only so.
@@ -244,6 +245,8 @@ def test_settings_carry_their_format_version_and_version_1_is_upgraded(tmp_path)
 _FIELD_ADDED = [
     (2, "first_trial_budget", {}, {"first_trial_budget": 4}),  # One budget at every step.
     (4, "max_backup_support", {}, {"max_backup_support": 1}),  # Every search backed up alike.
+    (8, "noop_ends_trial", {"horizon": "trial"},  # Every action searched alike.
+     {"horizon": "trial", "noop_ends_trial": True}),
 ]
 
 

@@ -156,8 +156,10 @@ def _read_json(path: str, what: str):
 #   7: the same night, `pool_merged_values` retired (commit ddcab18 holds it): a version-6 file
 #      that ran it off reads as version 7; one that ran it on cannot be resumed;
 #   8: the same night, `open_loop_weight` retired (commit 58ccfb0 holds it): likewise, a file
-#      that ran it at 0 reads as version 8, one that mixed open-loop values cannot be resumed.
-FORMAT_VERSION = 8
+#      that ran it at 0 reads as version 8, one that mixed open-loop values cannot be resumed;
+#   9: the settings of 2026-12-23 (late), with the search's `noop_ends_trial` (version 8
+#      searched below a no-op like below any action: False).
+FORMAT_VERSION = 9
 FORMAT_KEY = formats.FORMAT_KEY
 
 # Version 1 -> 2: what a search ran with before each of these `SearchConfig` fields existed
@@ -216,9 +218,15 @@ _upgrade_from_v6 = _retire("pool_merged_values", False, "ddcab18")
 _upgrade_from_v7 = _retire("open_loop_weight", 0.0, "58ccfb0")
 
 
+def _upgrade_from_v8(saved: dict) -> dict:
+  if isinstance(saved.get("search"), dict):
+    saved["search"] = {"noop_ends_trial": False, **saved["search"]}
+  return saved
+
+
 # Version v -> the step that makes it v + 1.
 _UPGRADES = {1: _upgrade_from_v1, 2: _upgrade_from_v2, 3: _upgrade_from_v3, 4: _upgrade_from_v4,
-             5: _upgrade_from_v5, 6: _upgrade_from_v6, 7: _upgrade_from_v7}
+             5: _upgrade_from_v5, 6: _upgrade_from_v6, 7: _upgrade_from_v7, 8: _upgrade_from_v8}
 
 
 def upgrade_settings(saved: dict, path: str = SETTINGS_FILE) -> dict:
