@@ -265,6 +265,3 @@ def test_first_trial_budget_spends_its_multiple_in_the_first_trial_only():
     S.SearchConfig(first_trial_budget=0)
   with pytest.raises(ValueError, match="reuse_subtree and search_config.first_trial_budget=3"):
     adapters.oracle_planner(ENV, S.SearchConfig(first_trial_budget=3), 4, reuse_subtree=True)
-  with pytest.raises(ValueError, match="reuse_subtree and search_config.noop_ends_trial=True"):
-    adapters.oracle_planner(ENV, S.SearchConfig(horizon="trial", noop_ends_trial=True), 4,
-                            reuse_subtree=True)

@@ -214,7 +214,7 @@ def test_settings_carry_their_format_version_and_version_1_is_upgraded(tmp_path)
   settings = {"seed": 0, "batch": 2, "search": dataclasses.asdict(SearchConfig())}
   sweep.check_settings(str(tmp_path / "new"), settings)
   saved = json.loads((tmp_path / "new" / sweep.SETTINGS_FILE).read_text())
-  assert saved[sweep.FORMAT_KEY] == sweep.FORMAT_VERSION == 9
+  assert saved[sweep.FORMAT_KEY] == sweep.FORMAT_VERSION == 10
   assert sweep.upgrade_settings(saved) == settings
   sweep.check_settings(str(tmp_path / "new"), settings)  # Resumes.
   lacking = dict(saved, search={k: v for k, v in saved["search"].items() if k != "backup"})
@@ -233,11 +233,11 @@ def test_settings_carry_their_format_version_and_version_1_is_upgraded(tmp_path)
   with pytest.raises(ValueError, match="other settings"):
     sweep.check_settings(str(tmp_path / "max"), dict(settings, search=dict(
         bellman, played_action="visits")))
-  (tmp_path / "v10").mkdir()
-  (tmp_path / "v10" / sweep.SETTINGS_FILE).write_text(json.dumps({**saved, sweep.FORMAT_KEY: 10}))
+  (tmp_path / "v11").mkdir()
+  (tmp_path / "v11" / sweep.SETTINGS_FILE).write_text(json.dumps({**saved, sweep.FORMAT_KEY: 11}))
   with pytest.raises(ValueError,
-                     match=r"v10/settings.json has format_version=10.*versions 1 to 9"):
-    sweep.check_settings(str(tmp_path / "v10"), settings)
+                     match=r"v11/settings.json has format_version=11.*versions 1 to 10"):
+    sweep.check_settings(str(tmp_path / "v11"), settings)
 
 
 # Version v lacked one search field: its sweeps resume with the value it ran with, and only so.
@@ -245,8 +245,6 @@ def test_settings_carry_their_format_version_and_version_1_is_upgraded(tmp_path)
 _FIELD_ADDED = [
     (2, "first_trial_budget", {}, {"first_trial_budget": 4}),  # One budget at every step.
     (4, "max_backup_support", {}, {"max_backup_support": 1}),  # Every search backed up alike.
-    (8, "noop_ends_trial", {"horizon": "trial"},  # Every action searched alike.
-     {"horizon": "trial", "noop_ends_trial": True}),
 ]
 
 
@@ -266,7 +264,8 @@ def test_older_settings_resume_with_the_value_they_ran_with(tmp_path, version, f
 
 
 # (the version that last held a retired switch, the switch, its value when off, a value on)
-_RETIRED = [(6, "pool_merged_values", False, True), (7, "open_loop_weight", 0.0, 0.5)]
+_RETIRED = [(6, "pool_merged_values", False, True), (7, "open_loop_weight", 0.0, 0.5),
+            (9, "noop_ends_trial", False, True)]
 
 
 @pytest.mark.parametrize("version,field,off,on", _RETIRED, ids=[r[1] for r in _RETIRED])

@@ -162,32 +162,3 @@ def test_the_certain_search_switch_refuses_what_it_cannot_switch():
               dict(max_backup_support=1, root_selection="gumbel")):
     with pytest.raises(ValueError, match=r"SearchConfig.max_backup_support=.*expected"):
       S.SearchConfig(**bad)
-
-
-@pytest.mark.slow
-def test_a_noop_that_ends_the_trial_is_searched_as_a_stop():
-  """`noop_ends_trial`: the model's no-op (here action 2 of the toy MDP) makes its children
-  terminal, so with the full tree and the Bellman backup every root Q is the exact Q of the MDP in
-  which action 2 collects its reward and stops (backward induction by hand); it differs from
-  the plain MDP's Q. Without a trial horizon, or without a model's `noop_action`, refused."""
-  steps, gamma = 3, 0.9
-  config = S.SearchConfig(num_samples=4, discount=gamma, episode_length=steps, trial_length=steps,
-                          horizon="trial", backup="max", played_action="value",
-                          noop_ends_trial=True)
-  p, r = (np.asarray(x, np.float64) for x in _mdp())
-  value = np.zeros(3)
-  for _ in range(steps):
-    q = np.einsum("sat,sat->sa", p, r + gamma * value[None, None, :])
-    q[:, 2] = np.einsum("st,st->s", p[:, 2], r[:, 2])  # The stop: its reward, then nothing.
-    value = q.max(axis=1)
-  plain = toy.exact_q_values(_mdp(), steps_left=steps, discount=gamma)[0]
-  assert np.abs(q[0] - plain).max() > 0.05
-  model = toy.toy_model(3, systematic=True)._replace(noop_action=2)
-  root = S.Root(payload=jnp.zeros(4, jnp.int32), step=jnp.zeros(4, jnp.int32), context=())
-  # Selections that end on a stopped node add nothing, so the tree fills more slowly.
-  out = _search(_mdp(), jax.random.key(1), root, model, config, 1500)
-  np.testing.assert_allclose(out.root_values, np.broadcast_to(q[0], (4, 3)), atol=1e-5)
-  with pytest.raises(ValueError, match="noop_ends_trial.*horizon='trial'"):
-    S.SearchConfig(noop_ends_trial=True)
-  with pytest.raises(ValueError, match="noop_action"):
-    _search(_mdp(), jax.random.key(1), root, toy.toy_model(3, systematic=True), config, 4)

@@ -123,10 +123,6 @@ def model_planner(adapter: ModelAdapter, search_config: SearchConfig, num_expans
   if reuse_subtree and (adapter.reusable is None or adapter.template_root is None):
     raise ValueError(f"{adapter.name}: reuse_subtree=True, but this model's planner cannot "
                      "continue a tree; expected reuse_subtree=False.")
-  if reuse_subtree and search_config.noop_ends_trial:
-    raise ValueError(f"{adapter.name}: reuse_subtree and search_config.noop_ends_trial=True do "
-                     "not combine (the subtree under a played no-op was searched as stopped); "
-                     "expected noop_ends_trial=False.")
   first_trial = search_config.first_trial_budget * num_expansions
   scheduled = first_trial != num_expansions
   if reuse_subtree and scheduled:

@@ -158,8 +158,10 @@ def _read_json(path: str, what: str):
 #   8: the same night, `open_loop_weight` retired (commit 58ccfb0 holds it): likewise, a file
 #      that ran it at 0 reads as version 8, one that mixed open-loop values cannot be resumed;
 #   9: the settings of 2026-12-23 (late), with the search's `noop_ends_trial` (version 8
-#      searched below a no-op like below any action: False).
-FORMAT_VERSION = 9
+#      searched below a no-op like below any action: False);
+#  10: the same night, `noop_ends_trial` retired (commit 0c4c60f holds it): a version-9 file
+#      that ran it off reads as version 10; one that ran it on cannot be resumed.
+FORMAT_VERSION = 10
 FORMAT_KEY = formats.FORMAT_KEY
 
 # Version 1 -> 2: what a search ran with before each of these `SearchConfig` fields existed
@@ -219,14 +221,16 @@ _upgrade_from_v7 = _retire("open_loop_weight", 0.0, "58ccfb0")
 
 
 def _upgrade_from_v8(saved: dict) -> dict:
-  if isinstance(saved.get("search"), dict):
-    saved["search"] = {"noop_ends_trial": False, **saved["search"]}
-  return saved
+  return saved  # Version 9 only added `noop_ends_trial`, which version 10 drops again.
+
+
+_upgrade_from_v9 = _retire("noop_ends_trial", False, "0c4c60f")
 
 
 # Version v -> the step that makes it v + 1.
 _UPGRADES = {1: _upgrade_from_v1, 2: _upgrade_from_v2, 3: _upgrade_from_v3, 4: _upgrade_from_v4,
-             5: _upgrade_from_v5, 6: _upgrade_from_v6, 7: _upgrade_from_v7, 8: _upgrade_from_v8}
+             5: _upgrade_from_v5, 6: _upgrade_from_v6, 7: _upgrade_from_v7, 8: _upgrade_from_v8,
+             9: _upgrade_from_v9}
 
 
 def upgrade_settings(saved: dict, path: str = SETTINGS_FILE) -> dict:

@@ -83,12 +83,6 @@ class SearchConfig:
       the Bellman backup runs exactly where the model is certain, so its leaf
       values are exact, not one noisy draw. 0: off. Roots without a support
       (the learned model without particles) are never certain.
-    noop_ends_trial: with `horizon="trial"`, a no-op (`SearchModel.noop_action`) ends the
-      lookahead: its children are terminal, worth 0. Inside a trial a no-op only spends a
-      step, so every policy has an equal one (undiscounted) that plays its no-ops last; the
-      search then loses nothing by reading a no-op as "stop", and a leaf value that prices
-      the rest of the trial as if the chemistry were known (`leaf_value="revealed"`) can no
-      longer make waiting look as good as the best experiment.
   """
   num_samples: int = 3
   discount: float = 0.99
@@ -111,7 +105,6 @@ class SearchConfig:
   played_action: str = "visits"
   first_trial_budget: int = 1
   max_backup_support: int = 0
-  noop_ends_trial: bool = False
 
   BACKUPS = ("mean", "max")
   PLAYED_ACTIONS = ("visits", "value")
@@ -160,9 +153,6 @@ class SearchConfig:
                                             and self.root_selection == "uct"),
            "max_backup_support", "0 unless backup='mean', played_action='visits' and "
            "root_selection='uct' (it switches those searches to the max backup and the best Q)")
-    _check(isinstance(self.noop_ends_trial, bool), "noop_ends_trial", "a bool")
-    _check(not self.noop_ends_trial or self.horizon == "trial", "noop_ends_trial",
-           "False unless horizon='trial' (a no-op then ends the lookahead of the trial)")
 
   @property
   def path_length(self) -> int:

@@ -179,8 +179,6 @@ class SearchModel(NamedTuple):
       legal (Algorithm 1 as printed).
     observation: optional `ObservationFn`, needed by subtree reuse.
     heuristic_value: optional `HeuristicValueFn`, needed by `SearchConfig.leaf_value="cash_in"`.
-    noop_action: optional static index of the action that changes nothing but the step, needed
-      by `SearchConfig.noop_ends_trial`.
   """
   num_actions: int
   expand: ExpandFn
@@ -188,7 +186,6 @@ class SearchModel(NamedTuple):
   legal_actions: LegalActionsFn | None = None
   observation: ObservationFn | None = None
   heuristic_value: HeuristicValueFn | None = None
-  noop_action: int | None = None
 
 
 def no_chance_payload(params: Any, root_context: Any) -> Payload:

@@ -220,9 +220,6 @@ def _write_expansion(tree: Tree, index: chex.Array, path: _Path,
     terminal = jnp.zeros((num_samples,), bool)
   else:
     terminal = jnp.asarray(out.terminal, bool)
-  if config.noop_ends_trial:
-    # A no-op only spends a step, so any plan can put its no-ops last: the no-op stops.
-    terminal = terminal | (path.action == model.noop_action)
   leaf = values_lib.leaf_values(tree.root_step, path.depth, out.child_payloads, terminal,
                                 model, config, out.values)
   first_return = mean_reward + config.discount * (
@@ -530,12 +527,6 @@ def search(params: Any, key: chex.PRNGKey, root: protocol.Root,
           f"search: a root leaf has shape {jnp.shape(leaf)}; expected a leading "
           f"batch axis of size {batch_size} (from root.step).")
   keys = _batch_keys(key, batch_size)
-  if config.noop_ends_trial and model.noop_action is None:
-    raise ValueError("search: config.noop_ends_trial needs a SearchModel with a `noop_action`; "
-                     "this model has none.")
-  if tree is not None and config.noop_ends_trial:
-    raise ValueError("search: a continued tree (subtree reuse) would keep the stopped subtree "
-                     "under a played no-op; expected noop_ends_trial=False with reuse.")
   if tree is not None and config.root_selection == "gumbel":
     raise ValueError("search: a continued tree (subtree reuse) and the Gumbel root do not "
                      "combine (the halving schedule assumes a fresh root).")

@@ -74,5 +74,4 @@ def search_model(expand: protocol.ExpandFn, init_chance_payload: protocol.InitCh
   return protocol.SearchModel(num_actions=num_actions, expand=expand,
                               init_chance_payload=init_chance_payload,
                               legal_actions=legal_actions if distinct_only else None,
-                              observation=observation, heuristic_value=heuristic_value,
-                              noop_action=num_actions - C.NUM_ACTIONS)
+                              observation=observation, heuristic_value=heuristic_value)
