@@ -265,7 +265,7 @@ def test_older_settings_resume_with_the_value_they_ran_with(tmp_path, version, f
 
 # (the version that last held a retired switch, the switch, its value when off, a value on)
 _RETIRED = [(6, "pool_merged_values", False, True), (7, "open_loop_weight", 0.0, 0.5),
-            (9, "noop_ends_trial", False, True)]
+            (9, "noop_ends_trial", False, True), (8, "leaf_value", "zero", "guess")]
 
 
 @pytest.mark.parametrize("version,field,off,on", _RETIRED, ids=[r[1] for r in _RETIRED])

@@ -377,39 +377,9 @@ def test_bayes_model_revealed_values_equal_the_oracles_when_the_chemistry_is_kno
   oracle_expand = _fast(jax.vmap(
       lambda a: M.true_chemistry_model(PARAMS, True, 0.99).expand((), jax.random.key(2), (),
                                                            node(state), a, 2)))
-  guess_expand = _fast(jax.vmap(
-      lambda a: B.bayes_model(PARAMS, True, 0.99, True).expand(
-          bp, jax.random.key(2), root.context, node(root.payload), a, 2)))
   actions = jnp.arange(C.NUM_ACTIONS)
-  got, want, guessed = bayes_expand(actions), oracle_expand(actions), guess_expand(actions)
+  got, want = bayes_expand(actions), oracle_expand(actions)
   np.testing.assert_array_equal(got.rewards, want.rewards)
   np.testing.assert_allclose(got.values, want.values, rtol=1e-6)
   np.testing.assert_array_equal(got.child_payloads.obs, want.merge_keys)
   assert np.asarray(want.values).max() > 0
-  # With one chemistry left the guess is the truth: its plan is the optimum's.
-  np.testing.assert_allclose(guessed.values, want.values, rtol=1e-5)
-
-
-@pytest.mark.slow
-def test_guessed_values_pay_for_a_wrong_guess():
-  """Early in an episode (a broad posterior), for every action and the same K = 6 samples: a
-  child's guessed value is at most its revealed value (a feasible way to play, told the
-  chemistry only once the guess fails, against being told it now), below it for some children,
-  and equal where the guess is right (the children of a posterior that holds one chemistry
-  are covered above)."""
-  mask, root = _root_at(1, 2)
-  assert mask.sum() > 100
-  bp = _bp()
-  node = S.NodeView(payload=root.payload, step=root.step, depth=jnp.int32(0), ancestor_chance=(),
-                    ancestor_mask=jnp.zeros((1,), bool))
-  expand = lambda guess: _fast(jax.vmap(
-      lambda a: B.bayes_model(PARAMS, True, 0.99, guess).expand(
-          bp, jax.random.key(3), root.context, node, a, 6)))
-  actions = jnp.arange(C.NUM_ACTIONS)
-  revealed, guessed = expand(False)(actions), expand(True)(actions)
-  np.testing.assert_array_equal(revealed.child_payloads.obs, guessed.child_payloads.obs)
-  r, g = np.asarray(revealed.values), np.asarray(guessed.values)
-  assert (g <= r + 1e-4).all(), (g - r).max()
-  assert (g < r - 1).mean() > 0.1 and np.isclose(g, r, atol=1e-4).mean() > 0.1
-  with pytest.raises(ValueError, match="value_discount"):
-    B.bayes_model(PARAMS, True, None, True)

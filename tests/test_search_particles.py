@@ -188,7 +188,3 @@ def test_particle_switches_refuse_what_they_cannot_price():
   with pytest.raises(ValueError, match="max_backup_support=1 reads the root's support"):
     adapters.learned_planner(NET, certain, 2)
   adapters.learned_planner(NET, certain, 2, belief_particles=64)
-  # A guess is a second draw of the exact posterior, which the learned model does not hold.
-  with pytest.raises(ValueError, match="leaf_value='guess' plays a second draw"):
-    adapters.learned_planner(NET, S.SearchConfig(max_depth=2, leaf_value="guess"), 2,
-                             belief_particles=64)

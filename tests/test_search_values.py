@@ -83,12 +83,10 @@ def test_cash_in_leaf_value_needs_a_model_with_a_heuristic_value():
     S.SearchConfig(leaf_value="rollout")
 
 
-@pytest.mark.parametrize("kind", ["revealed", "guess"])
-def test_revealed_leaf_values_are_the_models_values_inside_the_horizon(kind):
-  """leaf_value="revealed" (or "guess", whose values the Bayes model computes otherwise): a
-  child's leaf value is the model's `Expansion.values` entry, 0 at the horizon, at the depth
-  limit and when terminal; a model without values is refused."""
-  config = S.SearchConfig(leaf_value=kind, horizon="trial", max_depth=4)
+def test_revealed_leaf_values_are_the_models_values_inside_the_horizon():
+  """leaf_value="revealed": a child's leaf value is the model's `Expansion.values` entry, 0 at
+  the horizon, at the depth limit and when terminal; a model without values is refused."""
+  config = S.SearchConfig(leaf_value="revealed", horizon="trial", max_depth=4)
   assert values.model_value_discount(config) == config.discount
   assert values.model_value_discount(S.SearchConfig(leaf_value="cash_in")) is None
   model = M.true_chemistry_model(PARAMS, True)
@@ -98,5 +96,5 @@ def test_revealed_leaf_values_are_the_models_values_inside_the_horizon(kind):
   np.testing.assert_array_equal(leaf(4, 2, [False, True, False]), [3.0, 0.0, 7.0])
   np.testing.assert_array_equal(leaf(17, 2, [False] * 3), [0.0] * 3)   # Step 20: the horizon.
   np.testing.assert_array_equal(leaf(0, 3, [False] * 3), [0.0] * 3)    # Depth 4 = max_depth.
-  with pytest.raises(ValueError, match=kind):
+  with pytest.raises(ValueError, match="revealed"):
     leaf(4, 2, [False] * 3, None)

@@ -87,10 +87,6 @@ def _learned_leaf_values(net: WorldModel, search_config: SearchConfig) -> str | 
 def learned_adapter(net: WorldModel, search_config: SearchConfig, distinct_only: bool = True,
                     root_buckets: int = 4, belief_particles: int = 0) -> ModelAdapter:
   """The learned world model `net` as a `ModelAdapter` (see `learned_planner`)."""
-  if search_config.leaf_value == "guess":
-    raise ValueError("learned_planner: search_config.leaf_value='guess' plays a second draw of "
-                     "the exact posterior (the Bayes model's); expected 'zero', 'cash_in', "
-                     "'revealed' or 'learned'.")
   leaf_values = _learned_leaf_values(net, search_config)
   if belief_particles and leaf_values != "revealed":
     raise ValueError(f"learned_planner: belief_particles={belief_particles} draws the chemistries "
@@ -209,8 +205,7 @@ def bayes_adapter(env_params: EnvParams, search_config: SearchConfig,
                   capacity: int = bayes_lib.DEFAULT_CAPACITY) -> ModelAdapter:
   """The exact Bayesian model as a `ModelAdapter` (see `bayes_planner`)."""
   model = bayes_lib.bayes_model(env_params, distinct_only,
-                                values_lib.model_value_discount(search_config),
-                                search_config.leaf_value == "guess")
+                                values_lib.model_value_discount(search_config))
 
   def root_of(params, key, posterior, obs, t):
     return bayes_lib.bayes_root(params, key, posterior[None], obs[None], jnp.reshape(t, (1,)),

@@ -160,7 +160,9 @@ def _read_json(path: str, what: str):
 #   9: the settings of 2026-12-23 (late), with the search's `noop_ends_trial` (version 8
 #      searched below a no-op like below any action: False);
 #  10: the same night, `noop_ends_trial` retired (commit 0c4c60f holds it): a version-9 file
-#      that ran it off reads as version 10; one that ran it on cannot be resumed.
+#      that ran it off reads as version 10; one that ran it on cannot be resumed; and the leaf
+#      value "guess" retired (commit 73d8bad holds it): a file of any version that ran it
+#      cannot be resumed.
 FORMAT_VERSION = 10
 FORMAT_KEY = formats.FORMAT_KEY
 
@@ -224,7 +226,20 @@ def _upgrade_from_v8(saved: dict) -> dict:
   return saved  # Version 9 only added `noop_ends_trial`, which version 10 drops again.
 
 
-_upgrade_from_v9 = _retire("noop_ends_trial", False, "0c4c60f")
+def _retire_value(field: str, value, commit: str):
+  """The upgrade step that refuses a file whose search ran a since-retired `value` of `field`."""
+  def step(saved: dict) -> dict:
+    if isinstance(saved.get("search"), dict) and saved["search"].get(field) == value:
+      raise ValueError(f"the sweep ran with search.{field}={value!r}, a switch retired on "
+                       f"2026-12-23 (commit {commit} holds it); it cannot be resumed by this "
+                       "code")
+    return saved
+  return step
+
+
+def _upgrade_from_v9(saved: dict) -> dict:
+  saved = _retire("noop_ends_trial", False, "0c4c60f")(saved)
+  return _retire_value("leaf_value", "guess", "73d8bad")(saved)
 
 
 # Version v -> the step that makes it v + 1.

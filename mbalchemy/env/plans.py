@@ -14,11 +14,6 @@ for the cashing, which reads what the stones show). Under the plan's own chemist
 optimum (`optimum.trial_value` when the plan fits and beats cashing now). Averaged over two
 independent draws of a posterior it is a value that pays for not knowing, where
 `optimum.trial_value` under one draw is the value of being told the chemistry.
-
-`guess_return` is the closed-loop step between the two: a plan made for a guessed chemistry is
-played while the guess predicts every observation; at the first step it does not, the rest of
-the trial is the truth's optimum (the chemistry is then taken as told). It pays for the steps
-and potions that one wrong guess spends before the world contradicts it, and no more.
 """
 
 from __future__ import annotations
@@ -78,27 +73,6 @@ def plan_actions(chemistry, stones, potions, env_params: EnvParams, stone_exists
   return jnp.where(plan < 0, noop, plan).astype(jnp.int32), alloc
 
 
-def best_actions(state, discount: float, env_params: EnvParams,
-                 options: int | None = optimum.SEARCH_OPTIONS) -> chex.Array:
-  """int32[20]: the actions of what `optimum.trial_value(state, discount, options)` prices, under
-  the state's own chemistry: the optimal allocation's plan (`plan_actions`) when it fits in
-  the steps left and beats cashing now, else the present positive stones cashed now, best
-  first; padded with no-ops."""
-  actions, alloc = plan_actions(state.chemistry, state.stones, state.potions, env_params,
-                                state.stone_exists, state.potion_exists, options)
-  left = optimum.steps_left(state.t)
-  dips = jnp.sum(jnp.asarray(optimum.PATH_TYPES)[state.stones, alloc.paths] >= 0)
-  planned = optimum.cash_in_return(alloc.final_value, dips, left, discount)
-  fits = dips + jnp.sum(alloc.final_value > 0) <= left
-  rewards = optimum.present_stone_rewards(state)
-  now = optimum.cash_in_return(rewards, 0, left, discount)
-  order = jnp.argsort(-rewards, stable=True)
-  noop = int(env_params.end_trial_action)
-  cash = jnp.where(rewards[order] > 0, stone_action(order, -1, env_params), noop)
-  cash = jnp.concatenate([cash, jnp.full(C.STEPS_PER_TRIAL - C.NUM_STONES, noop)])
-  return jnp.where(fits & (planned >= now), actions, cash).astype(jnp.int32)
-
-
 def is_dip(actions, env_params: EnvParams) -> chex.Array:
   """bool[...]: the actions that put a stone into a potion (not the cauldron, not a no-op)."""
   a = jnp.asarray(actions) - int(env_params.end_trial_action) - 1
@@ -128,38 +102,3 @@ def plan_return(actions, state, discount: float, env_params: EnvParams) -> chex.
   final = jax.lax.fori_loop(0, C.STEPS_PER_TRIAL, body, state)
   rewards = optimum.present_stone_rewards(final)
   return optimum.cash_in_return(rewards, n, left, discount).astype(jnp.float32)
-
-
-def guess_return(actions, truth, guess, discount: float, env_params: EnvParams,
-                 options: int | None = optimum.SEARCH_OPTIONS) -> chex.Array:
-  """float32 []: the return of playing `actions` (a plan made under `guess`) in `truth` until the
-  two first disagree on an observation, then `optimum.trial_value` of the truth from there.
-
-  Args:
-    actions: int32[20], e.g. `best_actions(guess, ...)`.
-    truth: the `EnvState` played in; guess: an `EnvState` that shows the same observation (the
-      same perceived items under another hypothesis, e.g. `search.models.posterior.state_under`).
-    discount: gamma, from the states' step.
-    env_params: `EnvParams`.
-    options: `optimum.allocate`'s options for the value after the surprise (None: exact).
-  """
-  chex.assert_shape(actions, (C.STEPS_PER_TRIAL,))
-  left = optimum.steps_left(truth.t)
-
-  def body(k, carry):
-    world, belief, ret, live, at, after = carry
-    obs, world_next, reward, _, _ = env_step(None, world, actions[k], env_params)
-    predicted, belief_next, _, _, _ = env_step(None, belief, actions[k], env_params)
-    play = live & (k < left)
-    # The step into the next trial shows its fresh items, which the two states draw apart.
-    surprised = play & (k + 1 < left) & jnp.any(obs != predicted)
-    ret = ret + jnp.where(play, discount ** k.astype(jnp.float32) * reward, 0.0)
-    pick = lambda new, old, take: jax.tree.map(lambda n, o: jnp.where(take, n, o), new, old)
-    return (pick(world_next, world, play), pick(belief_next, belief, play), ret,
-            play & ~surprised, jnp.where(surprised, k + 1, at), pick(world_next, after, surprised))
-
-  init = (truth, guess, jnp.float32(0), jnp.bool_(True), jnp.int32(-1), truth)
-  _, _, ret, _, at, after = jax.lax.fori_loop(0, C.STEPS_PER_TRIAL, body, init)
-  rest = discount ** jnp.maximum(at, 0).astype(jnp.float32) * optimum.trial_value(
-      after, discount, options)
-  return (ret + jnp.where(at >= 0, rest, 0.0)).astype(jnp.float32)

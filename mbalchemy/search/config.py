@@ -47,10 +47,7 @@ class SearchConfig:
       true-chemistry and Bayes models built with `value_discount`; the learned model
       draws the chemistry from its belief head) or "learned" (the
       learned model's value head: its estimate of the posterior mean of the
-      revealed value, `learned_model(values=True)`) or "guess" (Bayes model:
-      the optimal plan of a second posterior draw played under the sample's
-      chemistry until it mispredicts, that chemistry's optimum after it,
-      `env.plans.guess_return`; with the true chemistry it is "revealed").
+      revealed value, `learned_model(values=True)`).
       A leaf at or beyond the horizon is worth 0 either way.
     root_selection: "uct" (Algorithm 1: the selection score at the root too)
       or "gumbel" (Gumbel-top-k and sequential halving over the root actions,
@@ -110,7 +107,7 @@ class SearchConfig:
   PLAYED_ACTIONS = ("visits", "value")
   ROOT_SELECTIONS = ("uct", "gumbel")
   HORIZONS = ("episode", "trial")
-  LEAF_VALUES = ("zero", "cash_in", "revealed", "learned", "guess")
+  LEAF_VALUES = ("zero", "cash_in", "revealed", "learned")
 
   def __post_init__(self):
     def _check(ok, name, expected):

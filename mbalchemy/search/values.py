@@ -12,11 +12,7 @@ with the true-chemistry model; one posterior draw of it with the Bayes model (it
 value of perfect information, QMDP-like: it over-rates a leaf that still has to find the
 chemistry out, and the tree above the leaf is what pays for that). "learned" is the learned
 model's value head, trained on the same revealed values of uniform-random episodes: an
-estimate of that posterior mean from the history. "guess" (the Bayes model) is the closed-loop
-price of one wrong guess: a second posterior draw's optimal plan played under the sample's
-chemistry until the first observation it mispredicts, the revealed optimum after that
-(`mbalchemy.env.plans.guess_return`); the true-chemistry model, which has nothing to guess,
-gives its revealed values.
+estimate of that posterior mean from the history.
 """
 
 from __future__ import annotations
@@ -28,7 +24,7 @@ import jax.numpy as jnp
 def model_value_discount(config) -> float | None:
   """The discount a model must price its samples at (an adapter's `value_discount=`), or None
   when `config.leaf_value` does not use the model's values."""
-  return config.discount if config.leaf_value in ("revealed", "guess") else None
+  return config.discount if config.leaf_value == "revealed" else None
 
 
 def leaf_values(root_step, depth, child_payloads, terminal, model, config, model_values=None):
@@ -47,7 +43,7 @@ def leaf_values(root_step, depth, child_payloads, terminal, model, config, model
   step = root_step + depth + 1
   beyond = ((step >= config.horizon_end(root_step)) | (depth + 1 >= config.path_length)
             | terminal)
-  if config.leaf_value in ("revealed", "learned", "guess"):
+  if config.leaf_value in ("revealed", "learned"):
     if model_values is None:
       raise ValueError(f"SearchConfig.leaf_value={config.leaf_value!r} needs a model whose "
                        "expansions give `values` (true_chemistry_model / bayes_model built "

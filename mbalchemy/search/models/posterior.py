@@ -37,7 +37,7 @@ import jax.numpy as jnp
 
 from mbalchemy import env as aenv
 from mbalchemy.env import constants as C
-from mbalchemy.env import optimum, plans
+from mbalchemy.env import optimum
 from mbalchemy.env.alchemy import split_observation
 from mbalchemy.model import bayes
 from mbalchemy.search import protocol
@@ -180,21 +180,9 @@ def draw_particles(context: Particles, mask: chex.Array, key: chex.PRNGKey,
   return jnp.minimum(jnp.searchsorted(cdf, u, side="right"), cdf.shape[0] - 1)
 
 
-def guessed_value(params: BayesParams, context: Particles, mask: chex.Array, key: chex.PRNGKey,
-                  obs: chex.Array, truth: aenv.EnvState, discount: float,
-                  env_params: aenv.EnvParams) -> chex.Array:
-  """float32 []: `env.plans.guess_return` of a guess drawn from the posterior `mask` (packed),
-  its optimal plan played in `truth` (a state showing `obs`)."""
-  k_draw, k_items = jax.random.split(key)
-  g = draw_particles(context, mask, k_draw)
-  guess = state_under(params, context.index[g], k_items, obs, truth.t)
-  actions = plans.best_actions(guess, discount, env_params)
-  return plans.guess_return(actions, truth, guess, discount, env_params)
-
-
 @functools.lru_cache(maxsize=None)
 def bayes_model(env_params: aenv.EnvParams, distinct_only: bool = True,
-                value_discount: float | None = None, guess: bool = False) -> protocol.SearchModel:
+                value_discount: float | None = None) -> protocol.SearchModel:
   """A `SearchModel` that samples the exact posterior predictive (particles as above).
 
   Cached: equal arguments give the same object, so jitted searches are reused. Pass
@@ -207,14 +195,7 @@ def bayes_model(env_params: aenv.EnvParams, distinct_only: bool = True,
       the rest of its trial (`mbalchemy.env.optimum.trial_value`, at this discount) under the
       particle that produced it, a one-draw estimate of the value of perfect information,
       for `SearchConfig.leaf_value="revealed"`.
-    guess: with `value_discount`, price each child instead by `env.plans.guess_return`: a
-      second particle drawn from the child's posterior is the guess, its optimal plan is played
-      under the sampled particle until it mispredicts, the sampled particle's optimum after
-      that (`SearchConfig.leaf_value="guess"`): the price of one wrong guess.
   """
-  if guess and value_discount is None:
-    raise ValueError("bayes_model(guess=True) prices leaves at a discount; expected "
-                     "value_discount= too.")
   def expand(params: BayesParams, key, context: Particles, node: protocol.NodeView, action,
              num_samples: int) -> protocol.Expansion:
     obs = node.payload.obs
@@ -229,9 +210,6 @@ def bayes_model(env_params: aenv.EnvParams, distinct_only: bool = True,
       mask = node.payload.mask & pack_mask(ok)
       if value_discount is None:
         value = jnp.float32(0)
-      elif guess:
-        value = guessed_value(params, context, mask, jax.random.fold_in(k, 1), next_obs, next_state,
-                              value_discount, env_params)
       else:
         value = optimum.trial_value(next_state, value_discount)
       return next_obs, reward, done, mask, value
