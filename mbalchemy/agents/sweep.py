@@ -204,6 +204,11 @@ def _upgrade_from_v5(saved: dict) -> dict:
   return saved  # Version 6 only added `pool_merged_values`, which version 7 drops again.
 
 
+def _refuse_retired(field: str, value, commit: str):
+  raise ValueError(f"the sweep ran with search.{field}={value!r}, a switch retired on "
+                   f"2026-12-23 (commit {commit} holds it); it cannot be resumed by this code")
+
+
 def _retire(field: str, off, commit: str):
   """The upgrade step that drops a retired search switch: a file that ran it `off` reads as the
   next version; one that ran it otherwise is refused, naming the switch and its commit."""
@@ -211,9 +216,7 @@ def _retire(field: str, off, commit: str):
     if isinstance(saved.get("search"), dict) and field in saved["search"]:
       value = saved["search"].pop(field)
       if value != off:
-        raise ValueError(f"the sweep ran with search.{field}={value!r}, a switch retired on "
-                         f"2026-12-23 (commit {commit} holds it); it cannot be resumed by this "
-                         "code")
+        _refuse_retired(field, value, commit)
     return saved
   return step
 
@@ -230,9 +233,7 @@ def _retire_value(field: str, value, commit: str):
   """The upgrade step that refuses a file whose search ran a since-retired `value` of `field`."""
   def step(saved: dict) -> dict:
     if isinstance(saved.get("search"), dict) and saved["search"].get(field) == value:
-      raise ValueError(f"the sweep ran with search.{field}={value!r}, a switch retired on "
-                       f"2026-12-23 (commit {commit} holds it); it cannot be resumed by this "
-                       "code")
+      _refuse_retired(field, value, commit)
     return saved
   return step
 
