@@ -19,6 +19,7 @@ import numpy as np
 import cli  # one-line errors for bad input (experiments/cli.py)
 from mbalchemy import data
 from mbalchemy import model as wm
+from mbalchemy.env import constants as C
 from mbalchemy.model import inference
 from mbalchemy.model import memory as M
 from mbalchemy.model.world_model import WorldModel
@@ -42,9 +43,9 @@ def main(argv):
     steps = [int(t) for t in _STEPS.value]
   except ValueError as e:
     raise app.UsageError(f"--steps={_STEPS.value}: expected integers ({e})") from e
-  if not all(0 <= t < 200 for t in steps) or _EPISODES.value < 1:
+  if not all(0 <= t < C.EPISODE_LENGTH for t in steps) or _EPISODES.value < 1:
     raise app.UsageError(f"--steps={_STEPS.value} --episodes={_EPISODES.value}: expected steps "
-                         "in 0..199 and at least one episode")
+                         f"in 0..{C.EPISODE_LENGTH - 1} and at least one episode")
   net, params, _ = loop.restore_params(_CHECKPOINT.value)
   try:
     learned.check_particle_head(net)
@@ -52,8 +53,8 @@ def main(argv):
     raise app.UsageError(str(e)) from e
   batch = data.validation_batch(data.DatasetSpec(), 0, _EPISODES.value)
   obs = jnp.asarray(inference.as_obs_ids(batch.obs), jnp.int32)
-  table = M.sequence_memory(jax.nn.one_hot(obs[:, :200], wm.MAX_VOCAB),
-                            jnp.asarray(batch.actions)[:, :200])
+  table = M.sequence_memory(jax.nn.one_hot(obs[:, :C.EPISODE_LENGTH], wm.MAX_VOCAB),
+                            jnp.asarray(batch.actions)[:, :C.EPISODE_LENGTH])
   count = jax.jit(jax.vmap(lambda lg, k: P.distinct_count(
       P.draw(lg, k, _PARTICLES.value, net.config.belief_frame))))
   print(f"| step | distinct of {_PARTICLES.value}: median | min | max | roots with one |")
