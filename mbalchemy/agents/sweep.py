@@ -162,8 +162,10 @@ def _read_json(path: str, what: str):
 #  10: the same night, `noop_ends_trial` retired (commit 0c4c60f holds it): a version-9 file
 #      that ran it off reads as version 10; one that ran it on cannot be resumed; and the leaf
 #      value "guess" retired (commit 73d8bad holds it): a file of any version that ran it
-#      cannot be resumed.
-FORMAT_VERSION = 10
+#      cannot be resumed;
+#  11: the settings of 2026-12-24, with the search's `leaf_draws` (version 10 priced a revealed
+#      leaf by the producing particle alone: 1).
+FORMAT_VERSION = 11
 FORMAT_KEY = formats.FORMAT_KEY
 
 # Version 1 -> 2: what a search ran with before each of these `SearchConfig` fields existed
@@ -243,10 +245,16 @@ def _upgrade_from_v9(saved: dict) -> dict:
   return _retire_value("leaf_value", "guess", "73d8bad")(saved)
 
 
+def _upgrade_from_v10(saved: dict) -> dict:
+  if isinstance(saved.get("search"), dict):
+    saved["search"] = {"leaf_draws": 1, **saved["search"]}
+  return saved
+
+
 # Version v -> the step that makes it v + 1.
 _UPGRADES = {1: _upgrade_from_v1, 2: _upgrade_from_v2, 3: _upgrade_from_v3, 4: _upgrade_from_v4,
              5: _upgrade_from_v5, 6: _upgrade_from_v6, 7: _upgrade_from_v7, 8: _upgrade_from_v8,
-             9: _upgrade_from_v9}
+             9: _upgrade_from_v9, 10: _upgrade_from_v10}
 
 
 def upgrade_settings(saved: dict, path: str = SETTINGS_FILE) -> dict:

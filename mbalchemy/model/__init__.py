@@ -43,21 +43,23 @@ from mbalchemy.model.encoding import (
     encode_reward_checked,
     obs_ids_valid,
 )
-from mbalchemy.model.inference import (
+from mbalchemy.model.cache import (
     Cache,
     KVCache,
     RNNCache,
-    SequenceNLL,
     append,
-    apply,
     cache_context,
-    encode,
     head_context,
     init_cache,
+    prefill,
+)
+from mbalchemy.model.inference import (
+    SequenceNLL,
+    apply,
+    encode,
     init_params,
     log_prob,
     nll_from_logits,
-    prefill,
     sample_next,
     sequence_nll,
     sequence_nll_and_values,

@@ -38,6 +38,7 @@ import numpy as np
 
 from mbalchemy import prng
 from mbalchemy.search import action_selection
+from mbalchemy.search import backup as backup_lib
 from mbalchemy.search import config as config_lib
 from mbalchemy.search import gumbel as gumbel_lib
 from mbalchemy.search import protocol
@@ -65,30 +66,8 @@ class SearchOutput(NamedTuple):
   tree: Tree  # [B, ...]
 
 
-class _Path(NamedTuple):
-  """Carry of the selection descent (small: O(D))."""
-  node: chex.Array  # [] int32, current decision node
-  depth: chex.Array  # [] int32, its depth
-  action: chex.Array  # [] int32, a* chosen at `node`
-  chance: chex.Array  # [D] int32, chance node taken at each depth
-  decision: chex.Array  # [D] int32, decision node reached below it
-  reward: chex.Array  # [D] float32, reward of the decision node reached below
-  terminal: chex.Array  # [] bool, `node` is terminal
-  done: chex.Array  # [] bool
-
-
-class _Update(NamedTuple):
-  """A backup's new statistics along one path (O(D)); out-of-range targets are dropped."""
-  chance: chex.Array  # [D] int32, chance nodes to write
-  visits: chex.Array  # [D] int32, their new visit counts
-  value: chex.Array  # [D] float32, their new Q
-  valid: chex.Array  # [D] bool, entries that are real chance nodes
-  decision: chex.Array | None = None  # [D] int32, decision nodes whose V changes (max backup)
-  decision_value: chex.Array | None = None  # [D] float32, their new V
-
-
 def _select(seed: chex.Array, tree: Tree, config: config_lib.SearchConfig,
-            root_action: chex.Array | None = None) -> _Path:
+            root_action: chex.Array | None = None) -> backup_lib.Path:
   """Descends from the root to a leaf (unexpanded action) or a terminal node.
 
   `seed` (uint32 [2]) feeds `hash_bits`: A tie-break words and one child
@@ -101,10 +80,10 @@ def _select(seed: chex.Array, tree: Tree, config: config_lib.SearchConfig,
   levels = jnp.arange(path_len)
   action_ids = jnp.arange(num_actions + 1)
 
-  def cond(p: _Path):
+  def cond(p: backup_lib.Path):
     return ~p.done
 
-  def body(p: _Path) -> _Path:
+  def body(p: backup_lib.Path) -> backup_lib.Path:
     terminal = ((tree.root_step + p.depth >= config.horizon_end(tree.root_step))
                 | (p.depth >= path_len) | tree.decision_terminal[p.node])
     bits = prng.hash_bits(seed, (num_actions + 1) * p.depth + action_ids)
@@ -126,7 +105,7 @@ def _select(seed: chex.Array, tree: Tree, config: config_lib.SearchConfig,
     child = 1 + safe_chance * num_samples + slot
     descend = expanded & ~terminal
     write = descend & (levels == p.depth)  # One-hot: no scatter in the loop.
-    return _Path(
+    return backup_lib.Path(
         node=jnp.where(descend, child, p.node),
         depth=jnp.where(descend, p.depth + 1, p.depth),
         action=action,
@@ -137,7 +116,7 @@ def _select(seed: chex.Array, tree: Tree, config: config_lib.SearchConfig,
         done=~descend,
     )
 
-  init = _Path(
+  init = backup_lib.Path(
       node=jnp.int32(Tree.ROOT_INDEX), depth=jnp.int32(0), action=jnp.int32(0),
       chance=jnp.full((path_len,), Tree.NO_PARENT, jnp.int32),
       decision=jnp.full((path_len,), Tree.ROOT_INDEX, jnp.int32),
@@ -146,7 +125,7 @@ def _select(seed: chex.Array, tree: Tree, config: config_lib.SearchConfig,
   return jax.lax.while_loop(cond, body, init)
 
 
-def _node_view(tree: Tree, path: _Path, config: config_lib.SearchConfig
+def _node_view(tree: Tree, path: backup_lib.Path, config: config_lib.SearchConfig
                ) -> protocol.NodeView:
   """Gathers what the model sees of the leaf: payload and ancestors' payloads."""
   mask = jnp.arange(config.path_length) < path.depth
@@ -203,7 +182,7 @@ def _legal(model: protocol.SearchModel, payload: Any) -> chex.Array | None:
   return legal | ~jnp.any(legal)  # Nothing legal: everything is.
 
 
-def _write_expansion(tree: Tree, index: chex.Array, path: _Path,
+def _write_expansion(tree: Tree, index: chex.Array, path: backup_lib.Path,
                      out: protocol.Expansion, model: protocol.SearchModel,
                      config: config_lib.SearchConfig) -> tuple[Tree, chex.Array]:
   """Stores chance node `index` and its K children; returns (tree, G), G the new chance
@@ -258,134 +237,6 @@ def _write_expansion(tree: Tree, index: chex.Array, path: _Path,
   return tree, first_return
 
 
-def _backup(tree: Tree, index: chex.Array, path: _Path, first_return: chex.Array,
-            config: config_lib.SearchConfig) -> _Update:
-  """Algorithm 1's backup along the path, as one O(D) scatter.
-
-  Level j < L (L = path.depth) is the chance node path.chance[j] and gets
-  G_j = reward(decision node at depth j+1) + gamma * G_{j+1}; level L is the new
-  chance node with G_L = its first return (the mean reward r, plus gamma times the
-  mean leaf value of its children with `SearchConfig.leaf_value`), or, at a terminal
-  leaf, no update and G_L = 0.
-  """
-  path_len = config.path_length
-  levels = jnp.arange(path_len)
-  live = ~path.terminal
-  chance = jnp.where(levels == path.depth, jnp.where(live, index, Tree.NO_PARENT),
-                     path.chance)
-  chance = jnp.where(levels <= path.depth, chance, Tree.NO_PARENT)
-  # u_j: reward of level j's transition; G_j = u_j + gamma * G_{j+1}.
-  u = jnp.where(levels < path.depth, path.reward, 0.0)
-  u = jnp.where((levels == path.depth) & live, first_return, u)
-
-  # Levels L, L-1, ..., 0 only (a while_loop over a small carry, not over D).
-  def cond(carry):
-    return carry[0] >= 0
-
-  def body(carry):
-    j, g, buf = carry
-    g = u[j] + config.discount * g
-    return j - 1, g, jnp.where(levels == j, g, buf)
-
-  init = (jnp.minimum(path.depth, path_len - 1), jnp.float32(0.0),
-          jnp.zeros((path_len,), jnp.float32))
-  _, _, returns = jax.lax.while_loop(cond, body, init)
-  valid = chance != Tree.NO_PARENT
-  safe = jnp.where(valid, chance, 0)
-  n = tree.chance_visits[safe]
-  q = tree.chance_value[safe]
-  new_q = (q * n + returns) / (n + 1)
-  target = jnp.where(valid, chance, tree.num_expansions)  # Out of range: dropped.
-  return _Update(chance=target, visits=n + 1, value=new_q, valid=valid)
-
-
-def _max_backup(tree: Tree, index: chex.Array, path: _Path, first_return: chex.Array,
-                config: config_lib.SearchConfig) -> _Update:
-  """Bellman backup along the path (`SearchConfig.backup="max"`), as one O(D) pass.
-
-  Every decision node holds V = max(its leaf value, Q of its expanded actions) and every
-  chance node Q = r + gamma * sum_k w_k V_k / sum_k w_k over its children. An expansion only
-  adds a chance node, so V and Q only grow, and going up the path: the new chance node (level
-  L) gets its first return; the decision node above it V <- max(V, Q_L); the chance node above
-  that Q_j += gamma * w (V_new - V_old) / sum(w), w the changed child's weight; and so on to
-  the root. Visits count as in Algorithm 1 (they drive the selection).
-  """
-  path_len = config.path_length
-  levels = jnp.arange(path_len)
-  live = ~path.terminal
-  depth = path.depth
-  chance = jnp.where(levels == depth, jnp.where(live, index, Tree.NO_PARENT), path.chance)
-  chance = jnp.where(levels <= depth, chance, Tree.NO_PARENT)
-
-  def node_at(j):  # The decision node at depth j of the path.
-    return jnp.where(j == 0, Tree.ROOT_INDEX, path.decision[jnp.maximum(j - 1, 0)])
-
-  def cond(carry):
-    return carry[0] >= 0
-
-  def body(carry):
-    j, dv, child, qs, vs = carry
-    c = jnp.maximum(chance[j], 0)
-    w = tree.chance_weights[c].astype(jnp.float32)
-    slot = jnp.clip(child - (1 + c * tree.num_samples), 0, tree.num_samples - 1)
-    q = jnp.where(j == depth, first_return,
-                  tree.chance_value[c] + config.discount * w[slot] * dv / jnp.maximum(w.sum(), 1))
-    node = node_at(j)
-    v_old = tree.decision_value[node]
-    v = jnp.maximum(v_old, q)
-    return j - 1, v - v_old, node, jnp.where(levels == j, q, qs), jnp.where(levels == j, v, vs)
-
-  # A terminal leaf adds nothing: the climb starts above it with no change.
-  start = jnp.where(live, depth, depth - 1)
-  init = (start, jnp.float32(0.0), node_at(depth), jnp.zeros((path_len,), jnp.float32),
-          jnp.zeros((path_len,), jnp.float32))
-  _, _, _, qs, vs = jax.lax.while_loop(cond, body, init)
-  valid = chance != Tree.NO_PARENT
-  target = jnp.where(valid, chance, tree.num_expansions)  # Out of range: dropped.
-  nodes = jax.vmap(node_at)(levels)
-  node_target = jnp.where(levels <= start, nodes, tree.decision_parent.shape[0])
-  visits = tree.chance_visits[jnp.where(valid, chance, 0)]
-  return _Update(chance=target, visits=visits + 1, value=qs, valid=valid,
-                 decision=node_target.astype(jnp.int32), decision_value=vs)
-
-
-def _apply(tree: Tree, update: _Update) -> Tree:
-  """Writes a backup's new statistics into the tree (O(D) scatters; V only if it changed)."""
-  decision_value = tree.decision_value
-  if update.decision is not None:
-    decision_value = decision_value.at[update.decision].set(update.decision_value, mode="drop")
-  return tree.replace(
-      chance_visits=tree.chance_visits.at[update.chance].set(update.visits, mode="drop"),
-      chance_value=tree.chance_value.at[update.chance].set(update.value, mode="drop"),
-      decision_value=decision_value,
-      value_min=jnp.minimum(tree.value_min,
-                            jnp.min(jnp.where(update.valid, update.value, jnp.inf))),
-      value_max=jnp.maximum(tree.value_max,
-                            jnp.max(jnp.where(update.valid, update.value, -jnp.inf))))
-
-
-def _certain(root: protocol.Root, config: config_lib.SearchConfig):
-  """bool []: the search backs up by max and plays the best Q (`max_backup_support`)."""
-  if config.max_backup_support == 0 or root.support is None:
-    return None
-  return jnp.asarray(root.support) <= config.max_backup_support
-
-
-def _backup_of(config: config_lib.SearchConfig, certain):
-  """The backup of the search: mean, max, or (per search) max where `certain`, else mean."""
-  if config.backup == "max":
-    return lambda tree, *args: _apply(tree, _max_backup(tree, *args))
-  if certain is None:
-    return lambda tree, *args: _apply(tree, _backup(tree, *args))
-
-  def either(tree, *args):  # Both O(D) climbs, one scatter: no tree-sized select.
-    mean, best = _backup(tree, *args), _max_backup(tree, *args)
-    no_nodes = jnp.full_like(best.decision, tree.decision_parent.shape[0])  # Dropped.
-    mean = mean._replace(decision=no_nodes, decision_value=best.decision_value)
-    return _apply(tree, jax.tree.map(lambda a, b: jnp.where(certain, b, a), mean, best))
-  return either
-
-
 def _search_one(params: Any, key: chex.PRNGKey, root: protocol.Root,
                 model: protocol.SearchModel, config: config_lib.SearchConfig,
                 num_expansions: int, tree: Tree | None = None):
@@ -417,8 +268,8 @@ def _search_one(params: Any, key: chex.PRNGKey, root: protocol.Root,
     return visits, action_selection.normalize_values(visits, values, tree.value_min,
                                                      tree.value_max)
 
-  certain = _certain(root, config)
-  backup = _backup_of(config, certain)
+  certain = backup_lib.certain_of(root, config)
+  backup = backup_lib.backup_of(config, certain)
 
   def body(i, tree):
     root_action = None

@@ -42,6 +42,7 @@ import jax.numpy as jnp
 from mbalchemy.env import constants
 from mbalchemy.env import optimum
 from mbalchemy.model import belief as belief_lib
+from mbalchemy.model import cache as cache_lib
 from mbalchemy.model import conditioning
 from mbalchemy.model import encoding as enc
 from mbalchemy.model import inference
@@ -183,9 +184,9 @@ def append_token(net: WorldModel, params, root: RootContext, obs, reward, action
                      length=root.length + 1)
 
 
-def root_context(cache: inference.KVCache) -> RootContext:
+def root_context(cache: cache_lib.KVCache) -> RootContext:
   """Converts a batched `KVCache` (kv `[B, L, layers, 2, H, Dh]`) to a `RootContext`."""
-  if not isinstance(cache, inference.KVCache):
+  if not isinstance(cache, cache_lib.KVCache):
     raise TypeError(f"root_context: cache is a {type(cache).__name__}; expected a KVCache "
                     "(Transformer backbone).")
   valid = jnp.arange(cache.kv.shape[1])[None, :] < cache.length[:, None]  # [B, L]
@@ -226,7 +227,7 @@ def learned_root(context, obs, reward, memory=None) -> protocol.Root:
   Returns:
     `Root(payload=Token, step=context.length, context=RootContext)`.
   """
-  if isinstance(context, inference.KVCache):
+  if isinstance(context, cache_lib.KVCache):
     if memory is None and context.memory is not None:
       memory = memory_lib.update_ids(context.memory, context.last_obs, context.last_action,
                                      inference.as_obs_ids(obs), context.length)
