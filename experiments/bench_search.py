@@ -176,7 +176,7 @@ def bench_simulator_models(name, batch, num_expansions, repeats, mesh, capacity)
     masks = jax.vmap(lambda o: M.posterior.prior_mask(params, o))(obs)
     root = M.bayes_root(params, jax.random.key(1), masks, obs, jnp.zeros((batch,), jnp.int32),
                         capacity)
-    model = M.bayes_model(env_params, True, discount, config.leaf_draws)
+    model = M.bayes_model(env_params, True, discount)
   else:
     params, root = (), M.true_chemistry_root(states)
     model = M.true_chemistry_model(env_params, True, discount)

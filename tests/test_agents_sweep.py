@@ -214,7 +214,7 @@ def test_settings_carry_their_format_version_and_version_1_is_upgraded(tmp_path)
   settings = {"seed": 0, "batch": 2, "search": dataclasses.asdict(SearchConfig())}
   sweep.check_settings(str(tmp_path / "new"), settings)
   saved = json.loads((tmp_path / "new" / sweep.SETTINGS_FILE).read_text())
-  assert saved[sweep.FORMAT_KEY] == sweep.FORMAT_VERSION == 11
+  assert saved[sweep.FORMAT_KEY] == sweep.FORMAT_VERSION == 12
   assert sweep.upgrade_settings(saved) == settings
   sweep.check_settings(str(tmp_path / "new"), settings)  # Resumes.
   lacking = dict(saved, search={k: v for k, v in saved["search"].items() if k != "backup"})
@@ -233,11 +233,11 @@ def test_settings_carry_their_format_version_and_version_1_is_upgraded(tmp_path)
   with pytest.raises(ValueError, match="other settings"):
     sweep.check_settings(str(tmp_path / "max"), dict(settings, search=dict(
         bellman, played_action="visits")))
-  (tmp_path / "v12").mkdir()
-  (tmp_path / "v12" / sweep.SETTINGS_FILE).write_text(json.dumps({**saved, sweep.FORMAT_KEY: 12}))
+  (tmp_path / "v13").mkdir()
+  (tmp_path / "v13" / sweep.SETTINGS_FILE).write_text(json.dumps({**saved, sweep.FORMAT_KEY: 13}))
   with pytest.raises(ValueError,
-                     match=r"v12/settings.json has format_version=12.*versions 1 to 11"):
-    sweep.check_settings(str(tmp_path / "v12"), settings)
+                     match=r"v13/settings.json has format_version=13.*versions 1 to 12"):
+    sweep.check_settings(str(tmp_path / "v13"), settings)
 
 
 # Version v lacked one search field: its sweeps resume with the value it ran with, and only so.
@@ -245,8 +245,6 @@ def test_settings_carry_their_format_version_and_version_1_is_upgraded(tmp_path)
 _FIELD_ADDED = [
     (2, "first_trial_budget", {}, {"first_trial_budget": 4}),  # One budget at every step.
     (4, "max_backup_support", {}, {"max_backup_support": 1}),  # Every search backed up alike.
-    (10, "leaf_draws", {"leaf_value": "revealed"},
-     {"leaf_value": "revealed", "leaf_draws": 8}),  # The producing particle alone.
 ]
 
 
@@ -267,7 +265,8 @@ def test_older_settings_resume_with_the_value_they_ran_with(tmp_path, version, f
 
 # (the version that last held a retired switch, the switch, its value when off, a value on)
 _RETIRED = [(6, "pool_merged_values", False, True), (7, "open_loop_weight", 0.0, 0.5),
-            (9, "noop_ends_trial", False, True), (8, "leaf_value", "zero", "guess")]
+            (9, "noop_ends_trial", False, True), (8, "leaf_value", "zero", "guess"),
+            (11, "leaf_draws", 1, 4)]
 
 
 @pytest.mark.parametrize("version,field,off,on", _RETIRED, ids=[r[1] for r in _RETIRED])

@@ -44,8 +44,6 @@ def test_bench_search_names_the_missing_mctx_extra(monkeypatch, capsys):
      "SearchConfig.first_trial_budget=0: expected an int >= 1"),
     (["evaluate_planner.py", "--search.max_backup_support=-1", "--output_dir=/tmp/never"],
      "SearchConfig.max_backup_support=-1: expected an int >= 0"),
-    (["evaluate_planner.py", "--search.leaf_draws=4", "--output_dir=/tmp/never"],
-     "SearchConfig.leaf_draws=4: expected an int >= 1, and 1 unless leaf_value='revealed'"),
     (["evaluate_planner.py", "--search.belief_particles=48", "--output_dir=/tmp/never"],
      "--search.belief_particles=48: expected 0 or a positive multiple of 32"),
     (["tune_search.py", "--search.belief_particles=64", "--study_dir=/tmp/never"],

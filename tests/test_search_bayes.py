@@ -383,39 +383,3 @@ def test_bayes_model_revealed_values_equal_the_oracles_when_the_chemistry_is_kno
   np.testing.assert_allclose(got.values, want.values, rtol=1e-6)
   np.testing.assert_array_equal(got.child_payloads.obs, want.merge_keys)
   assert np.asarray(want.values).max() > 0
-  # With one chemistry left, every extra draw is that chemistry: M draws change nothing.
-  drawn = _fast(jax.vmap(
-      lambda a: B.bayes_model(PARAMS, True, 0.99, leaf_draws=4).expand(
-          bp, jax.random.key(2), root.context, node(root.payload), a, 2)))(actions)
-  np.testing.assert_allclose(drawn.values, want.values, rtol=1e-6)
-  np.testing.assert_array_equal(drawn.rewards, want.rewards)
-
-
-@pytest.mark.slow
-def test_more_leaf_draws_keep_the_revealed_mean_and_cut_its_variance():
-  """At the first step of an episode (the prior), a dip's children priced by 8 posterior
-  draws have the mean of those priced by the producing draw alone (within 4 s.e.; 2 x 512
-  children over fresh keys) and under a third of its variance; both draw the same outcomes."""
-  obs, state = aenv.reset(jax.random.key(3), PARAMS)
-  bp = _bp()
-  prior = np.asarray(B.prior_mask(bp, obs))
-  root = jax.tree.map(lambda x: x[0], B.bayes_root(bp, jax.random.key(1), prior[None], obs[None],
-                                                   state.t[None]))
-  node = S.NodeView(payload=root.payload, step=state.t, depth=jnp.int32(0),
-                    ancestor_chance=(), ancestor_mask=jnp.zeros((1,), bool))
-  action = 0  # Stone 0 into potion 0: a dip whose outcome the prior leaves open.
-
-  def values(draws):
-    model = B.bayes_model(PARAMS, True, 0.99, leaf_draws=draws)
-    out = _fast(jax.vmap(lambda k: model.expand(bp, k, root.context, node, action, 2)))(
-        jax.random.split(jax.random.key(4), 256))
-    return np.asarray(out.values).ravel(), np.asarray(out.child_payloads.obs)
-
-  one, obs_one = values(1)
-  eight, obs_eight = values(8)
-  np.testing.assert_array_equal(obs_one, obs_eight)  # The extra draws use their own keys.
-  se = np.sqrt(one.var() / one.size + eight.var() / eight.size)
-  assert abs(one.mean() - eight.mean()) < 4 * se, (one.mean(), eight.mean(), se)
-  assert eight.var() < one.var() / 3, (one.var(), eight.var())
-  with pytest.raises(ValueError, match="leaf_draws=0"):
-    B.bayes_model(PARAMS, True, 0.99, leaf_draws=0)

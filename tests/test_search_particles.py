@@ -188,9 +188,3 @@ def test_particle_switches_refuse_what_they_cannot_price():
   with pytest.raises(ValueError, match="max_backup_support=1 reads the root's support"):
     adapters.learned_planner(NET, certain, 2)
   adapters.learned_planner(NET, certain, 2, belief_particles=64)
-  # Averaged posterior draws are the Bayes model's; the learned and oracle models refuse them.
-  drawn = S.SearchConfig(max_depth=2, leaf_value="revealed", leaf_draws=4)
-  with pytest.raises(ValueError, match="learned_planner: search_config.leaf_draws=4"):
-    adapters.learned_planner(NET, drawn, 2, belief_particles=64)
-  with pytest.raises(ValueError, match="oracle_planner: search_config.leaf_draws=4"):
-    adapters.oracle_planner(aenv.make_params(), drawn, 2)

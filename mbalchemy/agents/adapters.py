@@ -84,17 +84,9 @@ def _learned_leaf_values(net: WorldModel, search_config: SearchConfig) -> str | 
   return leaf_values
 
 
-def _one_leaf_draw(planner: str, search_config: SearchConfig, why: str) -> None:
-  if search_config.leaf_draws != 1:
-    raise ValueError(f"{planner}: search_config.leaf_draws={search_config.leaf_draws} averages "
-                     f"posterior draws of the Bayes model's revealed values; {why}: expected 1.")
-
-
 def learned_adapter(net: WorldModel, search_config: SearchConfig, distinct_only: bool = True,
                     root_buckets: int = 4, belief_particles: int = 0) -> ModelAdapter:
   """The learned world model `net` as a `ModelAdapter` (see `learned_planner`)."""
-  _one_leaf_draw("learned_planner", search_config,
-                 "the learned model draws one chemistry per leaf from its belief")
   leaf_values = _learned_leaf_values(net, search_config)
   if belief_particles and leaf_values != "revealed":
     raise ValueError(f"learned_planner: belief_particles={belief_particles} draws the chemistries "
@@ -213,8 +205,7 @@ def bayes_adapter(env_params: EnvParams, search_config: SearchConfig,
                   capacity: int = bayes_lib.DEFAULT_CAPACITY) -> ModelAdapter:
   """The exact Bayesian model as a `ModelAdapter` (see `bayes_planner`)."""
   model = bayes_lib.bayes_model(env_params, distinct_only,
-                                values_lib.model_value_discount(search_config),
-                                search_config.leaf_draws)
+                                values_lib.model_value_discount(search_config))
 
   def root_of(params, key, posterior, obs, t):
     return bayes_lib.bayes_root(params, key, posterior[None], obs[None], jnp.reshape(t, (1,)),
@@ -280,7 +271,6 @@ def bayes_planner(env_params: EnvParams, search_config: SearchConfig = SearchCon
 def true_chemistry_adapter(env_params: EnvParams, search_config: SearchConfig,
                            distinct_only: bool = True) -> ModelAdapter:
   """The true-chemistry model as a `ModelAdapter` (privileged; see `oracle_planner`)."""
-  _one_leaf_draw("oracle_planner", search_config, "the true chemistry's value is exact")
   model = true_chemistry.true_chemistry_model(env_params, distinct_only,
                                               values_lib.model_value_discount(search_config))
 

@@ -164,8 +164,10 @@ def _read_json(path: str, what: str):
 #      value "guess" retired (commit 73d8bad holds it): a file of any version that ran it
 #      cannot be resumed;
 #  11: the settings of 2026-12-24, with the search's `leaf_draws` (version 10 priced a revealed
-#      leaf by the producing particle alone: 1).
-FORMAT_VERSION = 11
+#      leaf by the producing particle alone: 1);
+#  12: the same day, `leaf_draws` retired (commit 6533c66 holds it): a version-11 file that ran
+#      it at 1 reads as version 12; one that averaged more draws cannot be resumed.
+FORMAT_VERSION = 12
 FORMAT_KEY = formats.FORMAT_KEY
 
 # Version 1 -> 2: what a search ran with before each of these `SearchConfig` fields existed
@@ -206,19 +208,19 @@ def _upgrade_from_v5(saved: dict) -> dict:
   return saved  # Version 6 only added `pool_merged_values`, which version 7 drops again.
 
 
-def _refuse_retired(field: str, value, commit: str):
+def _refuse_retired(field: str, value, commit: str, date: str):
   raise ValueError(f"the sweep ran with search.{field}={value!r}, a switch retired on "
-                   f"2026-12-23 (commit {commit} holds it); it cannot be resumed by this code")
+                   f"{date} (commit {commit} holds it); it cannot be resumed by this code")
 
 
-def _retire(field: str, off, commit: str):
+def _retire(field: str, off, commit: str, date: str = "2026-12-23"):
   """The upgrade step that drops a retired search switch: a file that ran it `off` reads as the
   next version; one that ran it otherwise is refused, naming the switch and its commit."""
   def step(saved: dict) -> dict:
     if isinstance(saved.get("search"), dict) and field in saved["search"]:
       value = saved["search"].pop(field)
       if value != off:
-        _refuse_retired(field, value, commit)
+        _refuse_retired(field, value, commit, date)
     return saved
   return step
 
@@ -235,7 +237,7 @@ def _retire_value(field: str, value, commit: str):
   """The upgrade step that refuses a file whose search ran a since-retired `value` of `field`."""
   def step(saved: dict) -> dict:
     if isinstance(saved.get("search"), dict) and saved["search"].get(field) == value:
-      _refuse_retired(field, value, commit)
+      _refuse_retired(field, value, commit, "2026-12-23")
     return saved
   return step
 
@@ -246,15 +248,16 @@ def _upgrade_from_v9(saved: dict) -> dict:
 
 
 def _upgrade_from_v10(saved: dict) -> dict:
-  if isinstance(saved.get("search"), dict):
-    saved["search"] = {"leaf_draws": 1, **saved["search"]}
-  return saved
+  return saved  # Version 11 only added `leaf_draws`, which version 12 drops again.
+
+
+_upgrade_from_v11 = _retire("leaf_draws", 1, "6533c66", "2026-12-24")
 
 
 # Version v -> the step that makes it v + 1.
 _UPGRADES = {1: _upgrade_from_v1, 2: _upgrade_from_v2, 3: _upgrade_from_v3, 4: _upgrade_from_v4,
              5: _upgrade_from_v5, 6: _upgrade_from_v6, 7: _upgrade_from_v7, 8: _upgrade_from_v8,
-             9: _upgrade_from_v9, 10: _upgrade_from_v10}
+             9: _upgrade_from_v9, 10: _upgrade_from_v10, 11: _upgrade_from_v11}
 
 
 def upgrade_settings(saved: dict, path: str = SETTINGS_FILE) -> dict:

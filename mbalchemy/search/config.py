@@ -80,13 +80,6 @@ class SearchConfig:
       the Bellman backup runs exactly where the model is certain, so its leaf
       values are exact, not one noisy draw. 0: off. Roots without a support
       (the learned model without particles) are never certain.
-    leaf_draws: M >= 1, the posterior draws that price a revealed leaf with the
-      Bayes model: the mean of the trial's optimum under the particle that
-      produced the sample and M - 1 more drawn from the child's own posterior
-      (the same expectation as one draw, with 1/M of its variance). 1: the
-      producing particle alone. The other models refuse M > 1 (the
-      true-chemistry model's value is exact; the learned model draws from its
-      belief particles).
   """
   num_samples: int = 3
   discount: float = 0.99
@@ -109,7 +102,6 @@ class SearchConfig:
   played_action: str = "visits"
   first_trial_budget: int = 1
   max_backup_support: int = 0
-  leaf_draws: int = 1
 
   BACKUPS = ("mean", "max")
   PLAYED_ACTIONS = ("visits", "value")
@@ -158,9 +150,6 @@ class SearchConfig:
                                             and self.root_selection == "uct"),
            "max_backup_support", "0 unless backup='mean', played_action='visits' and "
            "root_selection='uct' (it switches those searches to the max backup and the best Q)")
-    _check(isinstance(self.leaf_draws, int) and self.leaf_draws >= 1
-           and (self.leaf_draws == 1 or self.leaf_value == "revealed"), "leaf_draws",
-           "an int >= 1, and 1 unless leaf_value='revealed' (it averages revealed values)")
 
   @property
   def path_length(self) -> int:

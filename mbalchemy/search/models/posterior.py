@@ -182,8 +182,7 @@ def draw_particles(context: Particles, mask: chex.Array, key: chex.PRNGKey,
 
 @functools.lru_cache(maxsize=None)
 def bayes_model(env_params: aenv.EnvParams, distinct_only: bool = True,
-                value_discount: float | None = None,
-                leaf_draws: int = 1) -> protocol.SearchModel:
+                value_discount: float | None = None) -> protocol.SearchModel:
   """A `SearchModel` that samples the exact posterior predictive (particles as above).
 
   Cached: equal arguments give the same object, so jitted searches are reused. Pass
@@ -196,28 +195,7 @@ def bayes_model(env_params: aenv.EnvParams, distinct_only: bool = True,
       the rest of its trial (`mbalchemy.env.optimum.trial_value`, at this discount) under the
       particle that produced it, a one-draw estimate of the value of perfect information,
       for `SearchConfig.leaf_value="revealed"`.
-    leaf_draws: M (`SearchConfig.leaf_draws`): with `value_discount`, each child's value is
-      the mean of that optimum under the producing particle and under M - 1 particles drawn
-      from the child's own posterior (its mask), so the same expectation with 1/M of the
-      variance; M = 1 is the producing particle alone.
   """
-  if not (isinstance(leaf_draws, int) and leaf_draws >= 1):
-    raise ValueError(f"bayes_model: leaf_draws={leaf_draws!r}: expected an int >= 1")
-
-  def revealed(params, context, key, value, mask, next_obs, t_next):
-    """The mean of `value` (the producing particle's) and M - 1 draws from `mask`."""
-    if leaf_draws == 1:
-      return value
-    k_pick, k_items = jax.random.split(key)
-    slots = draw_particles(context, mask, k_pick, (leaf_draws - 1,))
-
-    def under(n, k):
-      return optimum.trial_value(state_under(params, context.index[n], k, next_obs, t_next),
-                                 value_discount)
-
-    more = jax.vmap(under)(slots, jax.random.split(k_items, leaf_draws - 1))
-    return (value + jnp.sum(more)) / leaf_draws
-
   def expand(params: BayesParams, key, context: Particles, node: protocol.NodeView, action,
              num_samples: int) -> protocol.Expansion:
     obs = node.payload.obs
@@ -233,9 +211,7 @@ def bayes_model(env_params: aenv.EnvParams, distinct_only: bool = True,
       if value_discount is None:
         value = jnp.float32(0)
       else:
-        value = revealed(params, context, jax.random.fold_in(k, 1),
-                         optimum.trial_value(next_state, value_discount), mask, next_obs,
-                         node.step + 1)
+        value = optimum.trial_value(next_state, value_discount)
       return next_obs, reward, done, mask, value
 
     next_obs, rewards, done, masks, values = jax.vmap(sample)(
