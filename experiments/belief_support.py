@@ -7,8 +7,7 @@ Draws `--particles` chemistries from the head after the first t steps of validat
 (uniform-random histories) for each step t of `--steps`, and prints, per step, the median, min
 and max of the distinct count and the share of roots whose particles are one chemistry: the
 learned root's `support` (`mbalchemy.search.models.particles.distinct_count`), which
-`SearchConfig.max_backup_support` reads; with `--min_share=s`, the fewest chemistries that
-hold 1 - s of the particles (`SearchConfig.support_share`).
+`SearchConfig.max_backup_support` reads.
 """
 
 from absl import app
@@ -32,9 +31,6 @@ _CHECKPOINT = flags.DEFINE_string("checkpoint", "artifacts/cpu_world_model_icl_b
                                   "A run directory whose model has a belief head on the memory.")
 _EPISODES = flags.DEFINE_integer("episodes", 20, "Validation episodes.")
 _PARTICLES = flags.DEFINE_integer("particles", 1024, "Particles per root (a multiple of 32).")
-_MIN_SHARE = flags.DEFINE_float("min_share", 0.0, "s: count the fewest chemistries that hold 1 - s "
-                                "of the particles (`SearchConfig.support_share`); 0: all.",
-                                lower_bound=0.0, upper_bound=0.99)
 _STEPS = flags.DEFINE_list("steps", ["0", "20", "40", "60", "100", "140", "180", "199"],
                            "Steps t at which the roots are taken.")
 
@@ -60,10 +56,8 @@ def main(argv):
   table = M.sequence_memory(jax.nn.one_hot(obs[:, :C.EPISODE_LENGTH], wm.MAX_VOCAB),
                             jnp.asarray(batch.actions)[:, :C.EPISODE_LENGTH])
   count = jax.jit(jax.vmap(lambda lg, k: P.distinct_count(
-      P.draw(lg, k, _PARTICLES.value, net.config.belief_frame), _MIN_SHARE.value)))
-  what = (f"fewest chemistries holding {1 - _MIN_SHARE.value:.0%} of {_PARTICLES.value}"
-          if _MIN_SHARE.value else f"distinct of {_PARTICLES.value}")
-  print(f"| step | {what}: median | min | max | roots with one |")
+      P.draw(lg, k, _PARTICLES.value, net.config.belief_frame))))
+  print(f"| step | distinct of {_PARTICLES.value}: median | min | max | roots with one |")
   print("|---:|---:|---:|---:|---:|")
   for t in steps:
     step = jnp.full((obs.shape[0],), t, jnp.int32)

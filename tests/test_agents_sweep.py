@@ -214,7 +214,7 @@ def test_settings_carry_their_format_version_and_version_1_is_upgraded(tmp_path)
   settings = {"seed": 0, "batch": 2, "search": dataclasses.asdict(SearchConfig())}
   sweep.check_settings(str(tmp_path / "new"), settings)
   saved = json.loads((tmp_path / "new" / sweep.SETTINGS_FILE).read_text())
-  assert saved[sweep.FORMAT_KEY] == sweep.FORMAT_VERSION == 13
+  assert saved[sweep.FORMAT_KEY] == sweep.FORMAT_VERSION == 14
   assert sweep.upgrade_settings(saved) == settings
   sweep.check_settings(str(tmp_path / "new"), settings)  # Resumes.
   lacking = dict(saved, search={k: v for k, v in saved["search"].items() if k != "backup"})
@@ -233,11 +233,11 @@ def test_settings_carry_their_format_version_and_version_1_is_upgraded(tmp_path)
   with pytest.raises(ValueError, match="other settings"):
     sweep.check_settings(str(tmp_path / "max"), dict(settings, search=dict(
         bellman, played_action="visits")))
-  (tmp_path / "v14").mkdir()
-  (tmp_path / "v14" / sweep.SETTINGS_FILE).write_text(json.dumps({**saved, sweep.FORMAT_KEY: 14}))
+  (tmp_path / "v15").mkdir()
+  (tmp_path / "v15" / sweep.SETTINGS_FILE).write_text(json.dumps({**saved, sweep.FORMAT_KEY: 15}))
   with pytest.raises(ValueError,
-                     match=r"v14/settings.json has format_version=14.*versions 1 to 13"):
-    sweep.check_settings(str(tmp_path / "v14"), settings)
+                     match=r"v15/settings.json has format_version=15.*versions 1 to 14"):
+    sweep.check_settings(str(tmp_path / "v15"), settings)
 
 
 # Version v lacked one search field: its sweeps resume with the value it ran with, and only so.
@@ -245,7 +245,6 @@ def test_settings_carry_their_format_version_and_version_1_is_upgraded(tmp_path)
 _FIELD_ADDED = [
     (2, "first_trial_budget", {}, {"first_trial_budget": 4}),  # One budget at every step.
     (4, "max_backup_support", {}, {"max_backup_support": 1}),  # Every search backed up alike.
-    (12, "support_share", {}, {"support_share": 0.1}),  # Every distinct particle counted.
 ]
 
 
@@ -267,7 +266,7 @@ def test_older_settings_resume_with_the_value_they_ran_with(tmp_path, version, f
 # (the version that last held a retired switch, the switch, its value when off, a value on)
 _RETIRED = [(6, "pool_merged_values", False, True), (7, "open_loop_weight", 0.0, 0.5),
             (9, "noop_ends_trial", False, True), (8, "leaf_value", "zero", "guess"),
-            (11, "leaf_draws", 1, 4)]
+            (11, "leaf_draws", 1, 4), (13, "support_share", 0.0, 0.1)]
 
 
 @pytest.mark.parametrize("version,field,off,on", _RETIRED, ids=[r[1] for r in _RETIRED])

@@ -2,8 +2,6 @@
 conditioning and the draw by hand, and in a real search every node's mask is its parent's cut by
 the step into it and every leaf value the trial optimum under one of its particles."""
 
-import dataclasses
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -107,15 +105,11 @@ def test_draws_follow_the_heads_marginals_in_the_latent_frame():
 
 
 def test_the_distinct_count_of_particles_is_the_number_of_different_chemistries():
-  """By hand (chemistries 5, 9, 5, 2, 9, 9, then 2: three; with a share s left out, the fewest
-  that hold 1 - s of the particles), a peaked head's draws (one) and a flat head's (the count
-  of distinct factor rows, computed apart)."""
+  """By hand (chemistries 5, 9, 5, 2, 9, 9: three), a peaked head's draws (one) and a flat
+  head's (the count of distinct factor rows, computed apart)."""
   hand = P.of_factors(jax.tree.map(lambda x: x[jnp.array([5, 9, 5, 2, 9, 9] + [2] * 26)],
                                    belief.chemistry_factors(HYP.chemistry)))
   assert int(P.distinct_count(hand)) == 3
-  # Held by 27, 3 and 2 of the 32: the fewest that hold 1 - s of them.
-  for share, want in ((0.2, 1), (0.1, 2), (0.05, 3)):  # 26, 29 and 31 particles needed.
-    assert int(P.distinct_count(hand, share)) == want, share
   target = jax.tree.map(lambda x: x[777], HYP.chemistry)
   peaked = belief.Factors(*(jax.nn.one_hot(i, n) * 1e4 for i, n in
                             zip(belief.targets(target, "perceived"), belief.FACTOR_SIZES)))
@@ -194,14 +188,3 @@ def test_particle_switches_refuse_what_they_cannot_price():
   with pytest.raises(ValueError, match="max_backup_support=1 reads the root's support"):
     adapters.learned_planner(NET, certain, 2)
   adapters.learned_planner(NET, certain, 2, belief_particles=64)
-  # A shared support reads the particles too; the Bayes and oracle roots have their own.
-  shared = S.SearchConfig(max_depth=2, leaf_value="revealed", max_backup_support=1,
-                          support_share=0.1)
-  with pytest.raises(ValueError, match="support_share=0.1 shares the root's belief particles"):
-    adapters.learned_planner(NET, dataclasses.replace(shared, max_backup_support=0), 2)
-  adapters.learned_planner(NET, shared, 2, belief_particles=64)
-  for planner in (adapters.bayes_planner, adapters.oracle_planner):
-    with pytest.raises(ValueError, match="support_share=0.1 applies to the learned root"):
-      planner(aenv.make_params(), shared, 2)
-  with pytest.raises(ValueError, match="support_share=1.0: expected a float in"):
-    S.SearchConfig(support_share=1.0)

@@ -84,12 +84,6 @@ def _learned_leaf_values(net: WorldModel, search_config: SearchConfig) -> str | 
   return leaf_values
 
 
-def _no_support_share(planner: str, search_config: SearchConfig, why: str) -> None:
-  if search_config.support_share:
-    raise ValueError(f"{planner}: search_config.support_share={search_config.support_share} "
-                     f"applies to the learned root's belief particles; {why}: expected 0.")
-
-
 def learned_adapter(net: WorldModel, search_config: SearchConfig, distinct_only: bool = True,
                     root_buckets: int = 4, belief_particles: int = 0) -> ModelAdapter:
   """The learned world model `net` as a `ModelAdapter` (see `learned_planner`)."""
@@ -103,10 +97,6 @@ def learned_adapter(net: WorldModel, search_config: SearchConfig, distinct_only:
                      f"{search_config.max_backup_support} reads the root's support, which the "
                      "learned model counts only among its belief particles; expected "
                      "belief_particles > 0 (e.g. --search.belief_particles=1024).")
-  if search_config.support_share and not belief_particles:
-    raise ValueError(f"learned_planner: search_config.support_share="
-                     f"{search_config.support_share} shares the root's belief particles; "
-                     "expected belief_particles > 0.")
   model = learned.learned_model(net, search_config.episode_length, distinct_only, leaf_values,
                                 belief_particles)
   capacities = root_capacities(root_buckets)
@@ -135,8 +125,7 @@ def learned_adapter(net: WorldModel, search_config: SearchConfig, distinct_only:
                                 None if memory is None else memory[None])
     if belief_particles:
       k_root, key = jax.random.split(key)
-      root = learned.with_belief_particles(net, params, k_root, root, belief_particles,
-                                           search_config.support_share)
+      root = learned.with_belief_particles(net, params, k_root, root, belief_particles)
     return LearnedBelief(history=history, prev_obs=obs_ids, prev_reward=reward_id,
                          memory=memory), root, key
 
@@ -215,7 +204,6 @@ def bayes_adapter(env_params: EnvParams, search_config: SearchConfig,
                   distinct_only: bool = True,
                   capacity: int = bayes_lib.DEFAULT_CAPACITY) -> ModelAdapter:
   """The exact Bayesian model as a `ModelAdapter` (see `bayes_planner`)."""
-  _no_support_share("bayes_planner", search_config, "its root's support is the exact posterior's")
   model = bayes_lib.bayes_model(env_params, distinct_only,
                                 values_lib.model_value_discount(search_config))
 
@@ -283,7 +271,6 @@ def bayes_planner(env_params: EnvParams, search_config: SearchConfig = SearchCon
 def true_chemistry_adapter(env_params: EnvParams, search_config: SearchConfig,
                            distinct_only: bool = True) -> ModelAdapter:
   """The true-chemistry model as a `ModelAdapter` (privileged; see `oracle_planner`)."""
-  _no_support_share("oracle_planner", search_config, "its root's support is 1")
   model = true_chemistry.true_chemistry_model(env_params, distinct_only,
                                               values_lib.model_value_discount(search_config))
 

@@ -80,12 +80,6 @@ class SearchConfig:
       the Bellman backup runs exactly where the model is certain, so its leaf
       values are exact, not one noisy draw. 0: off. Roots without a support
       (the learned model without particles) are never certain.
-    support_share: s in [0, 1): the learned root's support with belief particles
-      is the fewest chemistries that hold 1 - s of its particles, so a root
-      whose belief gives one chemistry at least 1 - s counts as certain for
-      `max_backup_support` (0: every distinct chemistry among the particles
-      counts). The other roots refuse s > 0 (the Bayes root's support is its
-      exact posterior's, the true-chemistry root's 1).
   """
   num_samples: int = 3
   discount: float = 0.99
@@ -108,7 +102,6 @@ class SearchConfig:
   played_action: str = "visits"
   first_trial_budget: int = 1
   max_backup_support: int = 0
-  support_share: float = 0.0
 
   BACKUPS = ("mean", "max")
   PLAYED_ACTIONS = ("visits", "value")
@@ -157,7 +150,6 @@ class SearchConfig:
                                             and self.root_selection == "uct"),
            "max_backup_support", "0 unless backup='mean', played_action='visits' and "
            "root_selection='uct' (it switches those searches to the max backup and the best Q)")
-    _check(0.0 <= self.support_share < 1.0, "support_share", "a float in [0, 1)")
 
   @property
   def path_length(self) -> int:

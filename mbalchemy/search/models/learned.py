@@ -249,11 +249,10 @@ def learned_root(context, obs, reward, memory=None) -> protocol.Root:
 
 
 def with_belief_particles(net: WorldModel, params, key: chex.PRNGKey, root: protocol.Root,
-                          num: int, support_share: float = 0.0) -> protocol.Root:
+                          num: int) -> protocol.Root:
   """`root` (batched, from `learned_root`) with `num` chemistry particles per search drawn from
   the belief head after the real history, for `learned_model(..., belief_particles=num)`,
-  and its `support`: the number of distinct chemistries among them (with `support_share` s,
-  the fewest that hold 1 - s of them: `particles.distinct_count`).
+  and its `support`: the number of distinct chemistries among them.
 
   The head must read the memory alone (`ModelConfig.belief_inputs="memory"`): it then needs
   no e_{t-1}, which the root does not hold (and which does not exist at t = 0).
@@ -274,8 +273,7 @@ def with_belief_particles(net: WorldModel, params, key: chex.PRNGKey, root: prot
   # The root's support: the distinct chemistries among its particles (the head's belief, not
   # the truth; `SearchConfig.max_backup_support` reads it).
   return root._replace(payload=payload, context=root.context._replace(particles=draws),
-                       support=jax.vmap(lambda p: particles_lib.distinct_count(
-                           p, support_share))(draws))
+                       support=jax.vmap(particles_lib.distinct_count)(draws))
 
 
 def check_particle_head(net: WorldModel) -> None:

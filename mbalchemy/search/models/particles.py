@@ -23,7 +23,6 @@ mask. Cost per expansion: K N integer compares, against the head's K dense layer
 
 from __future__ import annotations
 
-import math
 from typing import NamedTuple
 
 import chex
@@ -71,22 +70,12 @@ def of_factors(factors: belief_lib.Factors) -> BeliefParticles:
                          indicators=bayes.indicator_table(hyp))
 
 
-def distinct_count(particles: BeliefParticles, min_share: float = 0.0) -> chex.Array:
-  """int32 []: how many different chemistries the N particles hold (1: the belief is certain).
-
-  With `min_share` = s > 0: the fewest chemistries that together hold at least 1 - s of the
-  particles (a credible set), so 1 when one chemistry holds at least 1 - s of them, and the
-  chemistries of small weight that the belief head keeps long after the evidence has decided
-  (BUILD.md: the learned root's support) are not counted."""
+def distinct_count(particles: BeliefParticles) -> chex.Array:
+  """int32 []: how many different chemistries the N particles hold (1: the belief is certain)."""
   num = jax.tree.leaves(particles.factors)[0].shape[0]
-  # The search's own merge of identical samples: one nonzero weight per distinct chemistry,
-  # the number of particles that hold it.
+  # The search's own merge of identical samples: one nonzero weight per distinct chemistry.
   weights = action_selection.merge_weights(particles.factors, jnp.zeros((num,), jnp.float32))
-  if min_share <= 0.0:
-    return jnp.sum(weights > 0, dtype=jnp.int32)
-  held = jnp.cumsum(jnp.sort(weights)[::-1])
-  need = math.ceil((1.0 - min_share) * num - 1e-9)
-  return (jnp.sum(held < need) + 1).astype(jnp.int32)
+  return jnp.sum(weights > 0, dtype=jnp.int32)
 
 
 def all_mask(num: int) -> chex.Array:
