@@ -7,7 +7,9 @@ Draws `--particles` chemistries from the head after the first t steps of validat
 (uniform-random histories) for each step t of `--steps`, and prints, per step, the median, min
 and max of the distinct count and the share of roots whose particles are one chemistry: the
 learned root's `support` (`mbalchemy.search.models.particles.distinct_count`), which
-`SearchConfig.max_backup_support` reads.
+`SearchConfig.max_backup_support` reads; and the share of the particles that the history's own
+evidence keeps (`particles.condition_on_history`: every dip and trial start of steps 0..t-1
+explained), which the head alone does not enforce.
 """
 
 from absl import app
@@ -55,15 +57,26 @@ def main(argv):
   obs = jnp.asarray(inference.as_obs_ids(batch.obs), jnp.int32)
   table = M.sequence_memory(jax.nn.one_hot(obs[:, :C.EPISODE_LENGTH], wm.MAX_VOCAB),
                             jnp.asarray(batch.actions)[:, :C.EPISODE_LENGTH])
-  count = jax.jit(jax.vmap(lambda lg, k: P.distinct_count(
-      P.draw(lg, k, _PARTICLES.value, net.config.belief_frame))))
-  print(f"| step | distinct of {_PARTICLES.value}: median | min | max | roots with one |")
-  print("|---:|---:|---:|---:|---:|")
+  num = _PARTICLES.value
+
+  def count(lg, k, history, actions, t):
+    p = P.draw(lg, k, num, net.config.belief_frame)
+    kept = P.mask_count(P.condition_on_history(p, P.all_mask(num), history, actions, t))
+    return P.distinct_count(p), kept
+
+  count = jax.jit(jax.vmap(count, in_axes=(0, 0, 0, 0, None)))
+  history = jnp.asarray(batch.obs, jnp.float32)
+  actions = jnp.asarray(batch.actions)[:, :C.EPISODE_LENGTH]
+  print(f"| step | distinct of {num}: median | min | max | roots with one | particles the "
+        "history's evidence keeps: median | min |")
+  print("|---:|---:|---:|---:|---:|---:|---:|")
   for t in steps:
     step = jnp.full((obs.shape[0],), t, jnp.int32)
     logits = net.apply(params, None, obs[:, t], table[:, t], step, method=WorldModel.belief)
-    c = np.asarray(count(logits, jax.random.split(jax.random.key(t), obs.shape[0])))
-    print(f"| {t} | {np.median(c):.0f} | {c.min()} | {c.max()} | {(c == 1).mean():.0%} |")
+    c, kept = count(logits, jax.random.split(jax.random.key(t), obs.shape[0]), history, actions, t)
+    c, kept = np.asarray(c), np.asarray(kept) / num
+    print(f"| {t} | {np.median(c):.0f} | {c.min()} | {c.max()} | {(c == 1).mean():.0%} | "
+          f"{np.median(kept):.0%} | {kept.min():.0%} |")
 
 
 if __name__ == "__main__":

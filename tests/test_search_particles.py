@@ -75,6 +75,29 @@ def test_condition_cuts_the_mask_to_the_particles_that_explain_the_step():
   np.testing.assert_array_equal(condition(none, parent, obs, action, next_obs, t), parent)
 
 
+@pytest.mark.slow
+def test_the_history_cut_keeps_the_particles_that_explain_every_step():
+  """`condition_on_history` on a validation episode: after its 200 steps the particles left are
+  those that the exact posterior keeps (the true chemistry among them, so no step falls back),
+  after 30 steps it equals 30 `condition`s in a loop, and after 0 it is the mask given."""
+  batch = jax.device_get(data.validation_batch(data.DatasetSpec(), 0, 1))
+  obs, actions = batch.obs[0], batch.actions[0]
+  true = bayes.chemistry_index(HYP, jax.tree.map(lambda x: x[0], batch.chemistry))
+  _, log_post = bayes.episode_nll(HYP, obs, actions)
+  index = np.concatenate([[true], np.arange(63) * 661 % HYP.size])
+  p = _particles(index)
+  cut = jax.jit(P.condition_on_history)
+  full = P.all_mask(64)
+  kept = posterior.unpack_mask(cut(p, full, jnp.asarray(obs), jnp.asarray(actions), 200))
+  np.testing.assert_array_equal(kept, np.isfinite(np.asarray(log_post))[index])
+  assert kept[0] and int(P.mask_count(cut(p, full, obs, actions, 200))) == int(kept.sum()) < 64
+  condition, loop = jax.jit(P.condition), full
+  for t in range(30):
+    loop = condition(p, loop, obs[t], actions[t], obs[t + 1], t + 1)
+  np.testing.assert_array_equal(cut(p, full, obs, actions, 30), loop)
+  np.testing.assert_array_equal(cut(p, full, obs, actions, 0), full)
+
+
 def test_pick_is_uniform_over_the_set_bits():
   """3,000 picks from a mask of three particles: only those, each 1/3 (±0.03, 4 s.e.)."""
   bits = np.zeros(64, bool)

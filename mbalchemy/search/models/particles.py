@@ -94,6 +94,23 @@ def condition(particles: BeliefParticles, mask: chex.Array, obs: chex.Array, act
   return jnp.where(jnp.any(cut != 0), cut, mask)
 
 
+def condition_on_history(particles: BeliefParticles, mask: chex.Array, obs: chex.Array,
+                         actions: chex.Array, length) -> chex.Array:
+  """uint32[N / 32]: `mask` cut, step after step, by the first `length` transitions of a
+  history (obs floats [T + 1, 39], actions int [T]): `condition` at each step t < length, so
+  the particles left are those whose chemistry explains every dip and every trial start seen
+  (a step that none explains keeps the mask it had)."""
+  def body(t, m):
+    cut = condition(particles, m, obs[t], actions[t], obs[t + 1], t + 1)
+    return jnp.where(t < length, cut, m)
+  return jax.lax.fori_loop(0, actions.shape[0], body, mask)
+
+
+def mask_count(mask: chex.Array) -> chex.Array:
+  """int32 []: the particles set in a packed mask."""
+  return jnp.sum(posterior.unpack_mask(mask), dtype=jnp.int32)
+
+
 def pick(mask: chex.Array, key: chex.PRNGKey) -> chex.Array:
   """int32 []: one particle drawn uniformly among the set bits of `mask` (which has one)."""
   counts = jnp.cumsum(posterior.unpack_mask(mask).astype(jnp.int32))
