@@ -2,6 +2,8 @@
 conditioning and the draw by hand, and in a real search every node's mask is its parent's cut by
 the step into it and every leaf value the trial optimum under one of its particles."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -96,6 +98,42 @@ def test_the_history_cut_keeps_the_particles_that_explain_every_step():
     loop = condition(p, loop, obs[t], actions[t], obs[t + 1], t + 1)
   np.testing.assert_array_equal(cut(p, full, obs, actions, 30), loop)
   np.testing.assert_array_equal(cut(p, full, obs, actions, 0), full)
+
+
+@pytest.mark.slow
+def test_the_learned_planner_with_history_cut_roots_its_particles_in_the_history():
+  """The learned adapter with `history_cut`, fed the first 30 steps of a validation episode:
+  at each step its root's mask is `condition_on_history` of the root's own particles by the
+  steps before it (none cut at step 0, some later), and without the switch it is every
+  particle; the switch needs particles and the other planners refuse it."""
+  config = S.SearchConfig(max_depth=2, leaf_value="revealed", horizon="trial")
+  cut_config = dataclasses.replace(config, history_cut=True)
+  params = testing.peaked_params(NET)
+  batch = jax.device_get(data.validation_batch(data.DatasetSpec(), 0, 1))
+  obs, actions, rewards = batch.obs[0], batch.actions[0], batch.rewards[0]
+  steps = 30
+  masks = {}
+  for name, c in (("cut", cut_config), ("plain", config)):
+    adapter = adapters.learned_adapter(NET, c, belief_particles=64)
+    observe = jax.jit(adapter.observe)
+    belief = adapter.init(params, jax.random.key(0), aenv.make_params())
+    masks[name] = []
+    for t in range(steps):
+      prev = actions[t - 1] if t else 0
+      belief, root, _ = observe(params, jax.random.key(t), belief, jnp.int32(prev),
+                                jnp.asarray(obs[t]), jnp.float32(rewards[t]), jnp.int32(t), None)
+      want = P.condition_on_history(jax.tree.map(lambda x: x[0], root.context.particles),
+                                    P.all_mask(64), jnp.asarray(obs), jnp.asarray(actions), t)
+      if name == "cut":
+        np.testing.assert_array_equal(root.payload.mask[0], want, err_msg=f"step {t}")
+      masks[name].append(int(P.mask_count(root.payload.mask[0])))
+  assert masks["plain"] == [64] * steps
+  assert masks["cut"][0] == 64 and min(masks["cut"]) < 64
+  with pytest.raises(ValueError, match="history_cut=True cuts the root's belief particles"):
+    adapters.learned_planner(NET, cut_config, 2)
+  for planner in (adapters.bayes_planner, adapters.oracle_planner):
+    with pytest.raises(ValueError, match="history_cut=True cuts the learned root"):
+      planner(aenv.make_params(), cut_config, 2)
 
 
 def test_pick_is_uniform_over_the_set_bits():

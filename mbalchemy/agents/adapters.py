@@ -35,6 +35,7 @@ from mbalchemy.model.world_model import WorldModel
 from mbalchemy.search import values as values_lib
 from mbalchemy.search.config import SearchConfig
 from mbalchemy.search.models import learned
+from mbalchemy.search.models import particles as particles_lib
 from mbalchemy.search.models import posterior as bayes_lib
 from mbalchemy.search.models import true_chemistry
 from mbalchemy.search.search import search as run_search
@@ -54,11 +55,15 @@ class LearnedBelief:
     memory: with a conditioning state (`conditioning.has_state`), the packed outcome memory
       after prev_obs (zeros before
       the first step), else None.
+    seen_obs, seen_actions: with `SearchConfig.history_cut`, the real o_0..o_{t-1} (floats)
+      and a_0..a_{t-2}, which cut the root's belief particles; else None.
   """
   history: learned.RootContext  # per layer [H, 200, Dh]; length [] int32
   prev_obs: chex.Array  # [39] int8
   prev_reward: chex.Array  # [] int8
   memory: chex.Array | None = None  # [WORDS] uint32
+  seen_obs: chex.Array | None = None  # [201, 39] float32
+  seen_actions: chex.Array | None = None  # [200] int32
 
 
 def root_capacities(num_buckets: int, episode_length: int = C.EPISODE_LENGTH) -> tuple[int, ...]:
@@ -84,6 +89,12 @@ def _learned_leaf_values(net: WorldModel, search_config: SearchConfig) -> str | 
   return leaf_values
 
 
+def _no_history_cut(planner: str, search_config: SearchConfig, why: str) -> None:
+  if search_config.history_cut:
+    raise ValueError(f"{planner}: search_config.history_cut=True cuts the learned root's belief "
+                     f"particles; {why}: expected False.")
+
+
 def learned_adapter(net: WorldModel, search_config: SearchConfig, distinct_only: bool = True,
                     root_buckets: int = 4, belief_particles: int = 0) -> ModelAdapter:
   """The learned world model `net` as a `ModelAdapter` (see `learned_planner`)."""
@@ -97,17 +108,25 @@ def learned_adapter(net: WorldModel, search_config: SearchConfig, distinct_only:
                      f"{search_config.max_backup_support} reads the root's support, which the "
                      "learned model counts only among its belief particles; expected "
                      "belief_particles > 0 (e.g. --search.belief_particles=1024).")
+  if search_config.history_cut and not belief_particles:
+    raise ValueError("learned_planner: search_config.history_cut=True cuts the root's belief "
+                     "particles by the real history; expected belief_particles > 0.")
   model = learned.learned_model(net, search_config.episode_length, distinct_only, leaf_values,
                                 belief_particles)
   capacities = root_capacities(root_buckets)
 
   def init(params, key, env_params):
     del params, key, env_params
+    seen = search_config.history_cut
     return LearnedBelief(history=learned.init_root_context(net, C.EPISODE_LENGTH),
                          prev_obs=jnp.zeros((enc.OBS_DIM,), jnp.int8),
                          prev_reward=jnp.int8(enc.ZERO_REWARD_ID),
                          memory=(jnp.zeros((memory_lib.WORDS,), jnp.uint32)
-                                 if conditioning.has_state(net.config) else None))
+                                 if conditioning.has_state(net.config) else None),
+                         seen_obs=(jnp.zeros((C.EPISODE_LENGTH + 1, C.OBS_DIM), jnp.float32)
+                                   if seen else None),
+                         seen_actions=(jnp.zeros((C.EPISODE_LENGTH,), jnp.int32)
+                                       if seen else None))
 
   def observe(params, key, belief: LearnedBelief, prev_action, obs, reward, t, env_state):
     del env_state
@@ -123,11 +142,20 @@ def learned_adapter(net: WorldModel, search_config: SearchConfig, distinct_only:
                                                      prev_action, obs_ids, t))
     root = learned.learned_root(batch_of_one(history), obs_ids[None], reward_id[None],
                                 None if memory is None else memory[None])
+    seen_obs, seen_actions = belief.seen_obs, belief.seen_actions
+    if search_config.history_cut:
+      seen_obs = seen_obs.at[t].set(jnp.asarray(obs, jnp.float32))
+      seen_actions = seen_actions.at[jnp.maximum(t - 1, 0)].set(
+          jnp.where(t > 0, prev_action, 0).astype(jnp.int32))
     if belief_particles:
       k_root, key = jax.random.split(key)
       root = learned.with_belief_particles(net, params, k_root, root, belief_particles)
+      if search_config.history_cut:  # Only the particles that explain steps 0..t-1.
+        mask = jax.vmap(particles_lib.condition_on_history, in_axes=(0, 0, None, None, None))(
+            root.context.particles, root.payload.mask, seen_obs, seen_actions, t)
+        root = root._replace(payload=root.payload._replace(mask=mask))
     return LearnedBelief(history=history, prev_obs=obs_ids, prev_reward=reward_id,
-                         memory=memory), root, key
+                         memory=memory, seen_obs=seen_obs, seen_actions=seen_actions), root, key
 
   def search(params, key, root, tree, t, num_expansions):
     del tree  # The learned planner does not continue trees.
@@ -204,6 +232,7 @@ def bayes_adapter(env_params: EnvParams, search_config: SearchConfig,
                   distinct_only: bool = True,
                   capacity: int = bayes_lib.DEFAULT_CAPACITY) -> ModelAdapter:
   """The exact Bayesian model as a `ModelAdapter` (see `bayes_planner`)."""
+  _no_history_cut("bayes_planner", search_config, "its posterior is the exact one")
   model = bayes_lib.bayes_model(env_params, distinct_only,
                                 values_lib.model_value_discount(search_config))
 
@@ -271,6 +300,7 @@ def bayes_planner(env_params: EnvParams, search_config: SearchConfig = SearchCon
 def true_chemistry_adapter(env_params: EnvParams, search_config: SearchConfig,
                            distinct_only: bool = True) -> ModelAdapter:
   """The true-chemistry model as a `ModelAdapter` (privileged; see `oracle_planner`)."""
+  _no_history_cut("oracle_planner", search_config, "it knows the chemistry")
   model = true_chemistry.true_chemistry_model(env_params, distinct_only,
                                               values_lib.model_value_discount(search_config))
 

@@ -170,8 +170,10 @@ def _read_json(path: str, what: str):
 #  13: the same day, with the search's `support_share` (version 12 counted every distinct
 #      chemistry among the learned root's belief particles: 0);
 #  14: the same day, `support_share` retired (commit 7b4dbbf holds it): a version-13 file that
-#      ran it at 0 reads as version 14; one that shared the support cannot be resumed.
-FORMAT_VERSION = 14
+#      ran it at 0 reads as version 14; one that shared the support cannot be resumed;
+#  15: the same day, with the search's `history_cut` (version 14 let the real history reach the
+#      learned root's belief particles only through the head: False).
+FORMAT_VERSION = 15
 FORMAT_KEY = formats.FORMAT_KEY
 
 # Version 1 -> 2: what a search ran with before each of these `SearchConfig` fields existed
@@ -265,11 +267,18 @@ def _upgrade_from_v12(saved: dict) -> dict:
 _upgrade_from_v13 = _retire("support_share", 0.0, "7b4dbbf", "2026-12-24")
 
 
+def _upgrade_from_v14(saved: dict) -> dict:
+  if isinstance(saved.get("search"), dict):
+    saved["search"] = {"history_cut": False, **saved["search"]}
+  return saved
+
+
 # Version v -> the step that makes it v + 1.
 _UPGRADES = {1: _upgrade_from_v1, 2: _upgrade_from_v2, 3: _upgrade_from_v3, 4: _upgrade_from_v4,
              5: _upgrade_from_v5, 6: _upgrade_from_v6, 7: _upgrade_from_v7, 8: _upgrade_from_v8,
              9: _upgrade_from_v9, 10: _upgrade_from_v10, 11: _upgrade_from_v11,
-             12: _upgrade_from_v12, 13: _upgrade_from_v13}
+             12: _upgrade_from_v12, 13: _upgrade_from_v13,
+             14: _upgrade_from_v14}
 
 
 def upgrade_settings(saved: dict, path: str = SETTINGS_FILE) -> dict:

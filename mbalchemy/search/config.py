@@ -80,6 +80,12 @@ class SearchConfig:
       the Bellman backup runs exactly where the model is certain, so its leaf
       values are exact, not one noisy draw. 0: off. Roots without a support
       (the learned model without particles) are never certain.
+    history_cut: the learned planner with belief particles keeps at its root
+      only the particles whose chemistry explains every step of the real
+      history so far (`particles.condition_on_history`, the rules the tree
+      applies to its own steps); a history that none explains keeps them all.
+      False: the real history reaches the particles only through the belief
+      head. The other planners refuse True.
   """
   num_samples: int = 3
   discount: float = 0.99
@@ -102,6 +108,7 @@ class SearchConfig:
   played_action: str = "visits"
   first_trial_budget: int = 1
   max_backup_support: int = 0
+  history_cut: bool = False
 
   BACKUPS = ("mean", "max")
   PLAYED_ACTIONS = ("visits", "value")
@@ -143,6 +150,7 @@ class SearchConfig:
            "an int >= 1")
     _check(isinstance(self.first_trial_budget, int) and self.first_trial_budget >= 1,
            "first_trial_budget", "an int >= 1")
+    _check(isinstance(self.history_cut, bool), "history_cut", "a bool")
     _check(isinstance(self.max_backup_support, int) and self.max_backup_support >= 0,
            "max_backup_support", "an int >= 0")
     _check(self.max_backup_support == 0 or (self.backup == "mean"
