@@ -16,7 +16,9 @@ first trial k times the budget (`--search.first_trial_budget=8`: +1.8 ± 1.0 pai
 2026-12-23; in no preset), and `SearchConfig.max_backup_support=n` backs up by max in the
 searches whose root belief holds at most n chemistries (n = 1: +0.30 ± 0.06 on the same 100;
 n = 16: −1.1 ± 0.8 against n = 1, 2026-12-23; the Bayes root counts its posterior, the learned
-root its distinct belief particles). Retired switches and their figures: BUILD.md.
+root its distinct belief particles). `SearchConfig.history_cut=True` keeps at the learned root
+only the belief particles that explain the real history (2026-12-24). Retired switches and their
+figures: BUILD.md.
 
 Presets (figures: mean episode return on DeepMind's evaluation episodes, seed 0, 2 CPU cores;
 BUILD.md has the commands and the paired deltas):
