@@ -98,6 +98,12 @@ def test_the_history_cut_keeps_the_particles_that_explain_every_step():
     loop = condition(p, loop, obs[t], actions[t], obs[t + 1], t + 1)
   np.testing.assert_array_equal(cut(p, full, obs, actions, 30), loop)
   np.testing.assert_array_equal(cut(p, full, obs, actions, 0), full)
+  # Batched over lengths (a while loop under vmap): each history keeps its own mask.
+  lengths = jnp.asarray([0, 30, 200])
+  batched = jax.jit(jax.vmap(P.condition_on_history, in_axes=(None, None, None, None, 0)))(
+      p, full, obs, actions, lengths)
+  for row, length in zip(np.asarray(batched), [0, 30, 200]):
+    np.testing.assert_array_equal(row, cut(p, full, obs, actions, length))
 
 
 @pytest.mark.slow

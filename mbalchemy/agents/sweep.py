@@ -192,26 +192,18 @@ def _upgrade_from_v1(saved: dict) -> dict:
   return saved
 
 
-def _upgrade_from_v2(saved: dict) -> dict:
-  if isinstance(saved.get("search"), dict):
-    saved["search"] = {"first_trial_budget": 1, **saved["search"]}
+def _added(field: str, default):
+  """The upgrade step that adds a search switch: an older file ran it at `default`."""
+  def step(saved: dict) -> dict:
+    if isinstance(saved.get("search"), dict):
+      saved["search"] = {field: default, **saved["search"]}
+    return saved
+  return step
+
+
+def _unchanged(saved: dict) -> dict:
+  """The step into a version that added a switch the next version retires again."""
   return saved
-
-
-def _upgrade_from_v3(saved: dict) -> dict:
-  if isinstance(saved.get("search"), dict):
-    saved["search"] = {"open_loop_weight": 0.0, **saved["search"]}
-  return saved
-
-
-def _upgrade_from_v4(saved: dict) -> dict:
-  if isinstance(saved.get("search"), dict):
-    saved["search"] = {"max_backup_support": 0, **saved["search"]}
-  return saved
-
-
-def _upgrade_from_v5(saved: dict) -> dict:
-  return saved  # Version 6 only added `pool_merged_values`, which version 7 drops again.
 
 
 def _refuse_retired(field: str, value, commit: str, date: str):
@@ -219,7 +211,7 @@ def _refuse_retired(field: str, value, commit: str, date: str):
                    f"{date} (commit {commit} holds it); it cannot be resumed by this code")
 
 
-def _retire(field: str, off, commit: str, date: str = "2026-12-23"):
+def _retire(field: str, off, commit: str, date: str):
   """The upgrade step that drops a retired search switch: a file that ran it `off` reads as the
   next version; one that ran it otherwise is refused, naming the switch and its commit."""
   def step(saved: dict) -> dict:
@@ -231,54 +223,37 @@ def _retire(field: str, off, commit: str, date: str = "2026-12-23"):
   return step
 
 
-_upgrade_from_v6 = _retire("pool_merged_values", False, "ddcab18")
-_upgrade_from_v7 = _retire("open_loop_weight", 0.0, "58ccfb0")
-
-
-def _upgrade_from_v8(saved: dict) -> dict:
-  return saved  # Version 9 only added `noop_ends_trial`, which version 10 drops again.
-
-
-def _retire_value(field: str, value, commit: str):
+def _retire_value(field: str, value, commit: str, date: str):
   """The upgrade step that refuses a file whose search ran a since-retired `value` of `field`."""
   def step(saved: dict) -> dict:
     if isinstance(saved.get("search"), dict) and saved["search"].get(field) == value:
-      _refuse_retired(field, value, commit, "2026-12-23")
+      _refuse_retired(field, value, commit, date)
     return saved
   return step
 
 
 def _upgrade_from_v9(saved: dict) -> dict:
-  saved = _retire("noop_ends_trial", False, "0c4c60f")(saved)
-  return _retire_value("leaf_value", "guess", "73d8bad")(saved)
-
-
-def _upgrade_from_v10(saved: dict) -> dict:
-  return saved  # Version 11 only added `leaf_draws`, which version 12 drops again.
-
-
-_upgrade_from_v11 = _retire("leaf_draws", 1, "6533c66", "2026-12-24")
-
-
-def _upgrade_from_v12(saved: dict) -> dict:
-  return saved  # Version 13 only added `support_share`, which version 14 drops again.
-
-
-_upgrade_from_v13 = _retire("support_share", 0.0, "7b4dbbf", "2026-12-24")
-
-
-def _upgrade_from_v14(saved: dict) -> dict:
-  if isinstance(saved.get("search"), dict):
-    saved["search"] = {"history_cut": False, **saved["search"]}
-  return saved
+  saved = _retire("noop_ends_trial", False, "0c4c60f", "2026-12-23")(saved)
+  return _retire_value("leaf_value", "guess", "73d8bad", "2026-12-23")(saved)
 
 
 # Version v -> the step that makes it v + 1.
-_UPGRADES = {1: _upgrade_from_v1, 2: _upgrade_from_v2, 3: _upgrade_from_v3, 4: _upgrade_from_v4,
-             5: _upgrade_from_v5, 6: _upgrade_from_v6, 7: _upgrade_from_v7, 8: _upgrade_from_v8,
-             9: _upgrade_from_v9, 10: _upgrade_from_v10, 11: _upgrade_from_v11,
-             12: _upgrade_from_v12, 13: _upgrade_from_v13,
-             14: _upgrade_from_v14}
+_UPGRADES = {
+    1: _upgrade_from_v1,
+    2: _added("first_trial_budget", 1),
+    3: _added("open_loop_weight", 0.0),
+    4: _added("max_backup_support", 0),
+    5: _unchanged,  # `pool_merged_values`, retired by the next step.
+    6: _retire("pool_merged_values", False, "ddcab18", "2026-12-23"),
+    7: _retire("open_loop_weight", 0.0, "58ccfb0", "2026-12-23"),
+    8: _unchanged,  # `noop_ends_trial`, retired by the next step.
+    9: _upgrade_from_v9,
+    10: _unchanged,  # `leaf_draws`.
+    11: _retire("leaf_draws", 1, "6533c66", "2026-12-24"),
+    12: _unchanged,  # `support_share`.
+    13: _retire("support_share", 0.0, "7b4dbbf", "2026-12-24"),
+    14: _added("history_cut", False),
+}
 
 
 def upgrade_settings(saved: dict, path: str = SETTINGS_FILE) -> dict:

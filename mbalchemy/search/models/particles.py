@@ -101,9 +101,10 @@ def condition_on_history(particles: BeliefParticles, mask: chex.Array, obs: chex
   the particles left are those whose chemistry explains every dip and every trial start seen
   (a step that none explains keeps the mask it had)."""
   def body(t, m):
-    cut = condition(particles, m, obs[t], actions[t], obs[t + 1], t + 1)
-    return jnp.where(t < length, cut, m)
-  return jax.lax.fori_loop(0, actions.shape[0], body, mask)
+    return condition(particles, m, obs[t], actions[t], obs[t + 1], t + 1)
+  # `length` steps, not T: a traced bound is a while loop (under vmap it runs to the batch's
+  # longest history and keeps each shorter one's mask), whose carry is the N / 32-word mask.
+  return jax.lax.fori_loop(0, jnp.minimum(length, actions.shape[0]), body, mask)
 
 
 def mask_count(mask: chex.Array) -> chex.Array:
