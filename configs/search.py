@@ -50,6 +50,12 @@ BUILD.md has the commands and the paired deltas):
   before it (the head at every child, the paper's C1, C2: `--search.belief_particles=0
   --search.c1=0.57 --search.c2=16.15`, which resumes the sweeps committed with it) gets
   259.8 ± 5.3 at 500 and 263.9 ± 5.5 at 1,250 on the first 100 (2026-12-17, 2026-12-22).
+* `best_learned_v2`: `best_learned` with its root's particles cut by the real history
+  (`history_cut`): 267.8 ± 5.4 at 500 on the first 100 (2026-12-24; +4.21 ± 1.39 paired over
+  `best_learned` at 500 with the same keys, trial 1 +2.73 ± 0.76; +2.10 ± 1.31 over
+  `best_learned` at 1,250). `best_learned` stays without the cut, so its sweeps resume. The
+  Bayes- and oracle-model rows of a sweep searching with it run without the cut (their roots
+  hold the exact posterior).
 """
 
 from __future__ import annotations
@@ -61,7 +67,7 @@ import ml_collections
 from mbalchemy.search.config import SearchConfig
 
 PRESETS = ("paper", "default", "main_job", "best_bayes", "best_bayes_v2", "best_oracle",
-           "best_learned")
+           "best_learned", "best_learned_v2")
 
 # The SearchConfig fields a preset sets (the episode and trial lengths are the level's, and
 # max_depth is each model's: 16 for the learned model, the horizon for the others).
@@ -97,6 +103,10 @@ def get_config(preset: str = "default") -> ml_collections.ConfigDict:
     c.horizon, c.leaf_value, c.temperature = "trial", "revealed", 0.0
     c.c1, c.c2 = 7.78, 7.07
     c.belief_particles = 1024
+  elif preset == "best_learned_v2":
+    c.horizon, c.leaf_value, c.temperature = "trial", "revealed", 0.0
+    c.c1, c.c2 = 7.78, 7.07
+    c.belief_particles, c.history_cut = 1024, True
   return c
 
 

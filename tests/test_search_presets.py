@@ -40,8 +40,23 @@ def test_the_presets_hold_the_measured_settings():
           == ("trial", "revealed", "max", "value"))
   learned = presets.get_config("best_learned")
   assert (presets.search_config(learned), learned.belief_particles) == (bayes, 1024)
+  learned_v2 = presets.get_config("best_learned_v2")
+  assert (presets.search_config(learned_v2), learned_v2.belief_particles) == (
+      dataclasses.replace(bayes, history_cut=True), 1024)
   job = presets.search_config(presets.get_config("main_job"))
   assert (job.horizon, job.leaf_value, job.temperature) == ("trial", "cash_in", 0.55)
+
+
+def test_the_reference_rows_of_a_history_cut_search_run_without_it():
+  """`best_learned_v2` cuts the learned root's particles by the history, which the Bayes- and
+  oracle-model adapters refuse (their roots hold the exact posterior): a sweep's reference rows
+  search with everything else of it and without the cut."""
+  from mbalchemy import env as aenv
+  config = presets.search_config(presets.get_config("best_learned_v2"))
+  rows = evaluation.planner_rows([7], config, checkpoint=None, env_params=aenv.make_params(),
+                                 bayes_planner=True)
+  assert [r.name for r in rows] == ["bayes_planner_7", "oracle_planner_7"]
+  assert all(r.info.kind in ("bayes_planner", "oracle_planner") for r in rows)
 
 
 def test_label_names_the_preset_and_what_differs_from_the_default():
