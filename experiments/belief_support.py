@@ -9,7 +9,8 @@ and max of the distinct count and the share of roots whose particles are one che
 learned root's `support` (`mbalchemy.search.models.particles.distinct_count`), which
 `SearchConfig.max_backup_support` reads; and the share of the particles that the history's own
 evidence keeps (`particles.condition_on_history`: every dip and trial start of steps 0..t-1
-explained), which the head alone does not enforce.
+explained), which the head alone does not enforce, with the distinct count among those (the
+support that `SearchConfig.history_cut` leaves for `max_backup_support`).
 """
 
 from absl import app
@@ -61,22 +62,24 @@ def main(argv):
 
   def count(lg, k, history, actions, t):
     p = P.draw(lg, k, num, net.config.belief_frame)
-    kept = P.mask_count(P.condition_on_history(p, P.all_mask(num), history, actions, t))
-    return P.distinct_count(p), kept
+    mask = P.condition_on_history(p, P.all_mask(num), history, actions, t)
+    return P.distinct_count(p), P.mask_count(mask), P.distinct_count(p, mask)
 
   count = jax.jit(jax.vmap(count, in_axes=(0, 0, 0, 0, None)))
   history = jnp.asarray(batch.obs, jnp.float32)
   actions = jnp.asarray(batch.actions)[:, :C.EPISODE_LENGTH]
   print(f"| step | distinct of {num}: median | min | max | roots with one | particles the "
-        "history's evidence keeps: median | min |")
-  print("|---:|---:|---:|---:|---:|---:|---:|")
+        "history's evidence keeps: median | min | distinct among them: median | roots with one |")
+  print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
   for t in steps:
     step = jnp.full((obs.shape[0],), t, jnp.int32)
     logits = net.apply(params, None, obs[:, t], table[:, t], step, method=WorldModel.belief)
-    c, kept = count(logits, jax.random.split(jax.random.key(t), obs.shape[0]), history, actions, t)
-    c, kept = np.asarray(c), np.asarray(kept) / num
+    c, kept, left = count(logits, jax.random.split(jax.random.key(t), obs.shape[0]), history,
+                          actions, t)
+    c, kept, left = np.asarray(c), np.asarray(kept) / num, np.asarray(left)
     print(f"| {t} | {np.median(c):.0f} | {c.min()} | {c.max()} | {(c == 1).mean():.0%} | "
-          f"{np.median(kept):.0%} | {kept.min():.0%} |")
+          f"{np.median(kept):.0%} | {kept.min():.0%} | {np.median(left):.0f} | "
+          f"{(left == 1).mean():.0%} |")
 
 
 if __name__ == "__main__":

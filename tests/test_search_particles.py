@@ -133,6 +133,9 @@ def test_the_learned_planner_with_history_cut_roots_its_particles_in_the_history
       if name == "cut":
         np.testing.assert_array_equal(root.payload.mask[0], want, err_msg=f"step {t}")
       masks[name].append(int(P.mask_count(root.payload.mask[0])))
+      # The support the certain-root switch reads: the chemistries the mask keeps.
+      assert int(root.support[0]) == int(P.distinct_count(
+          jax.tree.map(lambda x: x[0], root.context.particles), root.payload.mask[0]))
   assert masks["plain"] == [64] * steps
   assert masks["cut"][0] == 64 and min(masks["cut"]) < 64
   with pytest.raises(ValueError, match="history_cut=True cuts the root's belief particles"):
@@ -177,6 +180,13 @@ def test_the_distinct_count_of_particles_is_the_number_of_different_chemistries(
   hand = P.of_factors(jax.tree.map(lambda x: x[jnp.array([5, 9, 5, 2, 9, 9] + [2] * 26)],
                                    belief.chemistry_factors(HYP.chemistry)))
   assert int(P.distinct_count(hand)) == 3
+  # Under a mask: only the particles it keeps count (a left-out 9 merges with no kept one).
+  def masked(keep):
+    bits = np.zeros(32, bool)
+    bits[keep] = True
+    return int(P.distinct_count(hand, posterior.pack_mask(jnp.asarray(bits))))
+  assert (masked([0, 2]), masked([0, 1, 4]), masked([3, 6, 7]), masked([1, 3, 5])) == (1, 2, 1, 2)
+  assert masked(list(range(32))) == 3
   target = jax.tree.map(lambda x: x[777], HYP.chemistry)
   peaked = belief.Factors(*(jax.nn.one_hot(i, n) * 1e4 for i, n in
                             zip(belief.targets(target, "perceived"), belief.FACTOR_SIZES)))

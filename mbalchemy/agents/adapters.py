@@ -153,7 +153,10 @@ def learned_adapter(net: WorldModel, search_config: SearchConfig, distinct_only:
       if search_config.history_cut:  # Only the particles that explain steps 0..t-1.
         mask = jax.vmap(particles_lib.condition_on_history, in_axes=(0, 0, None, None, None))(
             root.context.particles, root.payload.mask, seen_obs, seen_actions, t)
-        root = root._replace(payload=root.payload._replace(mask=mask))
+        # The support `max_backup_support` reads: the chemistries the cut leaves.
+        root = root._replace(payload=root.payload._replace(mask=mask),
+                             support=jax.vmap(particles_lib.distinct_count)(
+                                 root.context.particles, mask))
     return LearnedBelief(history=history, prev_obs=obs_ids, prev_reward=reward_id,
                          memory=memory, seen_obs=seen_obs, seen_actions=seen_actions), root, key
 

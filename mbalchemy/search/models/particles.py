@@ -70,12 +70,16 @@ def of_factors(factors: belief_lib.Factors) -> BeliefParticles:
                          indicators=bayes.indicator_table(hyp))
 
 
-def distinct_count(particles: BeliefParticles) -> chex.Array:
-  """int32 []: how many different chemistries the N particles hold (1: the belief is certain)."""
+def distinct_count(particles: BeliefParticles, mask: chex.Array | None = None) -> chex.Array:
+  """int32 []: how many different chemistries the N particles hold (1: the belief is certain),
+  or, given a packed `mask`, the particles it keeps."""
   num = jax.tree.leaves(particles.factors)[0].shape[0]
-  # The search's own merge of identical samples: one nonzero weight per distinct chemistry.
-  weights = action_selection.merge_weights(particles.factors, jnp.zeros((num,), jnp.float32))
-  return jnp.sum(weights > 0, dtype=jnp.int32)
+  keep = jnp.ones((num,), bool) if mask is None else posterior.unpack_mask(mask)
+  # The search's own merge of identical samples: one nonzero weight per distinct chemistry; a
+  # particle left out gets a key of its own (a negative "reward"), so it merges with none.
+  keys = jnp.where(keep, 0.0, -1.0 - jnp.arange(num, dtype=jnp.float32))
+  weights = action_selection.merge_weights(particles.factors, keys)
+  return jnp.sum((weights > 0) & keep, dtype=jnp.int32)
 
 
 def all_mask(num: int) -> chex.Array:
