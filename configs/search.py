@@ -53,8 +53,8 @@ BUILD.md has the commands and the paired deltas):
 * `best_learned_v2`: `best_learned` with its root's particles cut by the real history
   (`history_cut`): 267.8 ± 5.4 at 500 on the first 100 (2026-12-24; +4.21 ± 1.39 paired over
   `best_learned` at 500 with the same keys, trial 1 +2.73 ± 0.76; +2.10 ± 1.31 over
-  `best_learned` at 1,250; at 1,250 on the first 80, +2.66 ± 1.52 over `best_learned` at 1,250
-  and −1.09 ± 1.62 against itself at 500). `best_learned` stays without the cut, so its sweeps resume. The
+  `best_learned` at 1,250; at 1,250 on the first 100, 267.8 ± 5.1: +2.12 ± 1.31 over `best_learned`
+  at 1,250 and +0.02 ± 1.49 against itself at 500). `best_learned` stays without the cut, so its sweeps resume. The
   Bayes- and oracle-model rows of a sweep searching with it run without the cut (their roots
   hold the exact posterior).
 """
