@@ -95,9 +95,8 @@ def get_config(preset: str = "default") -> ml_collections.ConfigDict:
     c.horizon, c.leaf_value, c.temperature = "trial", "revealed", 0.0
     c.c1, c.c2 = 7.78, 7.07
   elif preset == "best_bayes_v2":
-    c.horizon, c.leaf_value, c.temperature = "trial", "revealed", 0.0
-    c.c1, c.c2 = 7.78, 7.07
-    c.num_samples, c.max_backup_support = 6, 1
+    c = get_config("best_bayes")
+    c.preset, c.num_samples, c.max_backup_support = preset, 6, 1
   elif preset == "best_oracle":
     c.horizon, c.leaf_value, c.backup, c.played_action = "trial", "revealed", "max", "value"
   elif preset == "best_learned":
@@ -105,9 +104,8 @@ def get_config(preset: str = "default") -> ml_collections.ConfigDict:
     c.c1, c.c2 = 7.78, 7.07
     c.belief_particles = 1024
   elif preset == "best_learned_v2":
-    c.horizon, c.leaf_value, c.temperature = "trial", "revealed", 0.0
-    c.c1, c.c2 = 7.78, 7.07
-    c.belief_particles, c.history_cut = 1024, True
+    c = get_config("best_learned")
+    c.preset, c.history_cut = preset, True
   return c
 
 

@@ -35,7 +35,6 @@ from mbalchemy.model.world_model import WorldModel
 from mbalchemy.search import values as values_lib
 from mbalchemy.search.config import SearchConfig
 from mbalchemy.search.models import learned
-from mbalchemy.search.models import particles as particles_lib
 from mbalchemy.search.models import posterior as bayes_lib
 from mbalchemy.search.models import true_chemistry
 from mbalchemy.search.search import search as run_search
@@ -149,14 +148,10 @@ def learned_adapter(net: WorldModel, search_config: SearchConfig, distinct_only:
           jnp.where(t > 0, prev_action, 0).astype(jnp.int32))
     if belief_particles:
       k_root, key = jax.random.split(key)
-      root = learned.with_belief_particles(net, params, k_root, root, belief_particles)
-      if search_config.history_cut:  # Only the particles that explain steps 0..t-1.
-        mask = jax.vmap(particles_lib.condition_on_history, in_axes=(0, 0, None, None, None))(
-            root.context.particles, root.payload.mask, seen_obs, seen_actions, t)
-        # The support `max_backup_support` reads: the chemistries the cut leaves.
-        root = root._replace(payload=root.payload._replace(mask=mask),
-                             support=jax.vmap(particles_lib.distinct_count)(
-                                 root.context.particles, mask))
+      # With the cut: only the particles that explain steps 0..t-1 (root.step = t).
+      root = learned.with_belief_particles(
+          net, params, k_root, root, belief_particles,
+          (seen_obs, seen_actions) if search_config.history_cut else None)
     return LearnedBelief(history=history, prev_obs=obs_ids, prev_reward=reward_id,
                          memory=memory, seen_obs=seen_obs, seen_actions=seen_actions), root, key
 

@@ -249,10 +249,14 @@ def learned_root(context, obs, reward, memory=None) -> protocol.Root:
 
 
 def with_belief_particles(net: WorldModel, params, key: chex.PRNGKey, root: protocol.Root,
-                          num: int) -> protocol.Root:
+                          num: int, history=None) -> protocol.Root:
   """`root` (batched, from `learned_root`) with `num` chemistry particles per search drawn from
   the belief head after the real history, for `learned_model(..., belief_particles=num)`,
   and its `support`: the number of distinct chemistries among them.
+
+  `history`: None, or the real (obs floats [T + 1, 39], actions int [T]) shared by the batch:
+  the root's mask then keeps only the particles that explain its first `root.step` steps
+  (`particles.condition_on_history`; `SearchConfig.history_cut`), and the support counts those.
 
   The head must read the memory alone (`ModelConfig.belief_inputs="memory"`): it then needs
   no e_{t-1}, which the root does not hold (and which does not exist at t = 0).
@@ -268,12 +272,16 @@ def with_belief_particles(net: WorldModel, params, key: chex.PRNGKey, root: prot
   batch = root.step.shape[0]
   draws = jax.vmap(lambda lg, k: particles_lib.draw(lg, k, num, net.config.belief_frame))(
       logits, jax.random.split(key, batch))
-  payload = root.payload._replace(mask=jnp.broadcast_to(particles_lib.all_mask(num),
-                                                        (batch, num // 32)))
-  # The root's support: the distinct chemistries among its particles (the head's belief, not
-  # the truth; `SearchConfig.max_backup_support` reads it).
-  return root._replace(payload=payload, context=root.context._replace(particles=draws),
-                       support=jax.vmap(particles_lib.distinct_count)(draws))
+  mask = jnp.broadcast_to(particles_lib.all_mask(num), (batch, num // 32))
+  if history is not None:
+    obs, actions = history
+    mask = jax.vmap(particles_lib.condition_on_history, in_axes=(0, 0, None, None, 0))(
+        draws, mask, obs, actions, root.step)
+  # The root's support: the distinct chemistries among the particles it keeps (the head's
+  # belief, not the truth; `SearchConfig.max_backup_support` reads it).
+  return root._replace(payload=root.payload._replace(mask=mask),
+                       context=root.context._replace(particles=draws),
+                       support=jax.vmap(particles_lib.distinct_count)(draws, mask))
 
 
 def check_particle_head(net: WorldModel) -> None:
