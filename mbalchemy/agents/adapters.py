@@ -35,6 +35,7 @@ from mbalchemy.model.world_model import WorldModel
 from mbalchemy.search import values as values_lib
 from mbalchemy.search.config import SearchConfig
 from mbalchemy.search.models import learned
+from mbalchemy.search.models import particles as particles_lib
 from mbalchemy.search.models import posterior as bayes_lib
 from mbalchemy.search.models import true_chemistry
 from mbalchemy.search.search import search as run_search
@@ -169,8 +170,13 @@ def learned_adapter(net: WorldModel, search_config: SearchConfig, distinct_only:
     bucket = jnp.sum(jnp.asarray(capacities) < t)
     return jax.lax.switch(bucket, [functools.partial(plan, c) for c in capacities], root)
 
+  def certain_state(params, key, root, obs, t):
+    del params
+    return particles_lib.first_state(
+        jax.tree.map(lambda x: x[0], root.context.particles), root.payload.mask[0], key, obs, t)
+
   return ModelAdapter(name="learned_planner", model=model, init=init, observe=observe,
-                      search=search)
+                      search=search, certain_state=certain_state if belief_particles else None)
 
 
 @functools.lru_cache(maxsize=None)
@@ -260,8 +266,13 @@ def bayes_adapter(env_params: EnvParams, search_config: SearchConfig,
     del root  # A tree may be continued only if its particles were the whole posterior.
     return jnp.sum(belief.posterior) <= capacity
 
+  def certain_state(params, key, root, obs, t):
+    # Support 1 fits any capacity: the root's first particle is the one hypothesis left.
+    return bayes_lib.state_under(params, root.context.index[0, 0], key, obs, t)
+
   return ModelAdapter(name="bayes_planner", model=model, init=init, observe=observe,
-                      template_root=template_root, reusable=reusable)
+                      template_root=template_root, reusable=reusable,
+                      certain_state=certain_state)
 
 
 @functools.lru_cache(maxsize=None)
@@ -310,9 +321,13 @@ def true_chemistry_adapter(env_params: EnvParams, search_config: SearchConfig,
     del params
     return true_chemistry.true_chemistry_root(batch_of_one(aenv.reset(key, env_params_)[1]))
 
+  def certain_state(params, key, root, obs, t):
+    del params, key, obs, t  # The root is the true state.
+    return jax.tree.map(lambda x: x[0], root.payload)
+
   return ModelAdapter(name="oracle_planner", model=model, init=lambda *_: (), observe=observe,
                       template_root=template_root, reusable=lambda belief, root: jnp.bool_(True),
-                      privileged=True)
+                      certain_state=certain_state, privileged=True)
 
 
 @functools.lru_cache(maxsize=None)

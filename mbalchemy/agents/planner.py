@@ -33,6 +33,7 @@ from flax import struct
 
 from mbalchemy.agents.base import Policy
 from mbalchemy.env import constants as C
+from mbalchemy.env import plans
 from mbalchemy.search import protocol
 from mbalchemy.search import reuse as reuse_lib
 from mbalchemy.search.config import SearchConfig
@@ -61,6 +62,9 @@ class ModelAdapter(NamedTuple):
     reusable: with reuse only, `(belief, root) -> bool []`: whether a tree searched from `root`
       may be continued later (the Bayes model: only when its particles were the whole posterior).
       A continued tree keeps the root context it was searched with.
+    certain_state: for `SearchConfig.certain_plan`, `(params, key, root, obs, t) -> EnvState`:
+      a simulator state showing `obs` at step t under the chemistry of a root whose support
+      is 1 (its only hypothesis or particle); its value elsewhere is unused.
     privileged: the adapter reads the true env state.
   """
   name: str
@@ -70,6 +74,7 @@ class ModelAdapter(NamedTuple):
   search: Callable[..., SearchOutput] | None = None
   template_root: Callable[..., protocol.Root] | None = None
   reusable: Callable[[Any, protocol.Root], chex.Array] | None = None
+  certain_state: Callable[..., Any] | None = None
   privileged: bool = False
 
 
@@ -123,6 +128,10 @@ def model_planner(adapter: ModelAdapter, search_config: SearchConfig, num_expans
   if reuse_subtree and (adapter.reusable is None or adapter.template_root is None):
     raise ValueError(f"{adapter.name}: reuse_subtree=True, but this model's planner cannot "
                      "continue a tree; expected reuse_subtree=False.")
+  if search_config.certain_plan and adapter.certain_state is None:
+    raise ValueError(f"{adapter.name}: search_config.certain_plan=True plays the plan of a "
+                     "certain root's one chemistry, which this model's roots do not name; "
+                     "expected False.")
   first_trial = search_config.first_trial_budget * num_expansions
   scheduled = first_trial != num_expansions
   if reuse_subtree and scheduled:
@@ -154,12 +163,20 @@ def model_planner(adapter: ModelAdapter, search_config: SearchConfig, num_expans
     return state.replace(tree=only_of_batch(tree), context=only_of_batch(root.context),
                          reusable=jnp.bool_(False))
 
+  def certain_or(action, params, key, root, obs, t, env_params):
+    """With `certain_plan`: a root of support 1 plays its chemistry's plan, not `action`.
+    The plan's state draws from its own key, so the search's draws do not change."""
+    if not search_config.certain_plan:
+      return action
+    state = adapter.certain_state(params, jax.random.fold_in(key, 0x5EED), root, obs, t)
+    return jnp.where(root.support[0] == 1, plans.next_action(state, env_params), action)
+
   def act(params, key, state: PlannerState, obs, reward, t, env_state, env_params):
-    del env_params
     belief, root, key = adapter.observe(params, key, state.belief, state.prev_action, obs, reward,
                                         t, env_state)
     if not reuse_subtree:
-      action = scheduled_action(params, key, root, t)
+      action = certain_or(scheduled_action(params, key, root, t), params, key, root, obs, t,
+                          env_params)
       return action, PlannerState(belief=belief, prev_action=action)
     fresh = only_of_batch(init_trees(params, root, model, search_config, capacity))
     tree, reused = reuse_lib.next_tree(state.tree, state.prev_action, obs, model.observation,
@@ -168,7 +185,7 @@ def model_planner(adapter: ModelAdapter, search_config: SearchConfig, num_expans
                            root.context)
     root = root._replace(context=batch_of_one(context))
     out = search(params, key, root, t, batch_of_one(tree))
-    action = out.action[0]
+    action = certain_or(out.action[0], params, key, root, obs, t, env_params)
     return action, PlannerState(belief=belief, prev_action=action, tree=only_of_batch(out.tree),
                                 context=context,
                                 reusable=jnp.where(reused, state.reusable,

@@ -172,8 +172,10 @@ def _read_json(path: str, what: str):
 #  14: the same day, `support_share` retired (commit 7b4dbbf holds it): a version-13 file that
 #      ran it at 0 reads as version 14; one that shared the support cannot be resumed;
 #  15: the same day, with the search's `history_cut` (version 14 let the real history reach the
-#      learned root's belief particles only through the head: False).
-FORMAT_VERSION = 15
+#      learned root's belief particles only through the head: False);
+#  16: the settings of 2026-12-24 (later), with the planners' `certain_plan` (version 15 played
+#      the search's action at every step: False).
+FORMAT_VERSION = 16
 FORMAT_KEY = formats.FORMAT_KEY
 
 # Version 1 -> 2: what a search ran with before each of these `SearchConfig` fields existed
@@ -253,6 +255,7 @@ _UPGRADES = {
     12: _unchanged,  # `support_share`.
     13: _retire("support_share", 0.0, "7b4dbbf", "2026-12-24"),
     14: _added("history_cut", False),
+    15: _added("certain_plan", False),
 }
 
 

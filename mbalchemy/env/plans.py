@@ -35,7 +35,8 @@ def stone_action(stone, potion, env_params: EnvParams):
 
 
 def plan_actions(chemistry, stones, potions, env_params: EnvParams, stone_exists=None,
-                 potion_exists=None, options: int | None = None):
+                 potion_exists=None, options: int | None = None,
+                 alloc: optimum.Allocation | None = None):
   """The optimal allocation of the present items as a trial's actions.
 
   Args:
@@ -44,12 +45,14 @@ def plan_actions(chemistry, stones, potions, env_params: EnvParams, stone_exists
     env_params: `EnvParams` (for the action layout).
     stone_exists, potion_exists: bool[3], bool[12] (None: all present, a fresh trial).
     options: `optimum.allocate`'s options (None: exact).
+    alloc: that allocation, when the caller has it already.
 
   Returns:
     (actions int32[20]: the dips, then the cauldron actions, padded with no-ops;
     the `optimum.Allocation`).
   """
-  alloc = optimum.allocate(chemistry, stones, potions, stone_exists, potion_exists, options)
+  if alloc is None:
+    alloc = optimum.allocate(chemistry, stones, potions, stone_exists, potion_exists, options)
   present = potions if potion_exists is None else jnp.where(potion_exists, potions, -1)
   exists = jnp.ones(C.NUM_STONES, bool) if stone_exists is None else stone_exists
   # Dips: the chosen paths' potion types, compacted in stone order.
@@ -71,6 +74,32 @@ def plan_actions(chemistry, stones, potions, env_params: EnvParams, stone_exists
   plan = plan[jnp.argsort(plan < 0, stable=True)][:C.STEPS_PER_TRIAL]
   noop = int(env_params.end_trial_action)
   return jnp.where(plan < 0, noop, plan).astype(jnp.int32), alloc
+
+
+def next_action(state, env_params: EnvParams) -> chex.Array:
+  """int32 []: the first action of the best plan for the rest of the trial from `state` if its
+  chemistry is the truth (mid-trial: the present items, the steps left).
+
+  The optimal allocation's plan (`plan_actions`, exact) when its dips and cash-ins fit in the
+  steps left and it returns more than cashing the present positive stones now; else the best
+  present positive stone into the cauldron; a no-op when no stone is worth anything. Played at
+  every step of a trial under the true chemistry it collects `optimum.trial_value(state, 1.0,
+  None)` (the simulator is deterministic given the chemistry; tested against the exact oracle).
+  """
+  alloc = optimum.allocate(state.chemistry, state.stones, state.potions, state.stone_exists,
+                           state.potion_exists, None)
+  actions, _ = plan_actions(state.chemistry, state.stones, state.potions, env_params,
+                            state.stone_exists, state.potion_exists, alloc=alloc)
+  left = optimum.steps_left(state.t)
+  dips = jnp.sum(jnp.asarray(optimum.PATH_TYPES)[state.stones, alloc.paths] >= 0)
+  fits = dips + jnp.sum((alloc.final_value > 0) & state.stone_exists) <= left
+  planned = jnp.where(fits, optimum.cash_in_return(alloc.final_value, dips, left, 1.0), -jnp.inf)
+  now_rewards = optimum.present_stone_rewards(state)
+  now = optimum.cash_in_return(now_rewards, 0, left, 1.0)
+  best_now = jnp.argmax(now_rewards)
+  cash = jnp.where(now_rewards[best_now] > 0, stone_action(best_now, -1, env_params),
+                   int(env_params.end_trial_action))
+  return jnp.where(planned > now, actions[0], cash).astype(jnp.int32)
 
 
 def is_dip(actions, env_params: EnvParams) -> chex.Array:

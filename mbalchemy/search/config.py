@@ -86,6 +86,13 @@ class SearchConfig:
       applies to its own steps); a history that none explains keeps them all.
       False: the real history reaches the particles only through the belief
       head. The other planners refuse True.
+    certain_plan: a planner option (`search` itself does not read it): at a
+      real step whose root belief holds one chemistry (`Root.support` 1), play
+      the first action of that chemistry's optimal plan for the rest of the
+      trial (`mbalchemy.env.plans.next_action`) instead of the search's
+      action; the other steps play the search's. What a search with exact
+      leaf values converges to when the belief is certain, without its
+      sampling noise. Planners whose roots have no support refuse True.
   """
   num_samples: int = 3
   discount: float = 0.99
@@ -109,6 +116,7 @@ class SearchConfig:
   first_trial_budget: int = 1
   max_backup_support: int = 0
   history_cut: bool = False
+  certain_plan: bool = False
 
   BACKUPS = ("mean", "max")
   PLAYED_ACTIONS = ("visits", "value")
@@ -151,6 +159,7 @@ class SearchConfig:
     _check(isinstance(self.first_trial_budget, int) and self.first_trial_budget >= 1,
            "first_trial_budget", "an int >= 1")
     _check(isinstance(self.history_cut, bool), "history_cut", "a bool")
+    _check(isinstance(self.certain_plan, bool), "certain_plan", "a bool")
     _check(isinstance(self.max_backup_support, int) and self.max_backup_support >= 0,
            "max_backup_support", "an int >= 0")
     _check(self.max_backup_support == 0 or (self.backup == "mean"

@@ -131,3 +131,13 @@ def revealed_value(particles: BeliefParticles, mask: chex.Array, key: chex.PRNGK
   chem = belief_lib.chemistry_of(jax.tree.map(lambda x: x[pick(mask, k_pick)],
                                               particles.factors))
   return optimum.trial_value(belief_lib.state_showing(chem, k_items, obs, t), discount)
+
+
+def first_state(particles: BeliefParticles, mask: chex.Array, key: chex.PRNGKey,
+                obs: chex.Array, t):
+  """A simulator state that shows `obs` (floats [39]) at step t under the first particle of
+  `mask` (one search): where the mask holds one chemistry, that chemistry's state
+  (`SearchConfig.certain_plan`). `key` draws the later trials' items."""
+  first = jnp.argmax(posterior.unpack_mask(mask))
+  chem = belief_lib.chemistry_of(jax.tree.map(lambda x: x[first], particles.factors))
+  return belief_lib.state_showing(chem, key, obs, t)
