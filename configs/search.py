@@ -68,7 +68,7 @@ import ml_collections
 from mbalchemy.search.config import SearchConfig
 
 PRESETS = ("paper", "default", "main_job", "best_bayes", "best_bayes_v2", "best_oracle",
-           "best_learned", "best_learned_v2")
+           "best_learned", "best_learned_v2", "best_learned_v3")
 
 # The SearchConfig fields a preset sets (the episode and trial lengths are the level's, and
 # max_depth is each model's: 16 for the learned model, the horizon for the others).
@@ -106,6 +106,9 @@ def get_config(preset: str = "default") -> ml_collections.ConfigDict:
   elif preset == "best_learned_v2":
     c = get_config("best_learned")
     c.preset, c.history_cut = preset, True
+  elif preset == "best_learned_v3":
+    c = get_config("best_learned_v2")
+    c.preset, c.certain_plan = preset, True
   return c
 
 

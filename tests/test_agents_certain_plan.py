@@ -149,3 +149,56 @@ def test_planners_without_a_certain_chemistry_refuse_the_switch():
     adapters.learned_planner(net, S.SearchConfig(max_depth=3, certain_plan=True), 4)
   with pytest.raises(ValueError, match="certain_plan"):
     S.SearchConfig(certain_plan=1)
+
+
+def _toy_certain_planner(batch_states):
+  """`model_planner` over the tabular toy MDP (`search.testing`) whose roots say they are
+  certain where the reward passed in is 0 (support 1, else 2), and whose certain state is a
+  fixed real one: its certain roots play that state's `next_action`, the others the search."""
+  from mbalchemy.agents.planner import ModelAdapter, model_planner
+  from mbalchemy.search import testing as toy
+  rng = np.random.default_rng(1)
+  p = rng.dirichlet(np.ones(4), size=(4, 3)).astype(np.float32)
+  mdp = toy.TabularMDP(jnp.asarray(p), jnp.asarray(rng.normal(size=(4, 3, 4)), jnp.float32))
+  real = jax.tree.map(lambda x: x[0], batch_states)
+
+  def observe(params, key, belief, prev_action, obs, reward, t, env_state):
+    del params, prev_action, obs, env_state
+    return belief, S.Root(payload=jnp.zeros(1, jnp.int32), step=jnp.full(1, t, jnp.int32),
+                          context=(), support=jnp.where(reward == 0, 1, 2)[None]), key
+
+  adapter = ModelAdapter(name="toy_planner", model=toy.toy_model(3),
+                         init=lambda params, key, env_params: jnp.int32(0), observe=observe,
+                         certain_state=lambda params, key, root, obs, t: real)
+  return model_planner(adapter, S.SearchConfig(certain_plan=True), 6), mdp, real
+
+
+def test_the_batched_planner_step_searches_only_the_uncertain_roots_and_plays_as_the_vmapped():
+  """B = 16 (sub-batch sizes 16, 8, 4, 0): for every count of uncertain roots, in any order,
+  `act_batch` plays exactly what the vmapped `act` plays (the searches draw from their own
+  episode's key), and the certain roots play the plan of their state."""
+  from mbalchemy.agents.planner import search_sizes
+  batch = 16
+  assert search_sizes(batch) == (16, 8, 4, 0)
+  _, states = jax.vmap(aenv.reset, in_axes=(0, None))(jax.random.split(jax.random.key(8), batch),
+                                                     ENV)
+  policy, mdp, real = _toy_certain_planner(states)
+  assert policy.act_batch is not None
+  init = jax.vmap(policy.init, in_axes=(None, 0, None))
+  vmapped = jax.vmap(policy.act, in_axes=(None, 0, 0, 0, 0, None, 0, None))
+
+  @_fast
+  def both(key, reward, t):
+    keys = jax.random.split(key, batch)
+    args = (mdp, keys, init(mdp, keys, ENV), jnp.zeros((batch, 39)), reward, t, states, ENV)
+    return policy.act_batch(*args)[0], vmapped(*args)[0]
+
+  planned = int(jax.jit(plans.next_action, static_argnums=1)(real, ENV))
+  rng = np.random.default_rng(2)
+  for need in (0, 1, 4, 5, 8, 9, 16):
+    uncertain = rng.permutation(batch) < need
+    got, want = map(np.asarray, both(jax.random.key(need), jnp.asarray(uncertain, jnp.float32),
+                                     jnp.int32(3)))
+    np.testing.assert_array_equal(got, want, err_msg=f"{need} uncertain")
+    assert (got[~uncertain] == planned).all()
+  assert (got != planned).any()  # The searches do not all play the plan's action.

@@ -43,6 +43,9 @@ def test_the_presets_hold_the_measured_settings():
   learned_v2 = presets.get_config("best_learned_v2")
   assert (presets.search_config(learned_v2), learned_v2.belief_particles) == (
       dataclasses.replace(bayes, history_cut=True), 1024)
+  learned_v3 = presets.get_config("best_learned_v3")
+  assert (presets.search_config(learned_v3), learned_v3.belief_particles) == (
+      dataclasses.replace(bayes, history_cut=True, certain_plan=True), 1024)
   job = presets.search_config(presets.get_config("main_job"))
   assert (job.horizon, job.leaf_value, job.temperature) == ("trial", "cash_in", 0.55)
 

@@ -16,6 +16,12 @@ of steps taken so far in the episode. Rollouts vmap `act` over episodes with
 with `lax.cond` at no select cost (e.g. plan once per trial). `env_state` is
 the true simulator state: only privileged agents (oracles) may read it; an
 agent that reads it must say so in its docstring (`Policy.privileged`).
+
+A policy may also give `act_batch(params, keys, agent_states, obs, reward, t, env_states,
+env_params)`, the same step for a batch of B episodes (leading [B] on every argument but
+`params`, `t` and `env_params`), which rollouts then call instead of the vmapped `act`. It must
+play what the vmapped `act` plays; it may share work across the batch (e.g. run a planner's
+searches only for the episodes that need one, `agents.planner`).
 """
 
 from __future__ import annotations
@@ -29,3 +35,4 @@ class Policy(NamedTuple):
   init: Callable[..., Any]
   act: Callable[..., Any]
   privileged: bool = False  # True if `act` reads the true env state.
+  act_batch: Callable[..., Any] | None = None  # The batched `act`, if the policy has one.

@@ -191,7 +191,47 @@ def model_planner(adapter: ModelAdapter, search_config: SearchConfig, num_expans
                                 reusable=jnp.where(reused, state.reusable,
                                                    adapter.reusable(belief, root)))
 
+  batched = None
+  if search_config.certain_plan and not reuse_subtree:
+    observe = jax.vmap(adapter.observe, in_axes=(None, 0, 0, 0, 0, 0, None, 0))
+
+    def act_batch(params, keys, state: PlannerState, obs, reward, t, env_state, env_params):
+      """`act` for B episodes at once: the certain roots play their plan, and only the others'
+      searches run, gathered into the smallest of the sizes `search_sizes(B)` that holds
+      them (a `lax.switch` on their count, which is unbatched here: a real branch)."""
+      belief, root, key = observe(params, keys, state.belief, state.prev_action, obs, reward,
+                                  t, env_state)
+      certain = root.support[:, 0] == 1
+      sizes = search_sizes(certain.shape[0])
+      order = jnp.argsort(certain, stable=True)  # The roots that need a search first.
+
+      def searched(size):
+        def run():
+          if size == 0:
+            return jnp.zeros(certain.shape, jnp.int32)
+          take = order[:size]
+          sub = jax.tree.map(lambda x: x[take], (key, root))
+          out = jax.vmap(lambda k, r: scheduled_action(params, k, r, t))(*sub)
+          return jnp.zeros(certain.shape, jnp.int32).at[take].set(out.astype(jnp.int32))
+        return run
+
+      need = jnp.sum(~certain)
+      branch = jnp.sum(jnp.asarray(sizes) >= need) - 1  # The smallest size >= need.
+      action = jax.lax.switch(branch, [searched(size) for size in sizes])
+      action = jax.vmap(lambda a, k, r, o: certain_or(a, params, k, r, o, t, env_params))(
+          action, key, root, obs)
+      return action, PlannerState(belief=belief, prev_action=action)
+
+    batched = act_batch
+
   suffix = ("_reuse" if reuse_subtree else "") + (
       f"_first_trial_x{search_config.first_trial_budget}" if scheduled else "")
   return Policy(name=f"{adapter.name}_{num_expansions}{suffix}", init=init, act=act,
-                privileged=adapter.privileged)
+                privileged=adapter.privileged, act_batch=batched)
+
+
+def search_sizes(batch: int) -> tuple[int, ...]:
+  """The sub-batch sizes a batched planner step may search (`certain_plan`): B, B / 2 and B / 4
+  (rounded up, each once), then 0 (every root certain): (20, 10, 5, 0), (1, 0). Each size is
+  one more compiled search."""
+  return tuple(sorted({batch, -(-batch // 2), -(-batch // 4)}, reverse=True)) + (0,)

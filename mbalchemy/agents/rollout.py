@@ -86,7 +86,7 @@ def _play(policy, env_params, policy_params, init_keys, step_keys, states) -> Ep
   agent_states = jax.vmap(policy.init, in_axes=(None, 0, None))(policy_params, init_keys,
                                                                  env_params)
   obs = jax.vmap(alchemy.observation, in_axes=(0, None))(states, env_params)
-  act = jax.vmap(policy.act, in_axes=(None, 0, 0, 0, 0, None, 0, None))
+  act = policy.act_batch or jax.vmap(policy.act, in_axes=(None, 0, 0, 0, 0, None, 0, None))
   env_step = jax.vmap(alchemy.step, in_axes=(None, 0, 0, None))
 
   def body(carry, xs):
