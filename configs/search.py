@@ -17,7 +17,9 @@ first trial k times the budget (`--search.first_trial_budget=8`: +1.8 ± 1.0 pai
 searches whose root belief holds at most n chemistries (n = 1: +0.30 ± 0.06 on the same 100;
 n = 16: −1.1 ± 0.8 against n = 1, 2026-12-23; the Bayes root counts its posterior, the learned
 root its distinct belief particles). `SearchConfig.history_cut=True` keeps at the learned root
-only the belief particles that explain the real history (2026-12-24). Retired switches and their
+only the belief particles that explain the real history (2026-12-24), and
+`SearchConfig.certain_plan=True` plays the optimal trial plan of a root that holds one
+chemistry (2026-12-24). Retired switches and their
 figures: BUILD.md.
 
 Presets (figures: mean episode return on DeepMind's evaluation episodes, seed 0, 2 CPU cores;
@@ -57,6 +59,11 @@ BUILD.md has the commands and the paired deltas):
   at 1,250 and +0.02 ± 1.49 against itself at 500). `best_learned` stays without the cut, so its sweeps resume. The
   Bayes- and oracle-model rows of a sweep searching with it run without the cut (their roots
   hold the exact posterior).
+* `best_learned_v3`: `best_learned_v2` with a root that holds one chemistry playing that
+  chemistry's optimal trial plan (`certain_plan`): 271.5 ± 5.4 at 500 on the first 100
+  (2026-12-24; +3.65 ± 0.69 paired over `best_learned_v2`, all in trials 4–10). On the Bayes
+  model the switch adds +0.01 ± 0.01 to `best_bayes_v2` (its certain roots already search the
+  true dynamics with the Bellman backup), so no Bayes preset has it.
 """
 
 from __future__ import annotations
