@@ -16,7 +16,11 @@ expansions. The three models differ only in their `ModelAdapter` (`mbalchemy.age
 Batching. The rollout vmaps `act` over the B episodes; `act` runs `search` on a batch of one, so
 the vmapped act is a batch of B searches exactly as `search` itself vmaps one search over B
 roots: one model call per expansion for all B x K samples, inside one `fori_loop` over
-expansions (verified on the jaxpr in `tests/test_agents_planner.py`).
+expansions (verified on the jaxpr in `tests/test_agents_planner.py`). With
+`SearchConfig.certain_plan` the planner also has a batched step (`Policy.act_batch`, which the
+rollout then calls): the roots whose belief holds one chemistry play its plan, and only the
+others' searches run, gathered into a smaller static sub-batch (`search_sizes`); it plays what
+the vmapped `act` plays.
 
 Use: `agents.evaluate_fixed(learned_planner(net, config, 100), key, env_params, es.chemistry,
 es.items, policy_params=params)` returns per-episode and per-trial returns.
