@@ -10,7 +10,9 @@ learned root's `support` (`mbalchemy.search.models.particles.distinct_count`), w
 `SearchConfig.max_backup_support` reads; and the share of the particles that the history's own
 evidence keeps (`particles.condition_on_history`: every dip and trial start of steps 0..t-1
 explained), which the head alone does not enforce, with the distinct count among those (the
-support that `SearchConfig.history_cut` leaves for `max_backup_support`).
+support that `SearchConfig.history_cut` leaves for `max_backup_support`); and the share of
+roots whose particles hold the episode's true chemistry, among all draws and among the kept
+(a root without it can only be certain of a wrong one).
 """
 
 from absl import app
@@ -23,11 +25,13 @@ import cli  # one-line errors for bad input (experiments/cli.py)
 from mbalchemy import data
 from mbalchemy import model as wm
 from mbalchemy.env import constants as C
+from mbalchemy.model import belief as belief_lib
 from mbalchemy.model import inference
 from mbalchemy.model import memory as M
 from mbalchemy.model.world_model import WorldModel
 from mbalchemy.search.models import learned
 from mbalchemy.search.models import particles as P
+from mbalchemy.search.models import posterior
 from mbalchemy.train import loop
 
 _CHECKPOINT = flags.DEFINE_string("checkpoint", "artifacts/cpu_world_model_icl_belief",
@@ -60,26 +64,31 @@ def main(argv):
                             jnp.asarray(batch.actions)[:, :C.EPISODE_LENGTH])
   num = _PARTICLES.value
 
-  def count(lg, k, history, actions, t):
+  def count(lg, k, history, actions, truth, t):
     p = P.draw(lg, k, num, net.config.belief_frame)
     mask = P.condition_on_history(p, P.all_mask(num), history, actions, t)
-    return P.distinct_count(p), P.mask_count(mask), P.distinct_count(p, mask)
+    is_truth = jnp.all(jnp.stack([a == b for a, b in zip(p.factors, truth)]), axis=0)  # [N]
+    kept_truth = jnp.any(is_truth & posterior.unpack_mask(mask))
+    return (P.distinct_count(p), P.mask_count(mask), P.distinct_count(p, mask),
+            jnp.any(is_truth), kept_truth)
 
-  count = jax.jit(jax.vmap(count, in_axes=(0, 0, 0, 0, None)))
+  count = jax.jit(jax.vmap(count, in_axes=(0, 0, 0, 0, 0, None)))
+  truth = jax.vmap(belief_lib.chemistry_factors)(batch.chemistry)
   history = jnp.asarray(batch.obs, jnp.float32)
   actions = jnp.asarray(batch.actions)[:, :C.EPISODE_LENGTH]
   print(f"| step | distinct of {num}: median | min | max | roots with one | particles the "
-        "history's evidence keeps: median | min | distinct among them: median | roots with one |")
-  print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+        "history's evidence keeps: median | min | distinct among them: median | roots with one | "
+        "true chemistry drawn | ... and kept |")
+  print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
   for t in steps:
     step = jnp.full((obs.shape[0],), t, jnp.int32)
     logits = net.apply(params, None, obs[:, t], table[:, t], step, method=WorldModel.belief)
-    c, kept, left = count(logits, jax.random.split(jax.random.key(t), obs.shape[0]), history,
-                          actions, t)
+    c, kept, left, drawn, held = count(logits, jax.random.split(jax.random.key(t), obs.shape[0]),
+                                       history, actions, truth, t)
     c, kept, left = np.asarray(c), np.asarray(kept) / num, np.asarray(left)
     print(f"| {t} | {np.median(c):.0f} | {c.min()} | {c.max()} | {(c == 1).mean():.0%} | "
           f"{np.median(kept):.0%} | {kept.min():.0%} | {np.median(left):.0f} | "
-          f"{(left == 1).mean():.0%} |")
+          f"{(left == 1).mean():.0%} | {np.mean(drawn):.0%} | {np.mean(held):.0%} |")
 
 
 if __name__ == "__main__":
