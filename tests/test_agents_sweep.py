@@ -109,7 +109,10 @@ net = wm.WorldModel(testing.tiny_config())
 params = jax.device_put(testing.random_params(net), jax.devices()[0])
 env_params = levels.make_params()
 rows = [sweep.Row("learned", adapters.learned_planner(net, search.SearchConfig(max_depth=4), 6), params),
-        sweep.Row("oracle", adapters.oracle_planner(env_params, search.SearchConfig(), 6), None)]
+        sweep.Row("oracle", adapters.oracle_planner(env_params, search.SearchConfig(), 6), None),
+        # The batched step of `certain_plan` (every oracle root is certain: the plan, no search).
+        sweep.Row("certain", adapters.oracle_planner(env_params, search.SearchConfig(
+            certain_plan=True), 6), None)]
 settings = dict(evaluation_set=True, first=6, episodes=None,
                 level="perceptual_mapping_randomized_with_random_bottleneck", seed=3, batch=6)  # one chunk of 6: padded to 8 on 4 devices
 out = {{}}
@@ -131,13 +134,16 @@ print(json.dumps(out))
 @pytest.mark.slow
 def test_sweep_on_four_devices_equals_one_device(launch, tmp_path):
   """Episodes split over 4 fake CPU devices (shard_map; a chunk of 6 padded to 8) give the same
-  returns as 1 device, in a sweep and in `evaluate_fixed`."""
+  returns as 1 device, in a sweep and in `evaluate_fixed`; so does the planners' batched step
+  (`certain_plan`), whose oracle plays the released search oracle."""
+  from mbalchemy.env import evaluation_set
   proc = launch(["-c", _SHARDED_SWEEP.format(root=ROOT, tmp=str(tmp_path))],
                 env=fast_compile_env(num_devices=4))
   assert proc.returncode == 0, proc.stderr[-3000:]
   out = json.loads(proc.stdout.strip().splitlines()[-1])
-  for name in ("learned", "oracle", "evaluate_fixed"):
+  for name in ("learned", "oracle", "certain", "evaluate_fixed"):
     np.testing.assert_array_equal(out["1"][name], out["4"][name])
+  np.testing.assert_array_equal(out["4"]["certain"], evaluation_set.load(6).search_oracle)
   assert np.shape(out["4"]["evaluate_fixed"]) == (6, 10)
   assert np.asarray(out["1"]["oracle"]).sum() != 0  # the planner collected something
 
