@@ -21,6 +21,7 @@ from mbalchemy.env import evaluation_set, plans
 from mbalchemy.model import bayes, belief, testing
 from mbalchemy.search import models as M
 from mbalchemy.search.models import particles as P
+from tests.test_agents_planner import _toy_planner
 from tests.test_env_optimum import _hand_state  # best 16: three dips, then two cash-ins
 
 PARAMS = aenv.make_params()
@@ -151,28 +152,6 @@ def test_planners_without_a_certain_chemistry_refuse_the_switch():
     S.SearchConfig(certain_plan=1)
 
 
-def _toy_certain_planner(batch_states):
-  """`model_planner` over the tabular toy MDP (`search.testing`) whose roots say they are
-  certain where the reward passed in is 0 (support 1, else 2), and whose certain state is a
-  fixed real one: its certain roots play that state's `next_action`, the others the search."""
-  from mbalchemy.agents.planner import ModelAdapter, model_planner
-  from mbalchemy.search import testing as toy
-  rng = np.random.default_rng(1)
-  p = rng.dirichlet(np.ones(4), size=(4, 3)).astype(np.float32)
-  mdp = toy.TabularMDP(jnp.asarray(p), jnp.asarray(rng.normal(size=(4, 3, 4)), jnp.float32))
-  real = jax.tree.map(lambda x: x[0], batch_states)
-
-  def observe(params, key, belief, prev_action, obs, reward, t, env_state):
-    del params, prev_action, obs, env_state
-    return belief, S.Root(payload=jnp.zeros(1, jnp.int32), step=jnp.full(1, t, jnp.int32),
-                          context=(), support=jnp.where(reward == 0, 1, 2)[None]), key
-
-  adapter = ModelAdapter(name="toy_planner", model=toy.toy_model(3),
-                         init=lambda params, key, env_params: jnp.int32(0), observe=observe,
-                         certain_state=lambda params, key, root, obs, t: real)
-  return model_planner(adapter, S.SearchConfig(certain_plan=True), 6), mdp, real
-
-
 def test_the_batched_planner_step_searches_only_the_uncertain_roots_and_plays_as_the_vmapped():
   """B = 16 (sub-batch sizes 16, 8, 4, 0): for every count of uncertain roots, in any order,
   `act_batch` plays exactly what the vmapped `act` plays (the searches draw from their own
@@ -182,7 +161,12 @@ def test_the_batched_planner_step_searches_only_the_uncertain_roots_and_plays_as
   assert search_sizes(batch) == (16, 8, 4, 0)
   _, states = jax.vmap(aenv.reset, in_axes=(0, None))(jax.random.split(jax.random.key(8), batch),
                                                      ENV)
-  policy, mdp, real = _toy_certain_planner(states)
+  # The toy MDP's roots say they are certain where the reward passed in is 0 (support 1,
+  # else 2); their certain state is a fixed real one, whose `next_action` they then play.
+  real = jax.tree.map(lambda x: x[0], states)
+  policy, mdp = _toy_planner(S.SearchConfig(certain_plan=True), 6,
+                             support_of=lambda reward: jnp.where(reward == 0, 1, 2),
+                             certain_state=lambda params, key, root, obs, t: real)
   assert policy.act_batch is not None
   init = jax.vmap(policy.init, in_axes=(None, 0, None))
   vmapped = jax.vmap(policy.act, in_axes=(None, 0, 0, 0, 0, None, 0, None))

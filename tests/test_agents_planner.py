@@ -222,9 +222,10 @@ def _scan_lengths_under_cond(jaxpr):
   return found
 
 
-def _toy_planner(config, num_expansions):
+def _toy_planner(config, num_expansions, support_of=None, certain_state=None):
   """`model_planner` over the tabular toy MDP (`search.testing`): every root is state 0 at the
-  real step; the agent's params are the MDP's tables."""
+  real step; the agent's params are the MDP's tables. `support_of(reward)`: the roots' support
+  (None: not counted); `certain_state`: the adapter's (`ModelAdapter.certain_state`)."""
   from mbalchemy.agents.planner import ModelAdapter, model_planner
   from mbalchemy.search import testing as toy
   rng = np.random.default_rng(0)
@@ -232,12 +233,14 @@ def _toy_planner(config, num_expansions):
   mdp = toy.TabularMDP(jnp.asarray(p), jnp.asarray(rng.normal(size=(4, 3, 4)), jnp.float32))
 
   def observe(params, key, belief, prev_action, obs, reward, t, env_state):
-    del params, prev_action, obs, reward, env_state
+    del params, prev_action, obs, env_state
+    support = None if support_of is None else support_of(reward)[None]
     return belief, S.Root(payload=jnp.zeros(1, jnp.int32), step=jnp.full(1, t, jnp.int32),
-                          context=()), key
+                          context=(), support=support), key
 
   adapter = ModelAdapter(name="toy_planner", model=toy.toy_model(3),
-                         init=lambda params, key, env_params: jnp.int32(0), observe=observe)
+                         init=lambda params, key, env_params: jnp.int32(0), observe=observe,
+                         certain_state=certain_state)
   return model_planner(adapter, config, num_expansions), mdp
 
 

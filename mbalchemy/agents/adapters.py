@@ -25,7 +25,7 @@ from flax import struct
 
 from mbalchemy import env as aenv
 from mbalchemy.agents.base import Policy
-from mbalchemy.agents.planner import ModelAdapter, batch_of_one, model_planner
+from mbalchemy.agents.planner import ModelAdapter, batch_of_one, model_planner, only_of_batch
 from mbalchemy.env import constants as C
 from mbalchemy.env.levels import EnvParams
 from mbalchemy.model import conditioning
@@ -172,8 +172,8 @@ def learned_adapter(net: WorldModel, search_config: SearchConfig, distinct_only:
 
   def certain_state(params, key, root, obs, t):
     del params
-    return particles_lib.first_state(
-        jax.tree.map(lambda x: x[0], root.context.particles), root.payload.mask[0], key, obs, t)
+    return particles_lib.first_state(only_of_batch(root.context.particles),
+                                     root.payload.mask[0], key, obs, t)
 
   return ModelAdapter(name="learned_planner", model=model, init=init, observe=observe,
                       search=search, certain_state=certain_state if belief_particles else None)
@@ -323,7 +323,7 @@ def true_chemistry_adapter(env_params: EnvParams, search_config: SearchConfig,
 
   def certain_state(params, key, root, obs, t):
     del params, key, obs, t  # The root is the true state.
-    return jax.tree.map(lambda x: x[0], root.payload)
+    return only_of_batch(root.payload)
 
   return ModelAdapter(name="oracle_planner", model=model, init=lambda *_: (), observe=observe,
                       template_root=template_root, reusable=lambda belief, root: jnp.bool_(True),

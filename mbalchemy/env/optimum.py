@@ -221,13 +221,20 @@ def trial_value(state, discount: float, options: int | None = SEARCH_OPTIONS,
   if alloc is None:
     alloc = allocate(state.chemistry, state.stones, state.potions, state.stone_exists,
                      state.potion_exists, options)
+  planned, now = plan_or_cash_now(state, alloc, discount)
+  return jnp.maximum(planned, now).astype(jnp.float32)
+
+
+def plan_or_cash_now(state, alloc: Allocation, discount: float):
+  """The two candidates of `trial_value` from `state` with its allocation `alloc`: (the
+  discounted return of the allocation's dips, one per step, then its positive stones cashed
+  best first, if they all fit in the steps left, else -inf; that of cashing the present positive
+  stones now, best first)."""
   left = steps_left(state.t)
   dips = jnp.sum(jnp.asarray(PATH_TYPES)[state.stones, alloc.paths] >= 0)
-  planned = cash_in_return(alloc.final_value, dips, left, discount)
-  fits = dips + jnp.sum(alloc.final_value > 0) <= left
-  now = present_stone_rewards(state)
-  return jnp.maximum(jnp.where(fits, planned, 0.0),
-                     cash_in_return(now, 0, left, discount)).astype(jnp.float32)
+  fits = dips + jnp.sum(alloc.final_value > 0) <= left  # A used stone's final value is 0.
+  planned = jnp.where(fits, cash_in_return(alloc.final_value, dips, left, discount), -jnp.inf)
+  return planned, cash_in_return(present_stone_rewards(state), 0, left, discount)
 
 
 def steps_left(t) -> chex.Array:

@@ -90,12 +90,8 @@ def next_action(state, env_params: EnvParams) -> chex.Array:
                            state.potion_exists, None)
   actions, _ = plan_actions(state.chemistry, state.stones, state.potions, env_params,
                             state.stone_exists, state.potion_exists, alloc=alloc)
-  left = optimum.steps_left(state.t)
-  dips = jnp.sum(jnp.asarray(optimum.PATH_TYPES)[state.stones, alloc.paths] >= 0)
-  fits = dips + jnp.sum((alloc.final_value > 0) & state.stone_exists) <= left
-  planned = jnp.where(fits, optimum.cash_in_return(alloc.final_value, dips, left, 1.0), -jnp.inf)
+  planned, now = optimum.plan_or_cash_now(state, alloc, 1.0)
   now_rewards = optimum.present_stone_rewards(state)
-  now = optimum.cash_in_return(now_rewards, 0, left, 1.0)
   best_now = jnp.argmax(now_rewards)
   cash = jnp.where(now_rewards[best_now] > 0, stone_action(best_now, -1, env_params),
                    int(env_params.end_trial_action))
