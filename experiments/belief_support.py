@@ -12,7 +12,11 @@ evidence keeps (`particles.condition_on_history`: every dip and trial start of s
 explained), which the head alone does not enforce, with the distinct count among those (the
 support that `SearchConfig.history_cut` leaves for `max_backup_support`); and the share of
 roots whose particles hold the episode's true chemistry, among all draws and among the kept
-(a root without it can only be certain of a wrong one).
+(a root without it can only be certain of a wrong one); and how far from the exact posterior
+a leaf's draw among the kept particles is (`particles.pick`: the mean total variation between
+its distribution over chemistries and the level's posterior after the same steps,
+`bayes.hypotheses` cut by the same rules), with each kept draw weighted alike and by the
+importance weights prior / q (`SearchConfig.particle_weights`).
 """
 
 from absl import app
@@ -24,7 +28,9 @@ import numpy as np
 import cli  # one-line errors for bad input (experiments/cli.py)
 from mbalchemy import data
 from mbalchemy import model as wm
+from mbalchemy import env as aenv
 from mbalchemy.env import constants as C
+from mbalchemy.model import bayes
 from mbalchemy.model import belief as belief_lib
 from mbalchemy.model import inference
 from mbalchemy.model import memory as M
@@ -64,13 +70,40 @@ def main(argv):
                             jnp.asarray(batch.actions)[:, :C.EPISODE_LENGTH])
   num = _PARTICLES.value
 
+  level = aenv.make_params()
+  hyp = bayes.hypotheses(level)
+  prior = P.level_log_prior(level)
+  # The level's chemistries as particles (41,856, a multiple of 32), and the index of each
+  # factor tuple among them (-1 off the level's support).
+  every = P.of_factors(belief_lib.chemistry_factors(hyp.chemistry))
+  index_of = np.full(belief_lib.FACTOR_SIZES, -1, np.int32)
+  index_of[tuple(np.asarray(f) for f in every.factors)] = np.arange(hyp.size)
+  index_of = jnp.asarray(index_of)
+
+  def leaf_draw_tv(p, mask, log_weights, exact):
+    """Total variation between a leaf's draw among the kept particles and `exact` [H]."""
+    keep = posterior.unpack_mask(mask)
+    w = jnp.where(keep, jnp.exp(log_weights - jnp.max(jnp.where(keep, log_weights, -jnp.inf))),
+                  0.0)
+    h = index_of[p.factors]
+    draw = jnp.zeros(hyp.size).at[jnp.where(h >= 0, h, hyp.size)].add(w, mode="drop")
+    # A kept draw off the support (never, for the default level's head) counts as all wrong.
+    off = jnp.sum(jnp.where(h >= 0, 0.0, w))
+    return 0.5 * (jnp.sum(jnp.abs(draw / w.sum() - exact)) + off / w.sum())
+
   def count(lg, k, history, actions, truth, t):
-    p = P.draw(lg, k, num, net.config.belief_frame)
+    p = P.draw(lg, k, num, net.config.belief_frame, prior)
     mask = P.condition_on_history(p, P.all_mask(num), history, actions, t)
     is_truth = jnp.all(jnp.stack([a == b for a, b in zip(p.factors, truth)]), axis=0)  # [N]
     kept_truth = jnp.any(is_truth & posterior.unpack_mask(mask))
+    # The exact posterior after steps 0..t-1: the level's prior on the chemistries that
+    # explain them (inside a trial every explaining chemistry explains them equally).
+    held = posterior.unpack_mask(P.condition_on_history(every, P.all_mask(hyp.size), history,
+                                                        actions, t))
+    exact = jax.nn.softmax(jnp.where(held, hyp.log_prior, -jnp.inf))
     return (P.distinct_count(p), P.mask_count(mask), P.distinct_count(p, mask),
-            jnp.any(is_truth), kept_truth)
+            jnp.any(is_truth), kept_truth, leaf_draw_tv(p, mask, jnp.zeros(num), exact),
+            leaf_draw_tv(p, mask, p.log_weights, exact))
 
   count = jax.jit(jax.vmap(count, in_axes=(0, 0, 0, 0, 0, None)))
   truth = jax.vmap(belief_lib.chemistry_factors)(batch.chemistry)
@@ -78,17 +111,19 @@ def main(argv):
   actions = jnp.asarray(batch.actions)[:, :C.EPISODE_LENGTH]
   print(f"| step | distinct of {num}: median | min | max | roots with one | particles the "
         "history's evidence keeps: median | min | distinct among them: median | roots with one | "
-        "true chemistry drawn | ... and kept |")
-  print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+        "true chemistry drawn | ... and kept | leaf draw to the posterior, TV: alike | "
+        "prior / q |")
+  print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
   for t in steps:
     step = jnp.full((obs.shape[0],), t, jnp.int32)
     logits = net.apply(params, None, obs[:, t], table[:, t], step, method=WorldModel.belief)
-    c, kept, left, drawn, held = count(logits, jax.random.split(jax.random.key(t), obs.shape[0]),
-                                       history, actions, truth, t)
+    c, kept, left, drawn, held, tv_alike, tv_weighted = count(
+        logits, jax.random.split(jax.random.key(t), obs.shape[0]), history, actions, truth, t)
     c, kept, left = np.asarray(c), np.asarray(kept) / num, np.asarray(left)
     print(f"| {t} | {np.median(c):.0f} | {c.min()} | {c.max()} | {(c == 1).mean():.0%} | "
           f"{np.median(kept):.0%} | {kept.min():.0%} | {np.median(left):.0f} | "
-          f"{(left == 1).mean():.0%} | {np.mean(drawn):.0%} | {np.mean(held):.0%} |")
+          f"{(left == 1).mean():.0%} | {np.mean(drawn):.0%} | {np.mean(held):.0%} | "
+          f"{np.mean(tv_alike):.3f} | {np.mean(tv_weighted):.3f} |")
 
 
 if __name__ == "__main__":

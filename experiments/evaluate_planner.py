@@ -49,6 +49,11 @@ _BAYES = flags.DEFINE_bool("bayes_planner", False, "Also run the planner with th
                            "model (posterior predictive; mbalchemy.search.models.posterior).")
 _CAPACITY = flags.DEFINE_integer("bayes_capacity", 2048, "Particles per search of the Bayes "
                                  "model (a multiple of 32).", lower_bound=32)
+_LEARNED = flags.DEFINE_bool("learned_planner", True, "With --checkpoint, run the learned-model "
+                             "planner.")
+_BELIEF = flags.DEFINE_bool("belief_planner", False, "With --checkpoint, also run the planner "
+                            "with that model's root belief (its belief particles, cut by the "
+                            "history) and the exact model's tree (mbalchemy.agents.belief_planning).")
 _BASELINES = flags.DEFINE_bool("baselines", True, "Also run the random heuristic and exact oracle.")
 _SEARCH = search_flags.define()
 _TASK_INDEX = flags.DEFINE_integer("task_index", 0, "This task's index in a job array "
@@ -89,7 +94,8 @@ def main(argv):
                                  oracle_planner=_ORACLE.value, env_params=env_params,
                                  distinct_only=setup.distinct_actions, bayes_planner=_BAYES.value,
                                  bayes_capacity=_CAPACITY.value, reuse_subtree=setup.reuse_subtree,
-                                 belief_particles=setup.belief_particles)
+                                 belief_particles=setup.belief_particles,
+                                 learned_planner=_LEARNED.value, belief_planner=_BELIEF.value)
   if _BASELINES.value:
     rows += evaluation.baseline_rows()
   if rows:

@@ -5,6 +5,7 @@ from mbalchemy.agents.baselines import random_heuristic, stone_action, uniform_r
 from mbalchemy.agents.exact_oracle import exact_oracle, trial_plan
 from mbalchemy.agents.adapters import (BayesBelief, LearnedBelief, bayes_planner,
                                        learned_planner, oracle_planner)
+from mbalchemy.agents.belief_planning import belief_planner
 from mbalchemy.agents.planner import ModelAdapter, PlannerState, model_planner
 from mbalchemy.agents.report import summarize
 from mbalchemy.agents.rollout import (EpisodeResults, evaluate_fixed, evaluate_random, rollout,
@@ -13,7 +14,7 @@ from mbalchemy.agents.rollout import (EpisodeResults, evaluate_fixed, evaluate_r
 BASELINES = {p.name: p for p in (uniform_random, random_heuristic, exact_oracle)}
 
 __all__ = [
-    "BASELINES", "BayesBelief", "bayes_planner", "EpisodeResults", "evaluate_fixed",
+    "BASELINES", "BayesBelief", "bayes_planner", "belief_planner", "EpisodeResults", "evaluate_fixed",
     "evaluate_random", "exact_oracle", "LearnedBelief", "learned_planner", "ModelAdapter",
     "model_planner", "oracle_planner", "PlannerState", "Policy",
     "random_heuristic", "rollout", "rollout_on_mesh", "stone_action", "summarize", "trial_plan",

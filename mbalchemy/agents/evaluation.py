@@ -29,7 +29,8 @@ def planner_rows(expansions, search_config, *, checkpoint: str | None, checkpoin
                  oracle_planner: bool = True, env_params=None, distinct_only: bool = True,
                  model_name: str = "Ours, learned model", bayes_planner: bool = False,
                  bayes_capacity: int | None = None, reuse_subtree: bool = False,
-                 belief_particles: int = 0):
+                 belief_particles: int = 0, learned_planner: bool = True,
+                 belief_planner: bool = False):
   """Rows of the learned-model planner (if a checkpoint is given), the Bayes-model planner and
   the oracle-model planner.
 
@@ -39,13 +40,16 @@ def planner_rows(expansions, search_config, *, checkpoint: str | None, checkpoin
   `reuse_subtree`: the Bayes- and oracle-model planners reuse the last search's subtree.
   `belief_particles`: the learned model's revealed leaf values draw from N particles of its
   belief head per search (`mbalchemy.search.models.particles`; 0: the head at every child).
+  `learned_planner`: with a checkpoint, the learned-model planner's rows; `belief_planner`: the
+  rows of the planner with that model's root belief and the exact model's tree
+  (`mbalchemy.agents.belief_planning`; it needs `belief_particles` and `history_cut`).
   With `leaf_value="learned"` (the learned model's value head) the Bayes- and oracle-model
   rows use "revealed", the value that head estimates the posterior mean of; and with
   `history_cut` (the learned root's particles cut by the real history) they search without it:
   their root beliefs are the exact posterior after that history already.
   """
   reference_config = dataclasses.replace(
-      search_config, history_cut=False,
+      search_config, history_cut=False, particle_weights="uniform",
       leaf_value="revealed" if search_config.leaf_value == "learned" else search_config.leaf_value)
   from mbalchemy.agents import adapters  # Imported lazily: pulls in the model and the search.
   rows = []
@@ -55,7 +59,19 @@ def planner_rows(expansions, search_config, *, checkpoint: str | None, checkpoin
     net, params, step = train.restore_params(checkpoint, step=checkpoint_step)
     learned_config = (search_config if search_config.max_depth is not None
                       else dataclasses.replace(search_config, max_depth=learned.DEFAULT_MAX_DEPTH))
-    for e in expansions:
+    if belief_planner:
+      from mbalchemy.agents import belief_planning as belief_lib
+      hybrid = f"Learned belief, exact model's tree ({portable_path(checkpoint)}@{step})"
+      for e in expansions:
+        rows.append(sweep.Row(
+            f"belief_planner_{e}",
+            belief_lib.belief_planner(net, env_params, search_config, e, distinct_only,
+                                      belief_particles),
+            belief_lib.planner_params(params, env_params),
+            sweep.RowInfo(label=f"{hybrid} (# expansions {e:,})", kind="belief_planner",
+                          expansions=e, series="learned belief, exact model's tree",
+                          checkpoint=f"{portable_path(checkpoint)}@{step}")))
+    for e in expansions if learned_planner else ():
       rows.append(sweep.Row(f"planner_{e}", adapters.learned_planner(net, learned_config, e, distinct_only,
                                                                     belief_particles=belief_particles),
                             params,
@@ -112,10 +128,11 @@ def run(output_dir: str, settings: dict, rows, *, progress=True, stop_after_chun
   # The restored "path@step" of the learned rows (settings may say "latest": None).
   learned = [r for r in results.values() if r.get("checkpoint")]
   ckpts = sorted({r["checkpoint"] for r in learned})
-  depths = sorted({r["max_depth"] for r in learned})
+  # The learned-model rows' path length (the belief planner's tree is the exact model's).
+  depths = sorted({r["max_depth"] for r in learned if r.get("max_depth") is not None})
   learned_note = ""
   if learned:
-    notes = [f"max_depth {', '.join(map(str, depths))}"]
+    notes = [f"max_depth {', '.join(map(str, depths))}"] if depths else []
     if settings.get("belief_particles"):
       notes.append(f"{settings['belief_particles']:,} belief particles per search")
     learned_note = f" (learned model: {', '.join(notes)})"

@@ -47,7 +47,8 @@ class RowInfo:
 
   Attributes:
     label: the row's label in tables and plots.
-    kind: one of `KINDS`: a planner with the learned, Bayes or true-chemistry model, or a baseline.
+    kind: one of `KINDS`: a planner with the learned, Bayes or true-chemistry model (or the
+      learned belief in the Bayes model's tree), or a baseline.
     expansions: a planner's budget per step.
     series: a planner's curve in the plot (its model, and the search when several are compared).
     paper_row: the table shows the paper's quoted figure at this budget beside it.
@@ -66,7 +67,7 @@ class RowInfo:
   max_depth: int | None = None
   capacity: int | None = None
 
-  KINDS = ("planner", "bayes_planner", "oracle_planner", "baseline")
+  KINDS = ("planner", "belief_planner", "bayes_planner", "oracle_planner", "baseline")
 
   def __post_init__(self):
     if self.kind not in self.KINDS:
@@ -174,8 +175,10 @@ def _read_json(path: str, what: str):
 #  15: the same day, with the search's `history_cut` (version 14 let the real history reach the
 #      learned root's belief particles only through the head: False);
 #  16: the settings of 2026-12-24 (later), with the planners' `certain_plan` (version 15 played
-#      the search's action at every step: False).
-FORMAT_VERSION = 16
+#      the search's action at every step: False);
+#  17: the settings of 2026-12-24 (latest), with the search's `particle_weights` (version 16
+#      drew a leaf's particle uniformly among the kept ones: "uniform").
+FORMAT_VERSION = 17
 FORMAT_KEY = formats.FORMAT_KEY
 
 # Version 1 -> 2: what a search ran with before each of these `SearchConfig` fields existed
@@ -256,6 +259,7 @@ _UPGRADES = {
     13: _retire("support_share", 0.0, "7b4dbbf", "2026-12-24"),
     14: _added("history_cut", False),
     15: _added("certain_plan", False),
+    16: _added("particle_weights", "uniform"),
 }
 
 
