@@ -15,8 +15,9 @@ roots whose particles hold the episode's true chemistry, among all draws and amo
 (a root without it can only be certain of a wrong one); and how far from the exact posterior
 a leaf's draw among the kept particles is (`particles.pick`: the mean total variation between
 its distribution over chemistries and the level's posterior after the same steps,
-`bayes.hypotheses` cut by the same rules), with each kept draw weighted alike and by the
-importance weights prior / q (`SearchConfig.particle_weights`).
+`bayes.hypotheses` cut by the same rules), with each kept draw weighted alike (what the
+planner does) and by the importance weights prior / q (the head's probability of the draw;
+the planner's switch for them, retired on 2026-12-24, is in commit e2fc7dd).
 """
 
 from absl import app
@@ -28,6 +29,7 @@ import numpy as np
 import cli  # one-line errors for bad input (experiments/cli.py)
 from mbalchemy import data
 from mbalchemy import model as wm
+from mbalchemy.agents import belief_planning
 from mbalchemy import env as aenv
 from mbalchemy.env import constants as C
 from mbalchemy.model import bayes
@@ -72,13 +74,10 @@ def main(argv):
 
   level = aenv.make_params()
   hyp = bayes.hypotheses(level)
-  prior = P.level_log_prior(level)
   # The level's chemistries as particles (41,856, a multiple of 32), and the index of each
   # factor tuple among them (-1 off the level's support).
   every = P.of_factors(belief_lib.chemistry_factors(hyp.chemistry))
-  index_of = np.full(belief_lib.FACTOR_SIZES, -1, np.int32)
-  index_of[tuple(np.asarray(f) for f in every.factors)] = np.arange(hyp.size)
-  index_of = jnp.asarray(index_of)
+  index_of = jnp.asarray(belief_planning.hypothesis_index_table(level))
 
   def leaf_draw_tv(p, mask, log_weights, exact):
     """Total variation between a leaf's draw among the kept particles and `exact` [H]."""
@@ -92,7 +91,13 @@ def main(argv):
     return 0.5 * (jnp.sum(jnp.abs(draw / w.sum() - exact)) + off / w.sum())
 
   def count(lg, k, history, actions, truth, t):
-    p = P.draw(lg, k, num, net.config.belief_frame, prior)
+    p = P.draw(lg, k, num, net.config.belief_frame)
+    # Importance weights prior / q: q of each draw is the product of its four factors'
+    # probabilities under the head, in the frame the head draws in.
+    h = index_of[p.factors]
+    drawn = belief_lib.in_frame(p.factors, net.config.belief_frame)
+    log_q = sum(jax.nn.log_softmax(l)[i] for l, i in zip(lg, drawn))
+    log_w = jnp.where(h >= 0, hyp.log_prior[jnp.maximum(h, 0)], -jnp.inf) - log_q
     mask = P.condition_on_history(p, P.all_mask(num), history, actions, t)
     is_truth = jnp.all(jnp.stack([a == b for a, b in zip(p.factors, truth)]), axis=0)  # [N]
     kept_truth = jnp.any(is_truth & posterior.unpack_mask(mask))
@@ -103,7 +108,7 @@ def main(argv):
     exact = jax.nn.softmax(jnp.where(held, hyp.log_prior, -jnp.inf))
     return (P.distinct_count(p), P.mask_count(mask), P.distinct_count(p, mask),
             jnp.any(is_truth), kept_truth, leaf_draw_tv(p, mask, jnp.zeros(num), exact),
-            leaf_draw_tv(p, mask, p.log_weights, exact))
+            leaf_draw_tv(p, mask, log_w, exact))
 
   count = jax.jit(jax.vmap(count, in_axes=(0, 0, 0, 0, 0, None)))
   truth = jax.vmap(belief_lib.chemistry_factors)(batch.chemistry)

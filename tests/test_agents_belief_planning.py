@@ -1,6 +1,6 @@
 """The learned belief in the exact model's tree (`mbalchemy.agents.belief_planning`): the root it
-builds from a learned root by hand; given the exact posterior as its particles it is the Bayes
-model's root and searches as it does; the planner plays whole episodes and refuses what it
+builds from a learned root by hand; given the Bayes model's particles it is the Bayes model's
+root and searches as it does; the planner plays whole episodes and refuses what it
 cannot take as a posterior."""
 
 import dataclasses
@@ -16,8 +16,7 @@ from mbalchemy import model as wm
 from mbalchemy import search as S
 from mbalchemy.agents import belief_planning as BP
 from mbalchemy.agents.rollout import rollout
-from mbalchemy.model import bayes, belief, testing
-from mbalchemy.search import protocol
+from mbalchemy.model import belief, testing
 from mbalchemy.search.models import particles as P
 from mbalchemy.search.models import posterior
 
@@ -29,14 +28,13 @@ NET = wm.WorldModel(testing.tiny_config(outcome_memory=True, copy_edit_head=True
                                         belief_inputs="memory", belief_frame="perceived"))
 
 
-def _particles(index, log_weights=None, rotation=None):
+def _particles(index, rotation=None):
   """Learned-root particles that are the level's hypotheses `index`."""
   factors = jax.tree.map(lambda x: x[jnp.asarray(index)],
                          belief.chemistry_factors(TABLES.hypotheses.chemistry))
   if rotation is not None:
     factors = factors._replace(rotation=jnp.asarray(rotation, jnp.int32))
-  return P.of_factors(factors)._replace(
-      log_weights=None if log_weights is None else jnp.asarray(log_weights, jnp.float32))
+  return P.of_factors(factors)
 
 
 def _root(particles, kept, obs, t):
@@ -54,49 +52,44 @@ def test_the_hypothesis_table_inverts_the_levels_factors():
 
 def test_the_exact_root_holds_the_kept_particles_by_hand():
   """64 particles, 5 kept (one of them off the level's support: rotation 1): four slots with
-  their hypotheses, weights and table columns; with every kept one off the support, the drawn
-  ones on it."""
+  their hypotheses, weight 1 each and their table columns; with every kept one off the
+  support, the drawn ones on it."""
   index = (np.arange(64) * 653) % 41_856
   kept = np.zeros(64, bool)
   kept[[2, 9, 10, 33, 60]] = True
-  log_w = np.linspace(-3.0, 2.0, 64, dtype=np.float32)
   rotation = np.where(np.arange(64) == 33, 1, 0)
   obs = jnp.asarray(np.linspace(-1, 1, 39), jnp.float32)
-  got = _root(_particles(index, log_w, rotation), kept, obs, 7)
+  got = _root(_particles(index, rotation), kept, obs, 7)
   use = kept & (rotation == 0)
   index = np.where(rotation == 0, index, 0)  # An off-support draw's slot: empty, at 0.
   np.testing.assert_array_equal(got.context.index[0], index)
-  np.testing.assert_array_equal(got.context.log_weight[0], np.where(use, log_w, -np.inf))
+  np.testing.assert_array_equal(got.context.log_weight[0], np.where(use, 0.0, -np.inf))
   np.testing.assert_array_equal(posterior.unpack_mask(got.payload.mask[0]), use)
   np.testing.assert_array_equal(got.context.dips[0], np.asarray(TABLES.dips)[:, index])
   np.testing.assert_array_equal(got.context.indicators[0], np.asarray(TABLES.indicators)[:, index])
   np.testing.assert_array_equal(got.payload.obs[0], obs)
   assert int(got.step[0]) == 7
-  # Uniform particles: weight 0 for each kept one.
-  got = _root(_particles(index, None, rotation), kept, obs, 7)
-  np.testing.assert_array_equal(got.context.log_weight[0], np.where(use, 0.0, -np.inf))
-  only_off = np.arange(64) == 33
-  got = _root(_particles(index, log_w, rotation), only_off, obs, 7)
+  got = _root(_particles(index, rotation), np.arange(64) == 33, obs, 7)
   np.testing.assert_array_equal(posterior.unpack_mask(got.payload.mask[0]), rotation == 0)
 
 
-def test_with_the_exact_posterior_as_particles_it_is_the_bayes_root_and_search():
-  """The Bayes model's particles of a real posterior (30 steps of a validation episode, whose
-  support fits 256 slots), handed over as a learned root's particles with the prior as their
-  weights: the exact root equals `bayes_root` slot by slot, and a search from each plays the
-  same tree."""
+def test_with_the_bayes_models_particles_it_is_the_bayes_root_and_search():
+  """The Bayes model's particles of a real posterior too large for 32 slots (3 steps of a
+  validation episode: 32 systematic draws, each weight 1), handed over as a learned root's
+  particles, all kept: the exact root equals `bayes_root` slot by slot, and a search from each
+  plays the same tree."""
   batch = jax.device_get(data.validation_batch(data.DatasetSpec(), 0, 1))
   obs, actions = batch.obs[0], batch.actions[0]
   mask = posterior.prior_mask(TABLES, jnp.asarray(obs[0]))
-  for t in range(30):
+  for t in range(3):
     mask = posterior.update_mask(TABLES, mask, jnp.asarray(obs[t]), actions[t],
                                  jnp.asarray(obs[t + 1]), t + 1)
-  assert 1 < int(mask.sum()) <= 256
-  want = posterior.bayes_root(TABLES, jax.random.key(0), mask[None], obs[30][None],
-                              jnp.array([30]), 256)
+  assert int(mask.sum()) > 32
+  want = posterior.bayes_root(TABLES, jax.random.key(0), mask[None], obs[3][None],
+                              jnp.array([3]), 32)
   ctx = jax.tree.map(lambda x: x[0], want.context)
-  filled = np.isfinite(np.asarray(ctx.log_weight))
-  got = _root(_particles(np.asarray(ctx.index), np.asarray(ctx.log_weight)), filled, obs[30], 30)
+  assert np.all(np.asarray(ctx.log_weight) == 0.0)
+  got = _root(_particles(np.asarray(ctx.index)), np.ones(32, bool), obs[3], 3)
   for a, b in zip(jax.tree.leaves((got.payload, got.context, got.step)),
                   jax.tree.leaves((want.payload, want.context, want.step))):
     np.testing.assert_array_equal(a, b)
@@ -111,11 +104,11 @@ def test_with_the_exact_posterior_as_particles_it_is_the_bayes_root_and_search()
 
 @pytest.mark.slow
 def test_the_belief_planner_plays_episodes_and_refuses_uncut_particles():
-  """The tiny model's belief in the exact model's tree, weighted by prior / q, with the certain
-  root's plan: two whole episodes, each trial's return within a trial's bounds; the planner
-  refuses particles the history does not cut and a run without particles."""
+  """The tiny model's belief in the exact model's tree, with the certain root's plan: two whole
+  episodes, each trial's return within a trial's bounds; the planner refuses particles the
+  history does not cut and a run without particles."""
   config = S.SearchConfig(horizon="trial", leaf_value="revealed", temperature=0.0,
-                          history_cut=True, certain_plan=True, particle_weights="posterior")
+                          history_cut=True, certain_plan=True)
   policy = BP.belief_planner(NET, LEVEL, config, 6, belief_particles=64)
   assert policy.name == "belief_planner_6"
   params = BP.planner_params(testing.peaked_params(NET), LEVEL)
@@ -125,7 +118,6 @@ def test_the_belief_planner_plays_episodes_and_refuses_uncut_particles():
   assert trial_returns.shape == (2, 10)
   assert (trial_returns >= -9).all() and (trial_returns <= 45).all()
   with pytest.raises(ValueError, match="history_cut=False"):
-    BP.belief_planner(NET, LEVEL, dataclasses.replace(config, history_cut=False,
-                                                      particle_weights="uniform"), 6)
+    BP.belief_planner(NET, LEVEL, dataclasses.replace(config, history_cut=False), 6)
   with pytest.raises(ValueError, match="belief_particles=0"):
     BP.belief_planner(NET, LEVEL, config, 6, belief_particles=0)

@@ -118,15 +118,12 @@ def test_the_learned_planner_with_history_cut_roots_its_particles_in_the_history
   batch = jax.device_get(data.validation_batch(data.DatasetSpec(), 0, 1))
   obs, actions, rewards = batch.obs[0], batch.actions[0], batch.rewards[0]
   steps = 30
-  weighted_config = dataclasses.replace(cut_config, particle_weights="posterior")
-  level = aenv.make_params()
-  masks, roots = {}, {}
-  for name, c in (("cut", cut_config), ("plain", config), ("weighted", weighted_config)):
+  masks = {}
+  for name, c in (("cut", cut_config), ("plain", config)):
     adapter = adapters.learned_adapter(NET, c, belief_particles=64)
     observe = jax.jit(adapter.observe)
-    # Jitted as the rollout does (the level is static; its prior tables are built host-side).
-    belief = jax.jit(adapter.init, static_argnums=2)(params, jax.random.key(0), level)
-    masks[name], roots[name] = [], []
+    belief = adapter.init(params, jax.random.key(0), aenv.make_params())
+    masks[name] = []
     for t in range(steps):
       prev = actions[t - 1] if t else 0
       belief, root, _ = observe(params, jax.random.key(t), belief, jnp.int32(prev),
@@ -135,29 +132,12 @@ def test_the_learned_planner_with_history_cut_roots_its_particles_in_the_history
                                     P.all_mask(64), jnp.asarray(obs), jnp.asarray(actions), t)
       if name == "cut":
         np.testing.assert_array_equal(root.payload.mask[0], want, err_msg=f"step {t}")
-      roots[name].append(root)
       masks[name].append(int(P.mask_count(root.payload.mask[0])))
       # The support the certain-root switch reads: the chemistries the mask keeps.
       assert int(root.support[0]) == int(P.distinct_count(
           jax.tree.map(lambda x: x[0], root.context.particles), root.payload.mask[0]))
   assert masks["plain"] == [64] * steps
   assert masks["cut"][0] == 64 and min(masks["cut"]) < 64
-  # Weighted by prior / q: the same draws, with the weights by hand, and the cut's mask less
-  # the draws off the level's support (the untrained head's rotations other than 0).
-  prior = P.level_log_prior(level)
-  dropped = 0
-  for cut_root, root in zip(roots["cut"], roots["weighted"]):
-    p = jax.tree.map(lambda x: x[0], root.context.particles)
-    for got, want in zip(p.factors, cut_root.context.particles.factors):
-      np.testing.assert_array_equal(got, want[0])
-    assert cut_root.context.particles.log_weights is None
-    on_support = np.isfinite(np.asarray(sum(tab[i] for tab, i in zip(prior, p.factors))))
-    np.testing.assert_array_equal(np.isfinite(p.log_weights), on_support)
-    cut = np.asarray(posterior.unpack_mask(cut_root.payload.mask[0]))
-    want = cut & on_support if (cut & on_support).any() else cut
-    np.testing.assert_array_equal(posterior.unpack_mask(root.payload.mask[0]), want)
-    dropped += int(cut.sum() - want.sum())
-  assert dropped > 0
   with pytest.raises(ValueError, match="history_cut=True cuts the root's belief particles"):
     adapters.learned_planner(NET, cut_config, 2)
   for planner in (adapters.bayes_planner, adapters.oracle_planner):
@@ -173,71 +153,6 @@ def test_pick_is_uniform_over_the_set_bits():
       jax.random.split(jax.random.key(0), 3000)))
   assert set(np.unique(picks)) == {3, 7, 40}
   np.testing.assert_allclose(np.bincount(picks, minlength=64)[[3, 7, 40]] / 3000, 1 / 3, atol=0.03)
-
-
-def test_weighted_pick_follows_the_weights_over_the_set_bits():
-  """4,000 picks from a mask of three particles weighted 1 : 2 : 5 (log weights near 1e3, which
-  a plain exp overflows), beside a heavier particle the mask leaves out: only the three, each
-  in proportion (±0.03, > 4 s.e.); a mask whose particles all weigh nothing picks uniformly."""
-  bits = np.zeros(64, bool)
-  bits[[3, 7, 40]] = True
-  log_w = np.full(64, 2000.0, np.float32)
-  log_w[[3, 7, 40]] = 1000.0 + np.log([1.0, 2.0, 5.0])
-  mask = posterior.pack_mask(jnp.asarray(bits))
-  picks = np.asarray(jax.vmap(lambda k: P.pick(mask, k, jnp.asarray(log_w)))(
-      jax.random.split(jax.random.key(0), 4000)))
-  assert set(np.unique(picks)) == {3, 7, 40}
-  np.testing.assert_allclose(np.bincount(picks, minlength=64)[[3, 7, 40]] / 4000,
-                             [1 / 8, 2 / 8, 5 / 8], atol=0.03)
-  nothing = np.where(bits, -np.inf, 0.0).astype(np.float32)
-  picks = np.asarray(jax.vmap(lambda k: P.pick(mask, k, jnp.asarray(nothing)))(
-      jax.random.split(jax.random.key(1), 3000)))
-  np.testing.assert_allclose(np.bincount(picks, minlength=64)[[3, 7, 40]] / 3000, 1 / 3, atol=0.03)
-
-
-def test_the_level_log_prior_is_the_bayes_prior_factor_by_factor():
-  """Summed over the four factors, the tables give every one of the level's 41,856 chemistries
-  its prior in `bayes.hypotheses` (normalised the same way); each table is a distribution; a
-  level with rotations spreads the rotation, the default level holds it at 0."""
-  prior = P.level_log_prior(aenv.make_params())
-  for table in prior:
-    np.testing.assert_allclose(np.sum(np.exp(np.asarray(table, np.float64))), 1.0, rtol=1e-5)
-  factors = belief.chemistry_factors(HYP.chemistry)
-  np.testing.assert_allclose(sum(tab[i] for tab, i in zip(prior, factors)), HYP.log_prior,
-                             atol=1e-4)
-  np.testing.assert_array_equal(np.isfinite(prior.rotation), [True, False, False, False])
-  rotating = P.level_log_prior(aenv.make_params(
-      "perceptual_mapping_randomized_with_rotation_and_random_bottleneck"))
-  np.testing.assert_allclose(np.exp(rotating.rotation), 0.25, rtol=1e-6)
-
-
-@pytest.mark.slow
-def test_posterior_weights_make_a_skewed_heads_draws_a_draw_of_the_prior():
-  """A head with skewed marginals: the draws are those of the unweighted draw (same key), their
-  log weights are log prior - log q by hand, and weighted by them 8,192 draws recover the
-  level's prior (graph: total variation < 0.15, against > 0.35 unweighted; stone map: each
-  1/8 within 0.04), the self-normalised importance sampling the planner's leaves draw from."""
-  logits = belief.Factors(*(0.7 * jax.random.normal(jax.random.key(10 + i), (n,))
-                            for i, n in enumerate(belief.FACTOR_SIZES)))
-  level = aenv.make_params("perceptual_mapping_randomized_with_rotation_and_random_bottleneck")
-  prior = P.level_log_prior(level)
-  draw = jax.jit(P.draw, static_argnums=(2, 3))
-  weighted = draw(logits, jax.random.key(0), 8192, "perceived", prior)
-  plain = draw(logits, jax.random.key(0), 8192, "perceived")
-  assert plain.log_weights is None
-  for a, b in zip(weighted.factors, plain.factors):
-    np.testing.assert_array_equal(a, b)
-  perceived = belief.in_frame(weighted.factors, "perceived")
-  log_q = sum(np.asarray(jax.nn.log_softmax(l))[np.asarray(i)] for l, i in zip(logits, perceived))
-  log_p = sum(np.asarray(t)[np.asarray(i)] for t, i in zip(prior, weighted.factors))
-  np.testing.assert_allclose(weighted.log_weights, log_p - log_q, atol=1e-4)
-  w = np.exp(np.asarray(weighted.log_weights, np.float64) - np.max(weighted.log_weights))
-  graph = np.asarray(weighted.factors.graph)
-  tv = lambda p: 0.5 * np.abs(p - aenv.GRAPH_PRIOR).sum()
-  assert tv(np.bincount(graph, weights=w, minlength=109) / w.sum()) < 0.15
-  assert tv(np.bincount(graph, minlength=109) / graph.size) > 0.35
-  stone = np.bincount(np.asarray(weighted.factors.stone_map), weights=w, minlength=8) / w.sum()
-  np.testing.assert_allclose(stone, 1 / 8, atol=0.04)
 
 
 def test_draws_follow_the_heads_marginals_in_the_latent_frame():
@@ -350,9 +265,3 @@ def test_particle_switches_refuse_what_they_cannot_price():
   with pytest.raises(ValueError, match="max_backup_support=1 reads the root's support"):
     adapters.learned_planner(NET, certain, 2)
   adapters.learned_planner(NET, certain, 2, belief_particles=64)
-  # Prior / q weights are the posterior only among particles cut by the history.
-  with pytest.raises(ValueError, match="particle_weights='posterior'.*'uniform' unless "
-                                       "history_cut=True"):
-    S.SearchConfig(leaf_value="revealed", particle_weights="posterior")
-  with pytest.raises(ValueError, match="particle_weights='prior'.*one of"):
-    S.SearchConfig(history_cut=True, particle_weights="prior")

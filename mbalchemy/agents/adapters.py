@@ -28,7 +28,6 @@ from mbalchemy.agents.base import Policy
 from mbalchemy.agents.planner import ModelAdapter, batch_of_one, model_planner, only_of_batch
 from mbalchemy.env import constants as C
 from mbalchemy.env.levels import EnvParams
-from mbalchemy.model import belief as belief_lib
 from mbalchemy.model import conditioning
 from mbalchemy.model import encoding as enc
 from mbalchemy.model import memory as memory_lib
@@ -58,8 +57,6 @@ class LearnedBelief:
       the first step), else None.
     seen_obs, seen_actions: with `SearchConfig.history_cut`, the real o_0..o_{t-1} (floats)
       and a_0..a_{t-2}, which cut the root's belief particles; else None.
-    level_prior: with `SearchConfig.particle_weights="posterior"`, the level's log prior
-      (`particles.level_log_prior`) that weights those particles; else None.
   """
   history: learned.RootContext  # per layer [H, 200, Dh]; length [] int32
   prev_obs: chex.Array  # [39] int8
@@ -67,7 +64,6 @@ class LearnedBelief:
   memory: chex.Array | None = None  # [WORDS] uint32
   seen_obs: chex.Array | None = None  # [201, 39] float32
   seen_actions: chex.Array | None = None  # [200] int32
-  level_prior: belief_lib.Factors | None = None  # float32 [4], [8], [48], [109]
 
 
 def root_capacities(num_buckets: int, episode_length: int = C.EPISODE_LENGTH) -> tuple[int, ...]:
@@ -120,9 +116,8 @@ def learned_adapter(net: WorldModel, search_config: SearchConfig, distinct_only:
   capacities = root_capacities(root_buckets)
 
   def init(params, key, env_params):
-    del params, key
+    del params, key, env_params
     seen = search_config.history_cut
-    weighted = search_config.particle_weights == "posterior"
     return LearnedBelief(history=learned.init_root_context(net, C.EPISODE_LENGTH),
                          prev_obs=jnp.zeros((enc.OBS_DIM,), jnp.int8),
                          prev_reward=jnp.int8(enc.ZERO_REWARD_ID),
@@ -131,9 +126,7 @@ def learned_adapter(net: WorldModel, search_config: SearchConfig, distinct_only:
                          seen_obs=(jnp.zeros((C.EPISODE_LENGTH + 1, C.OBS_DIM), jnp.float32)
                                    if seen else None),
                          seen_actions=(jnp.zeros((C.EPISODE_LENGTH,), jnp.int32)
-                                       if seen else None),
-                         level_prior=(particles_lib.level_log_prior(env_params)
-                                      if weighted else None))
+                                       if seen else None))
 
   def observe(params, key, belief: LearnedBelief, prev_action, obs, reward, t, env_state):
     del env_state
@@ -159,11 +152,9 @@ def learned_adapter(net: WorldModel, search_config: SearchConfig, distinct_only:
       # With the cut: only the particles that explain steps 0..t-1 (root.step = t).
       root = learned.with_belief_particles(
           net, params, k_root, root, belief_particles,
-          (seen_obs, seen_actions) if search_config.history_cut else None,
-          belief.level_prior)
+          (seen_obs, seen_actions) if search_config.history_cut else None)
     return LearnedBelief(history=history, prev_obs=obs_ids, prev_reward=reward_id,
-                         memory=memory, seen_obs=seen_obs, seen_actions=seen_actions,
-                         level_prior=belief.level_prior), root, key
+                         memory=memory, seen_obs=seen_obs, seen_actions=seen_actions), root, key
 
   def search(params, key, root, tree, t, num_expansions):
     del tree  # The learned planner does not continue trees.

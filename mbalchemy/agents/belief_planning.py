@@ -7,8 +7,7 @@ prices its leaves by the Alchemy rules applied to chemistries drawn from its bel
 the learned Transformer still does inside its tree is draw each expansion's outcomes (the
 observation head) and carry the sampled history (the token step). This planner keeps the
 learned part at the root only: after each real step, the learned adapter's root (its belief
-head's N particles, cut by the real history, weighted as `SearchConfig.particle_weights` says)
-becomes the root of the exact model's tree (`mbalchemy.search.models.posterior`): the same
+head's N particles, cut by the real history) becomes the root of the exact model's tree (`mbalchemy.search.models.posterior`): the same
 particles, each a hypothesis of the level, whose rules draw the outcomes of every expansion and
 cut the particles at every node. So it is the Bayes-model planner with the exact posterior
 replaced by the learned one; against the learned planner it measures what the learned
@@ -23,7 +22,6 @@ from __future__ import annotations
 import functools
 from typing import NamedTuple
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -74,8 +72,9 @@ def exact_root(tables: posterior.BayesParams, index_of, particles: particles_lib
     support: int32[1], its support (distinct kept chemistries).
     obs: the real observation o_t (floats [39]); t: its step.
 
-  Each kept particle is a slot of the exact model's root context, with its hypothesis and its
-  log weight (0, or the particles' prior / q weights); the others are empty slots (-inf). A
+  Each kept particle is a slot of the exact model's root context, with its hypothesis and log
+  weight 0 (each kept draw alike, as the learned planner's leaves draw them; a chemistry drawn
+  n times weighs n); the others are empty slots (-inf). A
   root that keeps no particle of the level's support (a head trained on another level) keeps
   every drawn one that is on it.
   """
@@ -83,10 +82,8 @@ def exact_root(tables: posterior.BayesParams, index_of, particles: particles_lib
   on_support = index >= 0
   kept = posterior.unpack_mask(mask) & on_support
   kept = jnp.where(jnp.any(kept), kept, on_support)
-  log_w = (jnp.zeros(index.shape, jnp.float32) if particles.log_weights is None
-           else particles.log_weights)
   index = jnp.maximum(index, 0)
-  context = posterior.Particles(index=index, log_weight=jnp.where(kept, log_w, -jnp.inf),
+  context = posterior.Particles(index=index, log_weight=jnp.where(kept, 0.0, -jnp.inf),
                                 dips=tables.dips[:, index], indicators=tables.indicators[:, index])
   payload = posterior.BayesNode(obs=jnp.asarray(obs, jnp.float32), mask=posterior.pack_mask(kept))
   return protocol.Root(payload=batch_of_one(payload), step=jnp.reshape(t, (1,)).astype(jnp.int32),

@@ -49,7 +49,7 @@ def planner_rows(expansions, search_config, *, checkpoint: str | None, checkpoin
   their root beliefs are the exact posterior after that history already.
   """
   reference_config = dataclasses.replace(
-      search_config, history_cut=False, particle_weights="uniform",
+      search_config, history_cut=False,
       leaf_value="revealed" if search_config.leaf_value == "learned" else search_config.leaf_value)
   from mbalchemy.agents import adapters  # Imported lazily: pulls in the model and the search.
   rows = []

@@ -177,8 +177,10 @@ def _read_json(path: str, what: str):
 #  16: the settings of 2026-12-24 (later), with the planners' `certain_plan` (version 15 played
 #      the search's action at every step: False);
 #  17: the settings of 2026-12-24 (latest), with the search's `particle_weights` (version 16
-#      drew a leaf's particle uniformly among the kept ones: "uniform").
-FORMAT_VERSION = 17
+#      drew a leaf's particle uniformly among the kept ones: "uniform");
+#  18: the same day, `particle_weights` retired (commit e2fc7dd holds it): a version-17 file
+#      that ran it "uniform" reads as version 18; one that weighted cannot be resumed.
+FORMAT_VERSION = 18
 FORMAT_KEY = formats.FORMAT_KEY
 
 # Version 1 -> 2: what a search ran with before each of these `SearchConfig` fields existed
@@ -259,7 +261,8 @@ _UPGRADES = {
     13: _retire("support_share", 0.0, "7b4dbbf", "2026-12-24"),
     14: _added("history_cut", False),
     15: _added("certain_plan", False),
-    16: _added("particle_weights", "uniform"),
+    16: _unchanged,  # `particle_weights`, retired by the next step.
+    17: _retire("particle_weights", "uniform", "e2fc7dd", "2026-12-24"),
 }
 
 

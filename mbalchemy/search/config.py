@@ -93,13 +93,6 @@ class SearchConfig:
       action; the other steps play the search's. What a search with exact
       leaf values converges to when the belief is certain, without its
       sampling noise. Planners whose roots have no support refuse True.
-    particle_weights: with `history_cut`, how the learned root's kept belief particles are
-      weighted where a leaf draws one for its revealed value: "uniform" (each kept draw the
-      same: the belief head's posterior q restricted to the chemistries that explain the
-      history) or "posterior" (importance weights prior / q, `particles.draw`: the level's
-      prior restricted to them, the exact posterior on the chemistries drawn, since in a
-      trial each explaining chemistry explains the history equally). "posterior" needs
-      `history_cut` (uncut particles weighted by prior / q would forget the history).
   """
   num_samples: int = 3
   discount: float = 0.99
@@ -124,9 +117,7 @@ class SearchConfig:
   max_backup_support: int = 0
   history_cut: bool = False
   certain_plan: bool = False
-  particle_weights: str = "uniform"
 
-  PARTICLE_WEIGHTS = ("uniform", "posterior")
   BACKUPS = ("mean", "max")
   PLAYED_ACTIONS = ("visits", "value")
   ROOT_SELECTIONS = ("uct", "gumbel")
@@ -169,11 +160,6 @@ class SearchConfig:
            "first_trial_budget", "an int >= 1")
     _check(isinstance(self.history_cut, bool), "history_cut", "a bool")
     _check(isinstance(self.certain_plan, bool), "certain_plan", "a bool")
-    _check(self.particle_weights in self.PARTICLE_WEIGHTS, "particle_weights",
-           f"one of {self.PARTICLE_WEIGHTS}")
-    _check(self.particle_weights == "uniform" or self.history_cut, "particle_weights",
-           "'uniform' unless history_cut=True (the prior / q weights are the posterior only "
-           "among particles cut by the history)")
     _check(isinstance(self.max_backup_support, int) and self.max_backup_support >= 0,
            "max_backup_support", "an int >= 0")
     _check(self.max_backup_support == 0 or (self.backup == "mean"

@@ -51,7 +51,6 @@ from mbalchemy.model.world_model import WorldModel
 from mbalchemy.search import protocol
 from mbalchemy.search.models import alchemy
 from mbalchemy.search.models import particles as particles_lib
-from mbalchemy.search.models import posterior
 
 # Default path length D for searches with the learned model: the search helper
 # observed depths 6-13 at 1,250 expansions; each expansion gathers D token KVs.
@@ -250,7 +249,7 @@ def learned_root(context, obs, reward, memory=None) -> protocol.Root:
 
 
 def with_belief_particles(net: WorldModel, params, key: chex.PRNGKey, root: protocol.Root,
-                          num: int, history=None, prior=None) -> protocol.Root:
+                          num: int, history=None) -> protocol.Root:
   """`root` (batched, from `learned_root`) with `num` chemistry particles per search drawn from
   the belief head after the real history, for `learned_model(..., belief_particles=num)`,
   and its `support`: the number of distinct chemistries among them.
@@ -258,10 +257,6 @@ def with_belief_particles(net: WorldModel, params, key: chex.PRNGKey, root: prot
   `history`: None, or the real (obs floats [T + 1, 39], actions int [T]) shared by the batch:
   the root's mask then keeps only the particles that explain its first `root.step` steps
   (`particles.condition_on_history`; `SearchConfig.history_cut`), and the support counts those.
-  `prior`: None, or the level's log prior (`particles.level_log_prior`): the particles then
-  carry the importance weights prior / q by which a leaf draws among the kept ones
-  (`SearchConfig.particle_weights="posterior"`), and the mask drops the draws off the level's
-  support (unless all are).
 
   The head must read the memory alone (`ModelConfig.belief_inputs="memory"`): it then needs
   no e_{t-1}, which the root does not hold (and which does not exist at t = 0).
@@ -275,13 +270,9 @@ def with_belief_particles(net: WorldModel, params, key: chex.PRNGKey, root: prot
   logits = net.apply(params, None, jnp.asarray(root.payload.obs, jnp.int32), table, root.step,
                      method=WorldModel.belief)
   batch = root.step.shape[0]
-  draws = jax.vmap(lambda lg, k: particles_lib.draw(lg, k, num, net.config.belief_frame,
-                                                        prior))(
+  draws = jax.vmap(lambda lg, k: particles_lib.draw(lg, k, num, net.config.belief_frame))(
       logits, jax.random.split(key, batch))
   mask = jnp.broadcast_to(particles_lib.all_mask(num), (batch, num // 32))
-  if prior is not None:
-    on_support = jax.vmap(posterior.pack_mask)(draws.log_weights > -jnp.inf)
-    mask = jnp.where(jnp.any(on_support != 0, -1, keepdims=True), mask & on_support, mask)
   if history is not None:
     obs, actions = history
     mask = jax.vmap(particles_lib.condition_on_history, in_axes=(0, 0, None, None, 0))(

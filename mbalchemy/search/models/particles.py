@@ -28,9 +28,7 @@ from typing import NamedTuple
 import chex
 import jax
 import jax.numpy as jnp
-import numpy as np
 
-from mbalchemy.env import chemistry as chem_lib
 from mbalchemy.env import optimum
 from mbalchemy.model import bayes
 from mbalchemy.model import belief as belief_lib
@@ -45,18 +43,10 @@ class BeliefParticles(NamedTuple):
     factors: the chemistries' indices in the latent frame (`belief.Factors`, int32[N] each).
     dips: int8[6 * 27, N], their columns of `bayes.dip_table`.
     indicators: int8[27, N], their columns of `bayes.indicator_table`.
-    log_weights: None (each particle a mask keeps weighs the same: draws from the head's
-      posterior restricted to the mask) or float32[N], the log importance weights
-      log prior(c) - log q(c) of the draws (`SearchConfig.particle_weights="posterior"`):
-      the particles a mask keeps, so weighted, are a draw from the level's prior restricted
-      to the chemistries they hold, which is the exact posterior on them when the mask keeps
-      only chemistries that explain the history.
   """
   factors: belief_lib.Factors
   dips: chex.Array
   indicators: chex.Array
-  log_weights: chex.Array | None = None
-
 
 
 def check_count(num: int) -> None:
@@ -65,41 +55,12 @@ def check_count(num: int) -> None:
                      "from the belief head at every child).")
 
 
-def draw(logits: belief_lib.Factors, key: chex.PRNGKey, num: int, frame: str = "latent",
-         prior: belief_lib.Factors | None = None) -> BeliefParticles:
-  """`num` independent draws from the head's factored posterior q (logits unbatched, in
-  `frame`). With `prior` (`level_log_prior`), the particles also hold their log importance
-  weights log prior - log q (`SearchConfig.particle_weights="posterior"`)."""
+def draw(logits: belief_lib.Factors, key: chex.PRNGKey, num: int,
+         frame: str = "latent") -> BeliefParticles:
+  """`num` independent draws from the head's factored posterior (logits unbatched, in `frame`)."""
   check_count(num)
-  drawn = jax.vmap(lambda k: belief_lib.sample(logits, k))(jax.random.split(key, num))
-  particles = of_factors(belief_lib.in_frame(drawn, frame))
-  if prior is None:
-    return particles
-  # q of each draw: the product of its four factors' probabilities under the head, in the
-  # frame it drew them in (the frame map is a bijection of chemistries); the prior's factors
-  # are in the latent frame.
-  log_q = sum(jax.nn.log_softmax(l)[i] for l, i in zip(logits, drawn))
-  log_p = sum(table[i] for table, i in zip(prior, particles.factors))
-  return particles._replace(log_weights=log_p - log_q)
-
-
-def level_log_prior(params) -> belief_lib.Factors:
-  """The level's prior over chemistries (`chemistry.sample_chemistry`: four independent
-  factors) as log-probability tables over the latent indices, -inf off its support (a draw
-  there never weighs: the head of a model trained on another level may put mass on it)."""
-  # The identity signs' index (host-side: this runs while a planner's init is traced).
-  identity = int(np.flatnonzero((np.asarray(chem_lib.SIGN_VECTORS) == 1).all(-1))[0])
-  def only(size, index):
-    return np.where(np.arange(size) == index, 0.0, -np.inf)
-  rotation = (np.full(len(chem_lib.ROTATIONS), -np.log(len(chem_lib.ROTATIONS)))
-              if params.rotation else only(len(chem_lib.ROTATIONS), 0))
-  stone_map = np.full(8, -np.log(8.0)) if params.randomize_maps else only(8, identity)
-  # Potion map index 8 * rank(perm) + idx(signs): the identity permutation has rank 0.
-  potion_map = np.full(48, -np.log(48.0)) if params.randomize_maps else only(48, identity)
-  graph = (np.log(np.asarray(chem_lib.GRAPH_PRIOR, np.float64)) if params.random_graph
-           else only(len(chem_lib.GRAPHS), chem_lib.FULL_GRAPH_INDEX))
-  return belief_lib.Factors(*(jnp.asarray(t, jnp.float32)
-                              for t in (rotation, stone_map, potion_map, graph)))
+  return of_factors(jax.vmap(lambda k: belief_lib.in_frame(belief_lib.sample(logits, k), frame))(
+      jax.random.split(key, num)))
 
 
 def of_factors(factors: belief_lib.Factors) -> BeliefParticles:
@@ -155,17 +116,9 @@ def mask_count(mask: chex.Array) -> chex.Array:
   return jnp.sum(posterior.unpack_mask(mask), dtype=jnp.int32)
 
 
-def pick(mask: chex.Array, key: chex.PRNGKey, log_weights: chex.Array | None = None) -> chex.Array:
-  """int32 []: one particle drawn among the set bits of `mask` (which has one): uniformly, or
-  with probability proportional to exp(log_weights) (float32[N])."""
-  keep = posterior.unpack_mask(mask)
-  if log_weights is None:
-    counts = jnp.cumsum(keep.astype(jnp.int32))
-  else:  # The kept weights relative to the largest kept one: no overflow, and one is 1
-    # (uniform if every kept one weighs nothing, off the level's support).
-    top = jnp.max(jnp.where(keep, log_weights, -jnp.inf))
-    weights = jnp.where(keep, jnp.exp(log_weights - top), 0.0)
-    counts = jnp.cumsum(jnp.where(top > -jnp.inf, weights, keep.astype(jnp.float32)))
+def pick(mask: chex.Array, key: chex.PRNGKey) -> chex.Array:
+  """int32 []: one particle drawn uniformly among the set bits of `mask` (which has one)."""
+  counts = jnp.cumsum(posterior.unpack_mask(mask).astype(jnp.int32))
   u = jax.random.uniform(key) * counts[-1]
   return jnp.minimum(jnp.searchsorted(counts, u, side="right"), counts.shape[0] - 1)
 
@@ -173,10 +126,10 @@ def pick(mask: chex.Array, key: chex.PRNGKey, log_weights: chex.Array | None = N
 def revealed_value(particles: BeliefParticles, mask: chex.Array, key: chex.PRNGKey,
                    obs: chex.Array, t, discount: float) -> chex.Array:
   """float32 []: the optimum of the rest of the trial from observation `obs` (floats [39]) at
-  step t under one particle of `mask` (`pick`, by the particles' weights if they have them)."""
+  step t under one particle of `mask`."""
   k_pick, k_items = jax.random.split(key)
-  chosen = pick(mask, k_pick, particles.log_weights)
-  chem = belief_lib.chemistry_of(jax.tree.map(lambda x: x[chosen], particles.factors))
+  chem = belief_lib.chemistry_of(jax.tree.map(lambda x: x[pick(mask, k_pick)],
+                                              particles.factors))
   return optimum.trial_value(belief_lib.state_showing(chem, k_items, obs, t), discount)
 
 
