@@ -79,12 +79,12 @@ def main(argv):
   every = P.of_factors(belief_lib.chemistry_factors(hyp.chemistry))
   index_of = jnp.asarray(belief_planning.hypothesis_index_table(level))
 
-  def leaf_draw_tv(p, mask, log_weights, exact):
-    """Total variation between a leaf's draw among the kept particles and `exact` [H]."""
+  def leaf_draw_tv(h, mask, log_weights, exact):
+    """Total variation between a leaf's draw among the kept particles (hypotheses `h`, -1 off
+    the support) and `exact` [H]."""
     keep = posterior.unpack_mask(mask)
     w = jnp.where(keep, jnp.exp(log_weights - jnp.max(jnp.where(keep, log_weights, -jnp.inf))),
                   0.0)
-    h = index_of[p.factors]
     draw = jnp.zeros(hyp.size).at[jnp.where(h >= 0, h, hyp.size)].add(w, mode="drop")
     # A kept draw off the support (never, for the default level's head) counts as all wrong.
     off = jnp.sum(jnp.where(h >= 0, 0.0, w))
@@ -107,8 +107,8 @@ def main(argv):
                                                         actions, t))
     exact = jax.nn.softmax(jnp.where(held, hyp.log_prior, -jnp.inf))
     return (P.distinct_count(p), P.mask_count(mask), P.distinct_count(p, mask),
-            jnp.any(is_truth), kept_truth, leaf_draw_tv(p, mask, jnp.zeros(num), exact),
-            leaf_draw_tv(p, mask, log_w, exact))
+            jnp.any(is_truth), kept_truth, leaf_draw_tv(h, mask, jnp.zeros(num), exact),
+            leaf_draw_tv(h, mask, log_w, exact))
 
   count = jax.jit(jax.vmap(count, in_axes=(0, 0, 0, 0, 0, None)))
   truth = jax.vmap(belief_lib.chemistry_factors)(batch.chemistry)

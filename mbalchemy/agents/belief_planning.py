@@ -7,14 +7,16 @@ prices its leaves by the Alchemy rules applied to chemistries drawn from its bel
 the learned Transformer still does inside its tree is draw each expansion's outcomes (the
 observation head) and carry the sampled history (the token step). This planner keeps the
 learned part at the root only: after each real step, the learned adapter's root (its belief
-head's N particles, cut by the real history) becomes the root of the exact model's tree (`mbalchemy.search.models.posterior`): the same
-particles, each a hypothesis of the level, whose rules draw the outcomes of every expansion and
-cut the particles at every node. So it is the Bayes-model planner with the exact posterior
+head's N particles, cut by the real history) becomes the root of the exact model's tree
+(`mbalchemy.search.models.posterior`): the same particles, each a hypothesis of the level,
+whose rules draw the outcomes of every expansion and cut the particles at every node. So it is the Bayes-model planner with the exact posterior
 replaced by the learned one; against the learned planner it measures what the learned
 transitions cost, and against the Bayes-model planner what the learned belief costs.
 
-Cost: one learned token step and one belief-head call per real step (the learned planner's root
-work), then an exact-model search (no Transformer in the tree).
+Cost: one learned token step and one belief-head call per real step (the learned adapter's root
+work, reused as it is), then an exact-model search (no Transformer in the tree). The token step
+is not needed here (the belief head reads the outcome memory alone): a learned adapter that can
+skip its KV history would save one Transformer step per real step, small beside the search.
 """
 
 from __future__ import annotations
