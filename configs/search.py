@@ -61,7 +61,8 @@ BUILD.md has the commands and the paired deltas):
   hold the exact posterior).
 * `best_learned_v3`: `best_learned_v2` with a root that holds one chemistry playing that
   chemistry's optimal trial plan (`certain_plan`): 271.5 ± 5.4 at 500 on the first 100
-  (2026-12-24; +3.65 ± 0.69 paired over `best_learned_v2`, all in trials 4–10). On the Bayes
+  (2026-12-24; +3.65 ± 0.69 paired over `best_learned_v2`, all in trials 4–10), **275.7 ± 1.6 on
+  all 1,000** (2026-12-24); the main job's `--model_search`. On the Bayes
   model the switch adds +0.01 ± 0.01 to `best_bayes_v2` (its certain roots already search the
   true dynamics with the Bellman backup), so no Bayes preset has it.
 """
