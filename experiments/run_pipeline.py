@@ -14,9 +14,10 @@ cash-in leaf values, which need no belief head); [4/4] the learned-model planner
 committed trained model --model (default `artifacts/cpu_world_model_icl_belief`, the `cpu_icl`
 model under its belief head) at --model_expansions, the Bayes-model planner (the exact posterior
 predictive, `mbalchemy.search.models.posterior`; --nobayes_planner to skip) and the oracle-model
-planner at the same budgets, all searching with --model_search (default `best_learned_v2`:
+planner at the same budgets, all searching with --model_search (default `best_learned_v3`:
 revealed leaf values from 1,024 belief particles cut by the real history, which the exact models
-do without, T = 0, the tuned C1, C2), then the random heuristic and
+do without, T = 0, the tuned C1, C2, and a root that holds one chemistry plays its optimal trial
+plan), then the random heuristic and
 the exact oracle, all on the first --first evaluation-set episodes. The table (`<workdir>/evaluation/results.md`) labels each
 planner row with its model. Every stage resumes: rerunning with the same --workdir continues
 training from its last checkpoint and each evaluation from its last finished chunk.
@@ -51,7 +52,7 @@ _MODEL_EXPANSIONS = flags.DEFINE_list("model_expansions", ["100"], "Planner budg
 _BAYES = flags.DEFINE_bool("bayes_planner", True, "Also plan with the exact Bayesian model at "
                            "--model_expansions.")
 _SEARCH = search_flags.define("main_job")  # the model trained here (no belief head)
-_MODEL_SEARCH = search_flags.define("best_learned_v2", name="model_search")
+_MODEL_SEARCH = search_flags.define("best_learned_v3", name="model_search")
 _FIRST = flags.DEFINE_integer("first", 30, "Evaluation-set episodes to play.", lower_bound=1,
                               upper_bound=1000)
 _BATCH = flags.DEFINE_integer("batch", 30, "Episodes per lockstep batch.", lower_bound=1)

@@ -34,15 +34,15 @@ def test_tiny_pipeline_end_to_end(launch, tmp_path):
   assert "Model trained here (smoke, 2 steps) (# expansions 4)" in md
   assert "Committed model cpu_world_model_icl_belief (step 2500) (# expansions 3)" in md
   # Each stage's search: the model trained here (no belief head) with `main_job`, the committed
-  # model and the reference planners with `best_learned_v2` (its belief particles, cut by the
-  # history, for the former; the reference rows drop the cut).
+  # model and the reference planners with `best_learned_v3` (its belief particles, cut by the
+  # history, for the former; the reference rows drop the cut; all play a certain root's plan).
   trained = json.loads((workdir / "evaluation" / "trained_here" / "settings.json").read_text())
   committed = json.loads((workdir / "evaluation" / "committed" / "settings.json").read_text())
   assert (trained["search"]["leaf_value"], trained.get("belief_particles")) == ("cash_in", None)
   assert (committed["search"]["leaf_value"], committed["search"]["c1"],
-          committed["search"]["history_cut"], committed["belief_particles"]) == (
-              "revealed", 7.78, True, 1024)
-  assert "best_learned_v2 (c1=7.78" in md and "main_job (horizon=trial" in md
+          committed["search"]["history_cut"], committed["search"]["certain_plan"],
+          committed["belief_particles"]) == ("revealed", 7.78, True, True, 1024)
+  assert "best_learned_v3 (c1=7.78" in md and "main_job (horizon=trial" in md
   assert "Bayes-model planner (# expansions 3)" in md
   assert rows["bayes_planner_3"]["capacity"] == 2048
   assert (workdir / "evaluation" / "results.png").exists()
