@@ -198,7 +198,7 @@ def test_the_distinct_count_of_particles_is_the_number_of_different_chemistries(
   assert int(P.distinct_count(p)) == len(np.unique(rows, axis=0)) > 1
 
 
-def _tiny_search(reject_unexplained: bool = False, num_expansions: int = 24):
+def _tiny_search(num_expansions: int = 24):
   """A real search of the tiny model with 64 particles of its (untrained, spread) belief head on
   two validation histories: (tree as numpy, root, the histories' lengths)."""
   params = testing.peaked_params(NET)
@@ -216,9 +216,8 @@ def _tiny_search(reject_unexplained: bool = False, num_expansions: int = 24):
   root = learned.learned_root(cache, obs[b, lengths], rew[b, lengths], table[b, lengths])
   root = learned.with_belief_particles(NET, params, jax.random.key(3), root, 64)
   model = learned.learned_model(NET, distinct_only=False, leaf_values="revealed",
-                                belief_particles=64, reject_unexplained=reject_unexplained)
-  config = S.SearchConfig(max_depth=4, c1=0.0, c2=1e6, leaf_value="revealed", horizon="trial",
-                          reject_unexplained=reject_unexplained)
+                                belief_particles=64)
+  config = S.SearchConfig(max_depth=4, c1=0.0, c2=1e6, leaf_value="revealed", horizon="trial")
   out = testing.fast_jit(S.search, static_argnames=("model", "config", "num_expansions"))(
       params, jax.random.key(0), root, model, config, num_expansions)
   return jax.tree.map(np.asarray, out.tree), root, lengths
@@ -257,75 +256,6 @@ def test_in_the_tree_masks_follow_the_path_and_values_come_from_the_mask():
   assert checked >= 20 and cut >= 3
 
 
-def test_keep_explained_stands_an_explained_sample_in_for_each_unexplained_one():
-  """Six samples of one real dip, two of them the step seen (which the particles explain) and
-  four a stone left unchanged (which none explains): the explained ones stand for themselves,
-  each unexplained one for one of the two, uniformly (2,000 keys: 1/2 ± 0.03, over 5 s.e.); a
-  mask that holds no explaining particle, or samples none explains, keep every sample."""
-  obs, action, next_obs, t, _ = _a_dip()
-  tables = bayes.dip_table(HYP), bayes.indicator_table(HYP)
-  seen = np.asarray(jax.jit(bayes.consistent, static_argnums=5)(*tables, obs, action, next_obs,
-                                                                False))
-  still = np.asarray(jax.jit(bayes.consistent, static_argnums=5)(*tables, obs, action, obs,
-                                                                 False))
-  index = np.flatnonzero(seen & ~still)[:32]
-  assert len(index) == 32
-  p = _particles(index)
-  samples = jnp.stack([next_obs, obs, obs, next_obs, obs, obs])
-  keep = jax.jit(jax.vmap(P.keep_explained, in_axes=(None, None, 0, None, None, None, None)))
-  src = np.asarray(keep(p, P.all_mask(32), jax.random.split(jax.random.key(0), 2000), obs,
-                        action, samples, t))
-  np.testing.assert_array_equal(src[:, [0, 3]], np.broadcast_to([0, 3], (2000, 2)))
-  stand_ins = src[:, [1, 2, 4, 5]]
-  assert set(np.unique(stand_ins)) == {0, 3}
-  assert abs(np.mean(stand_ins == 0) - 0.5) < 0.03
-  every = np.broadcast_to(np.arange(6), (2000, 6))
-  np.testing.assert_array_equal(keep(p, P.all_mask(32), jax.random.split(jax.random.key(1), 2000),
-                                     obs, action, jnp.stack([obs] * 6), t), every)
-  nobody = jnp.zeros((1,), jnp.uint32)
-  np.testing.assert_array_equal(keep(p, nobody, jax.random.split(jax.random.key(2), 2000), obs,
-                                     action, samples, t), every)
-
-
-def _explained_flags_by_chance_node(tree, root, lengths):
-  """{(search, chance node): [whether a particle of the parent's mask explains each child]}."""
-  explained = jax.jit(lambda p, m, o, a, o2, t: P.explains(p, m, o, a, o2, t)[1])
-  flags = {}
-  for bb in range(2):
-    p = jax.tree.map(lambda x: x[bb], root.context.particles)
-    for d in np.flatnonzero(tree.decision_parent[bb] != S.Tree.NO_PARENT):
-      c = tree.decision_parent[bb, d]
-      parent = tree.chance_parent[bb, c]
-      o, o2 = (wm.decode_obs(tree.decision_payload.obs[bb, n]) for n in (parent, d))
-      t = lengths[bb] + tree.decision_depth[bb, d]
-      flags.setdefault((bb, c), []).append(bool(explained(
-          p, tree.decision_payload.mask[bb, parent], o, tree.chance_action[bb, c], o2, t)))
-  return flags
-
-
-@pytest.mark.slow
-def test_rejection_leaves_no_unexplained_child_beside_an_explained_one(monkeypatch):
-  """The same tiny search with and without `reject_unexplained`, its sampler's first of the K
-  draws replaced by o_t (a stone a dip leaves unchanged, which some particles explain; the
-  untrained head's own draws of a dip are mostly explained by none): with the switch the
-  children of each chance node are all explained by a particle of the parent's mask or (none
-  of the K was) all not; without it some chance node mixes the two."""
-  real = inference.sample_next
-
-  def first_unchanged(net, params, key, e, k, *, obs, action, memory):
-    ids, rewards = real(net, params, key, e, k, obs=obs, action=action, memory=memory)
-    return jnp.where((jnp.arange(k) == 0)[:, None], obs[None].astype(ids.dtype), ids), rewards
-
-  monkeypatch.setattr(learned.inference, "sample_next", first_unchanged)
-  mixed = {}
-  for reject in (False, True):
-    # 32 expansions: a budget no other test traces, so the patched sampler is the one compiled.
-    flags = _explained_flags_by_chance_node(*_tiny_search(reject, num_expansions=32))
-    mixed[reject] = sum(0 < sum(f) < len(f) for f in flags.values())
-    assert sum(map(sum, flags.values())) > 0
-  assert mixed[True] == 0 and mixed[False] > 0
-
-
 def test_particle_switches_refuse_what_they_cannot_price():
   plain = wm.WorldModel(testing.tiny_config(outcome_memory=True, belief_head=True, value_hidden=8))
   config = S.SearchConfig(max_depth=2, leaf_value="revealed")
@@ -341,16 +271,3 @@ def test_particle_switches_refuse_what_they_cannot_price():
   with pytest.raises(ValueError, match="max_backup_support=1 reads the root's support"):
     adapters.learned_planner(NET, certain, 2)
   adapters.learned_planner(NET, certain, 2, belief_particles=64)
-  # Rejection tests samples against the particles: the learned model needs them, and the planners
-  # whose outcomes come from the rules refuse it.
-  reject = S.SearchConfig(max_depth=2, leaf_value="revealed", reject_unexplained=True)
-  with pytest.raises(ValueError, match="reject_unexplained=True tests the tree's samples"):
-    adapters.learned_planner(NET, reject, 2)
-  with pytest.raises(ValueError, match="reject_unexplained=True tests each sample"):
-    learned.learned_model(NET, leaf_values="revealed", reject_unexplained=True)
-  adapters.learned_planner(NET, reject, 2, belief_particles=64)
-  for planner in (adapters.bayes_planner, adapters.oracle_planner):
-    with pytest.raises(ValueError, match="reject_unexplained=True rejects the learned model's"):
-      planner(aenv.make_params(), reject, 2)
-  with pytest.raises(ValueError, match="SearchConfig.reject_unexplained=1"):
-    S.SearchConfig(reject_unexplained=1)

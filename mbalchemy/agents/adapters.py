@@ -93,14 +93,6 @@ def _no_history_cut(planner: str, search_config: SearchConfig, why: str) -> None
   if search_config.history_cut:
     raise ValueError(f"{planner}: search_config.history_cut=True cuts the learned root's belief "
                      f"particles; {why}: expected False.")
-  check_no_rejection(planner, search_config)
-
-
-def check_no_rejection(planner: str, search_config: SearchConfig) -> None:
-  if search_config.reject_unexplained:
-    raise ValueError(f"{planner}: search_config.reject_unexplained=True rejects the learned "
-                     "model's samples that its belief particles do not explain; this planner "
-                     "draws its outcomes from the rules: expected False.")
 
 
 def learned_adapter(net: WorldModel, search_config: SearchConfig, distinct_only: bool = True,
@@ -119,11 +111,8 @@ def learned_adapter(net: WorldModel, search_config: SearchConfig, distinct_only:
   if search_config.history_cut and not belief_particles:
     raise ValueError("learned_planner: search_config.history_cut=True cuts the root's belief "
                      "particles by the real history; expected belief_particles > 0.")
-  if search_config.reject_unexplained and not belief_particles:
-    raise ValueError("learned_planner: search_config.reject_unexplained=True tests the tree's "
-                     "samples against the belief particles; expected belief_particles > 0.")
   model = learned.learned_model(net, search_config.episode_length, distinct_only, leaf_values,
-                                belief_particles, search_config.reject_unexplained)
+                                belief_particles)
   capacities = root_capacities(root_buckets)
 
   def init(params, key, env_params):

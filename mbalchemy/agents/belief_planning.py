@@ -102,7 +102,6 @@ def belief_adapter(net: WorldModel, env_params: EnvParams, search_config: Search
     raise ValueError("belief_planner: search_config.history_cut=False; the exact model's tree "
                      "takes the kept particles as a posterior, so they must explain the real "
                      "history: expected True.")
-  adapters.check_no_rejection("belief_planner", search_config)
   learned = adapters.learned_adapter(net, search_config, distinct_only, root_buckets=1,
                                      belief_particles=belief_particles)
   model = posterior.bayes_model(env_params, distinct_only,

@@ -46,11 +46,10 @@ def planner_rows(expansions, search_config, *, checkpoint: str | None, checkpoin
   With `leaf_value="learned"` (the learned model's value head) the Bayes- and oracle-model
   rows use "revealed", the value that head estimates the posterior mean of; and with
   `history_cut` (the learned root's particles cut by the real history) they search without it:
-  their root beliefs are the exact posterior after that history already; likewise without
-  `reject_unexplained`, whose outcomes come from the rules.
+  their root beliefs are the exact posterior after that history already.
   """
   reference_config = dataclasses.replace(
-      search_config, history_cut=False, reject_unexplained=False,
+      search_config, history_cut=False,
       leaf_value="revealed" if search_config.leaf_value == "learned" else search_config.leaf_value)
   from mbalchemy.agents import adapters  # Imported lazily: pulls in the model and the search.
   rows = []

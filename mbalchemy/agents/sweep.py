@@ -181,8 +181,10 @@ def _read_json(path: str, what: str):
 #  18: the same day, `particle_weights` retired (commit e2fc7dd holds it): a version-17 file
 #      that ran it "uniform" reads as version 18; one that weighted cannot be resumed;
 #  19: the settings of 2026-12-24 (evening), with the search's `reject_unexplained` (version
-#      18 kept every sample of a learned expansion: False).
-FORMAT_VERSION = 19
+#      18 kept every sample of a learned expansion: False);
+#  20: the same evening, `reject_unexplained` retired (commit 038efa5 holds it): a version-19
+#      file that ran it off reads as version 20; one that rejected cannot be resumed.
+FORMAT_VERSION = 20
 FORMAT_KEY = formats.FORMAT_KEY
 
 # Version 1 -> 2: what a search ran with before each of these `SearchConfig` fields existed
@@ -265,7 +267,8 @@ _UPGRADES = {
     15: _added("certain_plan", False),
     16: _unchanged,  # `particle_weights`, retired by the next step.
     17: _retire("particle_weights", "uniform", "e2fc7dd", "2026-12-24"),
-    18: _added("reject_unexplained", False),
+    18: _unchanged,  # `reject_unexplained`, retired by the next step.
+    19: _retire("reject_unexplained", False, "038efa5", "2026-12-24"),
 }
 
 

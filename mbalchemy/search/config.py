@@ -93,16 +93,6 @@ class SearchConfig:
       action; the other steps play the search's. What a search with exact
       leaf values converges to when the belief is certain, without its
       sampling noise. Planners whose roots have no support refuse True.
-    reject_unexplained: the learned planner with belief particles replaces
-      each sampled outcome of an expansion that no particle of the node's mask
-      explains (the transition model and the belief disagree) by one of the
-      same expansion's explained samples, drawn uniformly
-      (`particles.keep_explained`): the tree's outcomes are then the model's
-      distribution restricted to the chemistries it still holds, and every
-      leaf is priced under one that produces it. If none of the K is
-      explained, all are kept. False: an unexplained child keeps its parent's
-      mask. The other planners (whose outcomes come from the rules) refuse
-      True.
   """
   num_samples: int = 3
   discount: float = 0.99
@@ -127,7 +117,6 @@ class SearchConfig:
   max_backup_support: int = 0
   history_cut: bool = False
   certain_plan: bool = False
-  reject_unexplained: bool = False
 
   BACKUPS = ("mean", "max")
   PLAYED_ACTIONS = ("visits", "value")
@@ -171,7 +160,6 @@ class SearchConfig:
            "first_trial_budget", "an int >= 1")
     _check(isinstance(self.history_cut, bool), "history_cut", "a bool")
     _check(isinstance(self.certain_plan, bool), "certain_plan", "a bool")
-    _check(isinstance(self.reject_unexplained, bool), "reject_unexplained", "a bool")
     _check(isinstance(self.max_backup_support, int) and self.max_backup_support >= 0,
            "max_backup_support", "an int >= 0")
     _check(self.max_backup_support == 0 or (self.backup == "mean"

@@ -308,8 +308,7 @@ def _check_net(net: WorldModel) -> None:
 def learned_model(net: WorldModel, episode_length: int = constants.EPISODE_LENGTH,
                   distinct_only: bool = True,
                   leaf_values: str | None = None,
-                  belief_particles: int = 0,
-                  reject_unexplained: bool = False) -> protocol.SearchModel:
+                  belief_particles: int = 0) -> protocol.SearchModel:
   """A `SearchModel` sampling (o', r') from the Transformer world model `net`.
 
   Cached: equal arguments give the same object, so jitted searches are reused.
@@ -333,10 +332,6 @@ def learned_model(net: WorldModel, episode_length: int = constants.EPISODE_LENGT
       search instead (`mbalchemy.search.models.particles`: drawn from the belief head at the
       root by `with_belief_particles`, conditioned in the tree by each sampled step); 0 runs
       the head on every child.
-    reject_unexplained: with belief particles, a sampled step that no particle of the node's
-      mask explains is replaced by one of the expansion's samples that some particle explains
-      (`particles.keep_explained`; `SearchConfig.reject_unexplained`), so every child's leaf
-      value is priced under a chemistry that produces it; all K are kept if none is explained.
 
   Returns:
     A `SearchModel` with |A| = 40, decision payload `Token`, chance payload one
@@ -358,9 +353,6 @@ def learned_model(net: WorldModel, episode_length: int = constants.EPISODE_LENGT
                        f"revealed values; got leaf_values={leaf_values!r}.")
     particles_lib.check_count(belief_particles)
     check_particle_head(net)
-  if reject_unexplained and not belief_particles:
-    raise ValueError("learned_model: reject_unexplained=True tests each sample against the "
-                     "belief particles; expected belief_particles > 0.")
   value_discount = net.config.value_discount
   kv_shape = net.config.token_kv_shape
   kv_dtype = jnp.dtype(net.config.dtype)
@@ -382,11 +374,6 @@ def learned_model(net: WorldModel, episode_length: int = constants.EPISODE_LENGT
                             node.ancestor_chance, node.ancestor_mask, node.depth, table)
     obs_ids, reward_ids = inference.sample_next(net, params, key, e, num_samples,
                                                 obs=node.payload.obs, action=action, memory=table)
-    if reject_unexplained:  # Each unexplained sample: one of the explained ones instead.
-      src = particles_lib.keep_explained(
-          context.particles, node.payload.mask, jax.random.fold_in(key, 2),
-          enc.decode_obs(node.payload.obs), action, enc.decode_obs(obs_ids), node.step + 1)
-      obs_ids, reward_ids = obs_ids[src], reward_ids[src]
     child_table = child_memory = None
     if use_memory:  # Each child's table: this one plus the transition to its observation.
       child_table = memory_lib.update_ids(node.payload.memory, node.payload.obs, action, obs_ids,

@@ -18,9 +18,9 @@ What is learned: the real history reaches the particles only through the head (n
 checked against the real history); the rules only condition them on the tree's own
 hypothetical steps, which the learned transition model drew. When the model draws a step that
 no particle explains (the model and its belief head disagree), the child keeps its parent's
-mask, or, with `SearchConfig.reject_unexplained`, is replaced by one of the expansion's explained
-samples (`keep_explained`). Cost per expansion: K N integer compares, against the head's K dense
-layers.
+mask (replacing it by one of the expansion's explained samples instead was measured and
+retired on 2026-12-24, BUILD.md). Cost per expansion: K N integer compares, against the head's
+K dense layers.
 """
 
 from __future__ import annotations
@@ -106,21 +106,6 @@ def condition(particles: BeliefParticles, mask: chex.Array, obs: chex.Array, act
   [39]) at step t_next; `mask` itself if none of them does."""
   cut, any_left = explains(particles, mask, obs, action, next_obs, t_next)
   return jnp.where(any_left, cut, mask)
-
-
-def keep_explained(particles: BeliefParticles, mask: chex.Array, key: chex.PRNGKey,
-                   obs: chex.Array, action, next_obs: chex.Array, t_next) -> chex.Array:
-  """int32[K]: for each of K sampled next observations (`next_obs` floats [K, 39]) the sample
-  that stands in for it (`SearchConfig.reject_unexplained`): itself if a particle of `mask`
-  explains it, else one of the explained samples drawn uniformly; every sample itself if none
-  is explained. So an expansion's outcomes are drawn from the model's distribution restricted
-  to what the kept chemistries allow (rejection, with the K draws already made)."""
-  num = next_obs.shape[0]
-  ok = jax.vmap(lambda o: explains(particles, mask, obs, action, o, t_next)[1])(next_obs)
-  any_ok = jnp.any(ok)
-  logits = jnp.where(ok | ~any_ok, 0.0, -jnp.inf)
-  stand_in = jax.random.categorical(key, logits, shape=(num,))
-  return jnp.where(ok | ~any_ok, jnp.arange(num), stand_in).astype(jnp.int32)
 
 
 def condition_on_history(particles: BeliefParticles, mask: chex.Array, obs: chex.Array,
