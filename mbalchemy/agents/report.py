@@ -74,7 +74,8 @@ def plot_sweep(path: str, series: dict[str, list[dict]], baselines: list[dict], 
   matplotlib.use("Agg")
   import matplotlib.pyplot as plt
 
-  fig, ax = plt.subplots(figsize=(7, 4.5))
+  outside = len(series) > 3  # Many curves: the legend beside the axes, not over them.
+  fig, ax = plt.subplots(figsize=(10, 4.5) if outside else (7, 4.5))
   for label, points in series.items():
     points = sorted(points, key=lambda p: p["expansions"])
     ax.errorbar([p["expansions"] for p in points], [p["mean"] for p in points],
@@ -96,7 +97,10 @@ def plot_sweep(path: str, series: dict[str, list[dict]], baselines: list[dict], 
   ax.set_xlabel("expansions per step")
   ax.set_ylabel("mean episode return")
   ax.set_title(title, fontsize=9)
-  ax.legend(fontsize=7, loc="best")
+  if outside:
+    ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.01, 0.5))
+  else:
+    ax.legend(fontsize=7, loc="best")
   fig.tight_layout()
   fig.savefig(path, dpi=120)
   plt.close(fig)
