@@ -198,9 +198,11 @@ def test_the_distinct_count_of_particles_is_the_number_of_different_chemistries(
   assert int(P.distinct_count(p)) == len(np.unique(rows, axis=0)) > 1
 
 
-def _tiny_search(num_expansions: int = 24):
-  """A real search of the tiny model with 64 particles of its (untrained, spread) belief head on
-  two validation histories: (tree as numpy, root, the histories' lengths)."""
+@pytest.mark.slow
+def test_in_the_tree_masks_follow_the_path_and_values_come_from_the_mask():
+  """A real search of the tiny model with 64 particles of its (untrained, spread) belief head:
+  every node's mask is `condition` of its parent's by the step into it, some masks are cut,
+  and every leaf value is the trial optimum under one particle of the node's mask."""
   params = testing.peaked_params(NET)
   batch = data.validation_batch(data.DatasetSpec(), 0, 2)
   obs = np.asarray(inference.as_obs_ids(batch.obs))
@@ -215,21 +217,13 @@ def _tiny_search(num_expansions: int = 24):
   b = np.arange(2)
   root = learned.learned_root(cache, obs[b, lengths], rew[b, lengths], table[b, lengths])
   root = learned.with_belief_particles(NET, params, jax.random.key(3), root, 64)
+  np.testing.assert_array_equal(root.support, jax.vmap(P.distinct_count)(root.context.particles))
   model = learned.learned_model(NET, distinct_only=False, leaf_values="revealed",
                                 belief_particles=64)
   config = S.SearchConfig(max_depth=4, c1=0.0, c2=1e6, leaf_value="revealed", horizon="trial")
   out = testing.fast_jit(S.search, static_argnames=("model", "config", "num_expansions"))(
-      params, jax.random.key(0), root, model, config, num_expansions)
-  return jax.tree.map(np.asarray, out.tree), root, lengths
-
-
-@pytest.mark.slow
-def test_in_the_tree_masks_follow_the_path_and_values_come_from_the_mask():
-  """A real search of the tiny model with 64 particles of its (untrained, spread) belief head:
-  every node's mask is `condition` of its parent's by the step into it, some masks are cut,
-  and every leaf value is the trial optimum under one particle of the node's mask."""
-  tree, root, lengths = _tiny_search()
-  np.testing.assert_array_equal(root.support, jax.vmap(P.distinct_count)(root.context.particles))
+      params, jax.random.key(0), root, model, config, 24)
+  tree = jax.tree.map(np.asarray, out.tree)
   condition = jax.jit(P.condition)
   values_under = jax.jit(jax.vmap(
       lambda f, o, t: optimum.trial_value(belief.state_showing(belief.chemistry_of(f),

@@ -90,22 +90,14 @@ def all_mask(num: int) -> chex.Array:
   return jnp.full((num // 32,), 0xFFFFFFFF, jnp.uint32)
 
 
-def explains(particles: BeliefParticles, mask: chex.Array, obs: chex.Array, action,
-             next_obs: chex.Array, t_next) -> tuple[chex.Array, chex.Array]:
-  """(uint32[N / 32] the particles of `mask` that explain obs -(action)-> next_obs (floats [39])
-  at step t_next, bool [] whether any does)."""
-  ok = bayes.consistent(particles.dips, particles.indicators, obs, action, next_obs,
-                        posterior.new_trial(t_next))
-  cut = mask & posterior.pack_mask(ok)
-  return cut, jnp.any(cut != 0)
-
-
 def condition(particles: BeliefParticles, mask: chex.Array, obs: chex.Array, action,
               next_obs: chex.Array, t_next) -> chex.Array:
   """uint32[N / 32]: `mask` cut to the particles that explain obs -(action)-> next_obs (floats
   [39]) at step t_next; `mask` itself if none of them does."""
-  cut, any_left = explains(particles, mask, obs, action, next_obs, t_next)
-  return jnp.where(any_left, cut, mask)
+  ok = bayes.consistent(particles.dips, particles.indicators, obs, action, next_obs,
+                        posterior.new_trial(t_next))
+  cut = mask & posterior.pack_mask(ok)
+  return jnp.where(jnp.any(cut != 0), cut, mask)
 
 
 def condition_on_history(particles: BeliefParticles, mask: chex.Array, obs: chex.Array,
