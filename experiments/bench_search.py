@@ -45,7 +45,6 @@ import dataclasses
 import functools
 import os
 import time
-from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -60,8 +59,8 @@ from mbalchemy import model as wm
 from mbalchemy import search as S
 from mbalchemy.env import constants
 from mbalchemy.model import testing
-from mbalchemy.search import action_selection
 from mbalchemy.search.models import learned
+from mbalchemy.search.models import learned_mctx
 from mbalchemy.search import models as M
 
 _BATCH_SIZES = flags.DEFINE_list("batch_sizes", ["1", "16", "64"], "Batch sizes B.")
@@ -250,92 +249,12 @@ def profile_expansion(net, params, context, obs, rew, memory, config, repeats):
 # ---------------------------------------------------------------------------- mctx
 
 
-class _State(NamedTuple):
-  obs: jax.Array  # [B, 39] int8
-  reward: jax.Array  # [B] int8
-  path_kv: jax.Array  # [B, D, layers, 2, H, Dh]
-  depth: jax.Array  # [B] int32
-
-
-class _Afterstate(NamedTuple):
-  path_kv: jax.Array  # [B, D, layers, 2, H, Dh], the new token included
-  depth: jax.Array  # [B] int32
-  obs: jax.Array  # [B, K, 39] int8, the K samples
-  reward: jax.Array  # [B, K] int8
-
-
-def _mctx_fns(net, config):
-  import mctx  # pylint: disable=import-outside-toplevel  (benchmark-only extra)
-
-  path_len, num_samples = config.path_length, config.num_samples
-
-  def decision_fn(params, key, action, state: _State):
-    wm_params, context = params
-    batch = action.shape[0]
-
-    def one(k, ctx, obs, reward, a, path, depth):
-      mask = jnp.arange(path_len) < depth
-      e, token_kv = learned.tree_step(net, wm_params, obs, reward, a, ctx, path, mask, depth)
-      o, r = wm.sample_next(net, wm_params, k, e, num_samples)
-      w = action_selection.merge_weights(learned.merge_codes(o, r), wm.decode_reward(r))
-      path = jax.lax.dynamic_update_index_in_dim(path, token_kv.astype(path.dtype),
-                                                 jnp.minimum(depth, path_len - 1), 0)
-      return path, depth + 1, o.astype(jnp.int8), r.astype(jnp.int8), w
-
-    path, depth, o, r, w = jax.vmap(one)(jax.random.split(key, batch), context, state.obs,
-                                         state.reward, action, state.path_kv, state.depth)
-    logits = jnp.where(w > 0, jnp.log(jnp.maximum(w, 1).astype(jnp.float32)), -jnp.inf)
-    out = mctx.DecisionRecurrentFnOutput(chance_logits=logits,
-                                         afterstate_value=jnp.zeros((batch,), jnp.float32))
-    return out, _Afterstate(path, depth, o, r)
-
-  def chance_fn(params, key, outcome, after: _Afterstate):
-    del params, key
-    batch = outcome.shape[0]
-    idx = jnp.arange(batch)
-    reward = after.reward[idx, outcome]
-    out = mctx.ChanceRecurrentFnOutput(
-        action_logits=jnp.zeros((batch, constants.NUM_ACTIONS), jnp.float32),
-        value=jnp.zeros((batch,), jnp.float32), reward=wm.decode_reward(reward),
-        discount=jnp.full((batch,), config.discount, jnp.float32))
-    return out, _State(after.obs[idx, outcome], reward, after.path_kv, after.depth)
-
-  def policy(params, key, root_state, num_simulations):
-    batch = root_state.depth.shape[0]
-    root = mctx.RootFnOutput(prior_logits=jnp.zeros((batch, constants.NUM_ACTIONS)),
-                             value=jnp.zeros((batch,)), embedding=root_state)
-    return mctx.stochastic_muzero_policy(
-        params, key, root, decision_fn, chance_fn, num_simulations=num_simulations,
-        max_depth=2 * path_len, dirichlet_fraction=0.0, temperature=config.temperature)
-
-  return policy
-
-
-def _sharded_policy(policy, mesh, spec, params, key, root_state, num_simulations):
-  wm_params, context = params
-  keys = jax.random.split(key, mesh.size)
-  one = lambda p, c, k, r: policy((p, c), k[0], r, num_simulations)
-  return jax.shard_map(one, mesh=mesh, in_specs=(jax.sharding.PartitionSpec(), spec, spec, spec),
-                       out_specs=spec, check_vma=False)(wm_params, context, keys, root_state)
-
-
-def mctx_node_bytes(net, config):
-  """Embedding bytes per mctx node (state + afterstate, path KVs dominate)."""
-  kv = config.path_length * net.config.token_kv_bytes()
-  return 2 * kv + 39 * (1 + config.num_samples) + 64
-
-
 def bench_mctx(net, params, context, obs, rew, config, num_expansions, repeats, mesh):
   batch = obs.shape[0]
-  policy = _mctx_fns(net, config)
+  policy = learned_mctx.policy_fn(net, config)
   if mesh.size > 1:  # Split like ours: each device runs its share of the searches.
-    spec = jax.sharding.PartitionSpec("data")
-    policy = functools.partial(_sharded_policy, policy, mesh, spec)
-  root_state = _State(obs=jnp.asarray(wm.encode_obs_checked(obs), jnp.int8),
-                      reward=jnp.asarray(wm.encode_reward_checked(rew), jnp.int8),
-                      path_kv=jnp.zeros((batch, config.path_length) + net.config.token_kv_shape,
-                                        jnp.dtype(net.config.dtype)),
-                      depth=jnp.zeros((batch,), jnp.int32))
+    policy = learned_mctx.sharded_policy_fn(policy, mesh)
+  root_state = learned_mctx.root_state(net, config, obs, rew)
   fn = jax.jit(policy, static_argnames="num_simulations")
   args = ((params, context), jax.random.key(0), root_state)
   compiled = fn.lower(*args, num_simulations=num_expansions).compile()
@@ -347,16 +266,10 @@ def bench_mctx(net, params, context, obs, rew, config, num_expansions, repeats, 
 # ---------------------------------------------------------------------------- main
 
 
-MCTX_MISSING = ("mctx is not installed (benchmark-only extra: pip install -e '.[bench]'); its "
-                "columns are skipped (--nomctx leaves them out without this line)")
-
-
 def mctx_available() -> bool:
   """Whether the optional mctx baseline can run; prints one line naming the extra if not."""
-  try:
-    import mctx  # noqa: F401  pylint: disable=import-outside-toplevel,unused-import
-  except ImportError:
-    print(f"# {MCTX_MISSING}", flush=True)
+  if not learned_mctx.available():
+    print(f"# {learned_mctx.MISSING}", flush=True)
     return False
   return True
 
@@ -419,7 +332,7 @@ def main(argv):
              "depth": depth}
       print(f"ours  B={batch} E={num}: {row['ours_rate']:.0f} exp/s "
             f"({row['ours_step_ms']:.2f} ms per expansion step), max depth {depth}", flush=True)
-      mctx_gb = batch * (num + 1) * mctx_node_bytes(net, config) / 2**30
+      mctx_gb = batch * (num + 1) * learned_mctx.node_bytes(net, config) / 2**30
       mctx_budgets = [int(e) for e in _MCTX_EXPANSIONS.value]
       if use_mctx and num in mctx_budgets and mctx_gb <= _MCTX_MAX_GB.value:
         mwall, mbytes = bench_mctx(net, params, context, obs, rew, config, num, _REPEATS.value,

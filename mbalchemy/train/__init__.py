@@ -4,8 +4,9 @@ from mbalchemy.train.losses import (CHEMISTRY_DIMS, split_by_trial, split_nll, t
                                     trial_start_mask)
 from mbalchemy.train.loop import (
     NonFiniteLossError, build, checkpoint_manager, evaluate, init_state, loss_parts,
-    make_train_step, make_update, num_microbatches, read_metrics, restore_params, saved_config,
+    make_train_step, make_update, num_microbatches, restore_params, saved_config,
     train)
+from mbalchemy.train.metrics import read_metrics
 from mbalchemy.train.run_config import upgrade_saved_config
 from mbalchemy.train.quiet import quiet_checkpoint_logs
 from mbalchemy.sharding import data_mesh

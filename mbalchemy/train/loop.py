@@ -26,13 +26,11 @@ from mbalchemy import data
 from mbalchemy import model as wm
 from mbalchemy import sharding
 from mbalchemy.train import losses
+from mbalchemy.train import metrics as metrics_lib
 from mbalchemy.train import run_config
 from mbalchemy.train.run_config import CONFIG_FILE, upgrade_saved_config
 from mbalchemy.train import state as state_lib
 from mbalchemy.train.validation import evaluate
-
-METRICS_FILE = "metrics.jsonl"
-
 
 class NonFiniteLossError(RuntimeError):
   """Training produced a NaN/inf loss or gradient."""
@@ -227,54 +225,6 @@ def _compiled_step(config_json: str, mesh):
   raise ValueError(f"config.data.source={config.data.source!r}: expected 'generate' or 'files'")
 
 
-_LOGGED = ("total", "trial_start", "chemistry", "rest", "value_mse", "belief_ce", "grad_norm")
-
-
-def _append_metrics(workdir: str, record: dict) -> None:
-  if jax.process_index():  # Multi-host: one writer (every process computes the same record).
-    return
-  with open(os.path.join(workdir, METRICS_FILE), "a") as f:
-    f.write(json.dumps(record) + "\n")
-
-
-def _parse_metrics(path: str, partial_last_ok: bool = False) -> list[dict]:
-  """The records of a metrics file. A line that does not parse is an error naming the file and
-  the line, except (with `partial_last_ok`) a last line without its newline: the partial write
-  of a run killed while logging, dropped with a warning."""
-  with open(path) as f:
-    lines = f.read().split("\n")
-  records = []
-  for number, line in enumerate(lines, 1):
-    if not line.strip():
-      continue
-    try:
-      records.append(json.loads(line))
-    except json.JSONDecodeError as e:
-      if partial_last_ok and number == len(lines):  # no newline after it: cut short
-        logging.warning("%s: dropping its last line, cut short (%s): %r", path, e, line[:80])
-        continue
-      raise ValueError(f"{path}, line {number}: not a JSON record ({e}); delete that line (or "
-                       "restore the file) and rerun: the other records are kept") from e
-  return records
-
-
-def _truncate_metrics(workdir: str, last_step: int) -> None:
-  """Drops records past the restored step (they will be recomputed identically)."""
-  path = os.path.join(workdir, METRICS_FILE)
-  if jax.process_index() or not os.path.exists(path):
-    return
-  records = _parse_metrics(path, partial_last_ok=True)
-  with open(path, "w") as f:
-    for r in records:
-      if r["step"] <= last_step:
-        f.write(json.dumps(r) + "\n")
-
-
-def read_metrics(workdir: str) -> list[dict]:
-  """The run's metric records (a corrupt line is a ValueError naming the file and the line)."""
-  return _parse_metrics(os.path.join(workdir, METRICS_FILE))
-
-
 def checkpoint_manager(workdir: str, config=None) -> ocp.CheckpointManager:
   keep = config.train.keep_checkpoints if config is not None else None
   options = ocp.CheckpointManagerOptions(max_to_keep=keep, create=True)
@@ -386,7 +336,7 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, mesh=None, progres
   if saved_config is not None:
     run_config.check_schedule_history(saved_config, config, start)
   run_config.write_config(workdir, config)
-  _truncate_metrics(workdir, start)
+  metrics_lib.truncate(workdir, start)
 
   step_fn = _compiled_step(config.to_json_best_effort(), mesh)
   if config.data.source == "generate":
@@ -423,14 +373,14 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, mesh=None, progres
     if logs:
       dt = time.perf_counter() - t0
       record = {"step": done, "split": "train", "steps_per_s": len(window) / dt,
-                **{k: float(np.mean([m[k] for m in window])) for k in _LOGGED if k in window[0]}}
-      _append_metrics(workdir, record)
+                **{k: float(np.mean([m[k] for m in window])) for k in metrics_lib.LOGGED if k in window[0]}}
+      metrics_lib.append(workdir, record)
       bar.set_postfix({k: f"{record[k]:.3f}" for k in ("total", "chemistry", "value_mse", "belief_ce")
                        if k in record})
       window, t0 = [], time.perf_counter()
     if evaluates:
       ev = evaluate(net, state.params, spec, tc.eval_episodes, tc.eval_batch_size)
-      _append_metrics(workdir, {"step": done, "split": "validation", **ev})
+      metrics_lib.append(workdir, {"step": done, "split": "validation", **ev})
       logging.info("step %d validation %s (chemistry by trial %s)", done,
                    {k: round(v, 4) for k, v in ev.items() if k != "by_trial"},
                    np.round(ev["by_trial"]["chemistry"], 4).tolist())

@@ -4,7 +4,9 @@
 * `posterior`: the exact Bayesian posterior predictive over the level's chemistries (a perfect
   learned model: what the paper's Transformer approximates);
 * `true_chemistry`: the simulator with the episode's true chemistry (privileged: an upper bound);
-* `alchemy`: what the three share (legal actions, observation, the cash-in leaf value).
+* `alchemy`: what the three share (legal actions, observation, the cash-in leaf value);
+* `learned_mctx`: the learned model as mctx recurrent functions, the reference that
+  `experiments/bench_search.py` times the search against (mctx is an optional extra).
 
 Public API:
   learned_model, learned_root, RootContext, Token, init_root_context, append_token,
