@@ -13,7 +13,8 @@ import jax.numpy as jnp
 
 
 def selection_scores(visits: chex.Array, values: chex.Array, c1: float,
-                     c2: float, legal: chex.Array | None = None) -> chex.Array:
+                     c2: float, legal: chex.Array | None = None,
+                     prior: chex.Array | None = None) -> chex.Array:
   """Algorithm 1's selection score of every action at one decision node.
 
     score(a) = Q(a) + (1/|A|) * sqrt(sum_b N(b)) / (1 + N(a))
@@ -23,7 +24,9 @@ def selection_scores(visits: chex.Array, values: chex.Array, c1: float,
   prior), so at a fresh node (all N = 0) every score is 0 and all tie.
 
   With a `legal` mask the uniform prior is over the legal actions (1/|legal|)
-  and illegal actions score -inf, so they are never selected.
+  and illegal actions score -inf, so they are never selected. A `prior`
+  P(a) replaces the uniform one (PUCT's place for it); P = 1/|legal| on the
+  legal actions gives the same scores.
 
   Args:
     visits: N(a), int or float `[A]`.
@@ -31,6 +34,7 @@ def selection_scores(visits: chex.Array, values: chex.Array, c1: float,
     c1: C1.
     c2: C2 (> 0).
     legal: optional bool `[A]`, at least one True (None: all legal).
+    prior: optional float `[A]`, the prior P(a) (None: uniform over `legal`).
 
   Returns:
     float32 `[A]` scores.
@@ -41,6 +45,10 @@ def selection_scores(visits: chex.Array, values: chex.Array, c1: float,
   total = jnp.sum(n)
   exploration = (jnp.sqrt(total) / (1.0 + n)
                  * (c1 + jnp.log((c2 + 1.0 + total) / c2)))
+  if prior is not None:
+    chex.assert_equal_shape([visits, prior])
+    scores = values.astype(jnp.float32) + exploration * prior.astype(jnp.float32)
+    return scores if legal is None else jnp.where(legal, scores, -jnp.inf)
   if legal is None:
     return values.astype(jnp.float32) + exploration / n.shape[0]
   chex.assert_equal_shape([visits, legal])
@@ -93,7 +101,8 @@ def argmax_random_tie(scores: chex.Array, tie_bits: chex.Array) -> chex.Array:
 
 
 def select_action(visits: chex.Array, values: chex.Array, tie_bits: chex.Array,
-                  c1: float, c2: float, legal: chex.Array | None = None) -> chex.Array:
+                  c1: float, c2: float, legal: chex.Array | None = None,
+                  prior: chex.Array | None = None) -> chex.Array:
   """a* = argmax of `selection_scores`, ties uniformly at random; int32 [].
 
   Args:
@@ -103,8 +112,9 @@ def select_action(visits: chex.Array, values: chex.Array, tie_bits: chex.Array,
     c1: C1.
     c2: C2.
     legal: optional bool `[A]` mask of selectable actions.
+    prior: optional float `[A]` prior (see `selection_scores`).
   """
-  return argmax_random_tie(selection_scores(visits, values, c1, c2, legal), tie_bits)
+  return argmax_random_tie(selection_scores(visits, values, c1, c2, legal, prior), tie_bits)
 
 
 def sample_weighted(weights: chex.Array, u: chex.Array) -> chex.Array:

@@ -83,11 +83,16 @@ class Root(NamedTuple):
       model with belief particles: every particle is one chemistry, its
       samples still the network's). None: not counted (the learned model
       without particles). Read only by `SearchConfig.max_backup_support`.
+    prior: optional float32 `[B, A]`: a distribution over each root's
+      actions that replaces the uniform 1/|legal| of the selection score at
+      the root (`action_selection.selection_scores`); None: uniform, as in
+      Algorithm 1. Zero on an action leaves it no exploration bonus at the root.
   """
   payload: Payload  # [B, ...]
   step: chex.Array  # [B] int32
   context: Any  # [B, ...]
   support: Any = None  # [B] int32 or None
+  prior: Any = None  # [B, A] float32 or None
 
 
 class NodeView(NamedTuple):

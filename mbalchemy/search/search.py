@@ -67,12 +67,14 @@ class SearchOutput(NamedTuple):
 
 
 def _select(seed: chex.Array, tree: Tree, config: config_lib.SearchConfig,
-            root_action: chex.Array | None = None) -> backup_lib.Path:
+            root_action: chex.Array | None = None,
+            root_prior: chex.Array | None = None) -> backup_lib.Path:
   """Descends from the root to a leaf (unexpanded action) or a terminal node.
 
   `seed` (uint32 [2]) feeds `hash_bits`: A tie-break words and one child
   uniform per level, counters (A + 1) * depth + [0, A]. `root_action`, if given,
-  is the action taken at the root (the Gumbel root's schedule).
+  is the action taken at the root (the Gumbel root's schedule). `root_prior`
+  (float [A]), if given, is the root's prior in the selection score (`Root.prior`).
   """
   path_len = config.path_length
   num_samples = tree.num_samples
@@ -91,9 +93,15 @@ def _select(seed: chex.Array, tree: Tree, config: config_lib.SearchConfig,
     if config.q_transform == "minmax":
       values = action_selection.normalize_values(visits, values, tree.value_min,
                                                  tree.value_max)
-    action = action_selection.select_action(visits, values, bits[:num_actions],
-                                            config.c1, config.c2,
-                                            tree.decision_legal[p.node])
+    legal = tree.decision_legal[p.node]
+    if root_prior is None:
+      action = action_selection.select_action(visits, values, bits[:num_actions],
+                                              config.c1, config.c2, legal)
+    else:  # The root's prior at depth 0, uniform over the legal actions below it.
+      uniform = legal / jnp.maximum(jnp.sum(legal), 1).astype(jnp.float32)
+      prior = jnp.where(p.depth == 0, root_prior, uniform)
+      action = action_selection.select_action(visits, values, bits[:num_actions],
+                                              config.c1, config.c2, legal, prior)
     if root_action is not None:
       action = jnp.where(p.depth == 0, root_action, action)
     chance = tree.decision_children[p.node, action]
@@ -277,7 +285,7 @@ def _search_one(params: Any, key: chex.PRNGKey, root: protocol.Root,
       visits, q = root_q(tree)
       root_action = gumbel_lib.root_action(noise, chosen, visits, q, schedule[i],
                                            config.gumbel_c_visit, config.gumbel_c_scale)
-    path = _select(seeds[i], tree, config, root_action)
+    path = _select(seeds[i], tree, config, root_action, root.prior)
     node = _node_view(tree, path, config)
     out = model.expand(params, expand_keys[i], root.context, node, path.action,
                        config.num_samples)
@@ -377,6 +385,13 @@ def search(params: Any, key: chex.PRNGKey, root: protocol.Root,
       raise ValueError(
           f"search: a root leaf has shape {jnp.shape(leaf)}; expected a leading "
           f"batch axis of size {batch_size} (from root.step).")
+  if root.prior is not None and jnp.shape(root.prior) != (batch_size, model.num_actions):
+    raise ValueError(f"search: root.prior has shape {jnp.shape(root.prior)}; expected "
+                     f"[{batch_size}, {model.num_actions}] (a distribution over each root's "
+                     "actions).")
+  if root.prior is not None and config.root_selection == "gumbel":
+    raise ValueError("search: root.prior is a prior of the selection score; the Gumbel root "
+                     "has none (root_selection='uct').")
   keys = _batch_keys(key, batch_size)
   if tree is not None and config.root_selection == "gumbel":
     raise ValueError("search: a continued tree (subtree reuse) and the Gumbel root do not "

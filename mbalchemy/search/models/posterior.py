@@ -223,3 +223,58 @@ def bayes_model(env_params: aenv.EnvParams, distinct_only: bool = True,
 
   return alchemy.search_model(expand, protocol.no_chance_payload, lambda node: node.obs,
                               distinct_only, env_params.num_actions)
+
+
+# Posterior draws per root for the plan votes (`SearchConfig.root_prior`): 40 trial optima each.
+PLAN_VOTE_DRAWS = 16
+
+
+def plan_votes(params: BayesParams, key: chex.PRNGKey, context: Particles, node: BayesNode,
+               step: chex.Array, env_params: aenv.EnvParams, discount: float,
+               legal: chex.Array | None = None, num: int = PLAN_VOTE_DRAWS,
+               options: int | None = optimum.SEARCH_OPTIONS) -> chex.Array:
+  """float32[A]: the share of `num` draws from a node's posterior under which each action is
+  optimal for the rest of the trial (one search, unbatched).
+
+  Under a drawn chemistry an action's value is its reward plus the discounted optimum of the
+  rest of the trial after it (`optimum.trial_value`, the revealed leaf value; 0 past the
+  trial's last step). Each draw splits one vote equally among its best `legal` actions (within
+  1e-4), so the votes sum to 1. Duplicates of a legal action (`env.actions.distinct_actions`)
+  are worth exactly what it is worth, so dropping them moves no vote. `options`: the trial
+  optimum's (`optimum.allocate`; None: exact).
+  """
+  num_actions = env_params.num_actions
+  legal = jnp.ones((num_actions,), bool) if legal is None else legal
+  k_pick, k_items = jax.random.split(key)
+  slots = draw_particles(context, node.mask, k_pick, (num,))
+  last_step = (step + 1) % C.STEPS_PER_TRIAL == 0
+
+  def votes(n, k):
+    state = state_under(params, context.index[n], k, node.obs, step)
+
+    def value(action):
+      _, after, reward, _, _ = aenv.step(k, state, action, env_params)
+      rest = jnp.where(last_step, 0.0, optimum.trial_value(after, discount, options))
+      return reward + discount * rest
+
+    q = jnp.where(legal, jax.vmap(value)(jnp.arange(num_actions)), -jnp.inf)
+    best = legal & (q >= jnp.max(q) - 1e-4)
+    return best / jnp.sum(best)
+
+  return jnp.mean(jax.vmap(votes)(slots, jax.random.split(k_items, num)), axis=0)
+
+
+def with_plan_prior(params: BayesParams, key: chex.PRNGKey, root: protocol.Root,
+                    model: protocol.SearchModel, env_params: aenv.EnvParams, discount: float,
+                    weight: float) -> protocol.Root:
+  """`root` (batched, from `bayes_root`) with its `prior`: (1 - weight) * uniform + weight *
+  `plan_votes` over each root's legal actions (`SearchConfig.root_prior`)."""
+  def one(k, context, node, step):
+    legal = (jnp.ones((model.num_actions,), bool) if model.legal_actions is None
+             else model.legal_actions(node))
+    uniform = legal / jnp.sum(legal)
+    votes = plan_votes(params, k, context, node, step, env_params, discount, legal)
+    return (1.0 - weight) * uniform + weight * votes
+
+  keys = jax.random.split(key, root.step.shape[0])
+  return root._replace(prior=jax.vmap(one)(keys, root.context, root.payload, root.step))
