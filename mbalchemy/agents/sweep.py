@@ -185,8 +185,10 @@ def _read_json(path: str, what: str):
 #  20: the same evening, `reject_unexplained` retired (commit 038efa5 holds it): a version-19
 #      file that ran it off reads as version 20; one that rejected cannot be resumed;
 #  21: the settings of 2026-12-24 (night), with the search's `root_prior` (version 20 searched
-#      from a uniform prior at the root: 0).
-FORMAT_VERSION = 21
+#      from a uniform prior at the root: 0);
+#  22: the same night, `root_prior` retired (commit 40511f7 holds it): a version-21 file that
+#      ran it at 0 reads as version 22; one that weighed plan votes cannot be resumed.
+FORMAT_VERSION = 22
 FORMAT_KEY = formats.FORMAT_KEY
 
 # Version 1 -> 2: what a search ran with before each of these `SearchConfig` fields existed
@@ -271,7 +273,8 @@ _UPGRADES = {
     17: _retire("particle_weights", "uniform", "e2fc7dd", "2026-12-24"),
     18: _unchanged,  # `reject_unexplained`, retired by the next step.
     19: _retire("reject_unexplained", False, "038efa5", "2026-12-24"),
-    20: _added("root_prior", 0.0),
+    20: _unchanged,  # `root_prior`, retired by the next step.
+    21: _retire("root_prior", 0.0, "40511f7", "2026-12-24"),
 }
 
 
