@@ -187,8 +187,10 @@ def _read_json(path: str, what: str):
 #  21: the settings of 2026-12-24 (night), with the search's `root_prior` (version 20 searched
 #      from a uniform prior at the root: 0);
 #  22: the same night, `root_prior` retired (commit 40511f7 holds it): a version-21 file that
-#      ran it at 0 reads as version 22; one that weighed plan votes cannot be resumed.
-FORMAT_VERSION = 22
+#      ran it at 0 reads as version 22; one that weighed plan votes cannot be resumed;
+#  23: the same night, with the search's `info_prior` (version 22 searched from a uniform prior
+#      at the root: 0).
+FORMAT_VERSION = 23
 FORMAT_KEY = formats.FORMAT_KEY
 
 # Version 1 -> 2: what a search ran with before each of these `SearchConfig` fields existed
@@ -275,6 +277,7 @@ _UPGRADES = {
     19: _retire("reject_unexplained", False, "038efa5", "2026-12-24"),
     20: _unchanged,  # `root_prior`, retired by the next step.
     21: _retire("root_prior", 0.0, "40511f7", "2026-12-24"),
+    22: _added("info_prior", 0.0),
 }
 
 

@@ -223,3 +223,48 @@ def bayes_model(env_params: aenv.EnvParams, distinct_only: bool = True,
 
   return alchemy.search_model(expand, protocol.no_chance_payload, lambda node: node.obs,
                               distinct_only, env_params.num_actions)
+
+
+# Posterior draws per root for the information prior (`SearchConfig.info_prior`).
+INFO_PRIOR_DRAWS = 64
+
+
+def outcome_entropy(params: BayesParams, key: chex.PRNGKey, context: Particles, node: BayesNode,
+                    step: chex.Array, env_params: aenv.EnvParams,
+                    num: int = INFO_PRIOR_DRAWS) -> chex.Array:
+  """float32[A]: the entropy (nats) of each action's next observation over `num` draws from a
+  node's posterior (one search, unbatched): what doing it would tell of the chemistry.
+
+  Draw n's outcome falls in a group of c_n equal outcomes; the entropy of the groups'
+  frequencies is -mean_n log(c_n / num). 0 for an action whose outcome every draw agrees on.
+  """
+  k_pick, k_items = jax.random.split(key)
+  slots = draw_particles(context, node.mask, k_pick, (num,))
+
+  def outcomes(n, k):
+    state = state_under(params, context.index[n], k, node.obs, step)
+    return jax.vmap(lambda a: aenv.step(k, state, a, env_params)[0])(
+        jnp.arange(env_params.num_actions))
+
+  obs = jax.vmap(outcomes)(slots, jax.random.split(k_items, num))  # [num, A, 39]
+  same = jnp.all(obs[:, None] == obs[None, :], axis=-1)              # [num, num, A]
+  counts = jnp.sum(same, axis=1).astype(jnp.float32)                  # [num, A]
+  return -jnp.mean(jnp.log(counts / num), axis=0)
+
+
+def info_gain_prior(params: BayesParams, key: chex.PRNGKey, root: protocol.Root,
+                    model: protocol.SearchModel, env_params: aenv.EnvParams,
+                    weight: float) -> protocol.Root:
+  """`root` (batched, from `bayes_root`) with its `prior`: (1 - weight) * uniform + weight *
+  the legal actions' `outcome_entropy`, normalised (uniform where none is uncertain)."""
+  def one(k, context, node, step):
+    legal = (jnp.ones((model.num_actions,), bool) if model.legal_actions is None
+             else model.legal_actions(node))
+    uniform = legal / jnp.sum(legal)
+    gain = jnp.where(legal, outcome_entropy(params, k, context, node, step, env_params), 0.0)
+    total = jnp.sum(gain)
+    gain = jnp.where(total > 0, gain / jnp.where(total > 0, total, 1.0), uniform)
+    return (1.0 - weight) * uniform + weight * gain
+
+  keys = jax.random.split(key, root.step.shape[0])
+  return root._replace(prior=jax.vmap(one)(keys, root.context, root.payload, root.step))
