@@ -42,9 +42,8 @@ def _mdp():
 
 
 def test_the_search_spends_its_root_visits_where_the_prior_points():
-  """The same 16 searches of a toy MDP (same keys), with a uniform root prior and with one that
-  puts 0.8 on the worst action: that action gets more visits, and the searches below the root
-  are unchanged in kind (every visit is accounted for)."""
+  """The same 16 searches of a toy MDP (same keys): a uniform root prior visits as Algorithm 1
+  does, and one that puts 0.8 on the worst action gives that action more visits in each."""
   search = jax.jit(S.search, static_argnames=("model", "config", "num_expansions"), **_fast)
   config = S.SearchConfig(num_samples=4, discount=0.9, episode_length=2, c1=1.0)
   worst = int(np.argmin(toy.exact_q_values(_mdp(), steps_left=2, discount=0.9)[0]))
@@ -55,44 +54,11 @@ def test_the_search_spends_its_root_visits_where_the_prior_points():
   plain = search(_mdp(), jax.random.key(0), root, model, config, 60)
   tilted = search(_mdp(), jax.random.key(0), root._replace(prior=jnp.asarray(prior)), model,
                   config, 60)
+  uniform = search(_mdp(), jax.random.key(0), root._replace(prior=jnp.full((16, 3), 1 / 3)),
+                   model, config, 60)
+  np.testing.assert_array_equal(uniform.root_visits, plain.root_visits)  # Algorithm 1's prior.
   assert (np.asarray(tilted.root_visits).sum(-1) == 60).all()
   assert (np.asarray(tilted.root_visits)[:, worst] > np.asarray(plain.root_visits)[:, worst]).all()
   with pytest.raises(ValueError, match=r"root.prior has shape \(16, 2\)"):
     search(_mdp(), jax.random.key(0), root._replace(prior=jnp.asarray(prior[:, :2])), model,
            config, 60)
-
-
-@pytest.mark.slow
-def test_outcome_entropy_is_zero_where_the_chemistry_is_known_and_positive_for_a_dip_at_the_prior():
-  """The information prior's gain (`posterior.outcome_entropy`): under the true chemistry alone
-  every outcome is certain (the prior is then uniform); at the prior, a dip's outcome depends on
-  the chemistry and the no-op's does not; the entropy is at most log(draws)."""
-  from mbalchemy import env as aenv
-  from mbalchemy.env import actions as env_actions
-  from mbalchemy.model import bayes
-  from mbalchemy.search.models import posterior as B
-  params = aenv.make_params()
-  bp = B.bayes_params(params)
-  obs, state = aenv.reset(jax.random.key(8), params)
-  known = np.zeros(bp.hypotheses.size, bool)
-  known[bayes.chemistry_index(bp.hypotheses, state.chemistry)] = True
-  prior = np.asarray(B.prior_mask(bp, obs))
-  model = B.bayes_model(params, True, 0.99)
-
-  @jax.jit
-  def gains(mask):
-    root = B.bayes_root(bp, jax.random.key(1), mask[None], obs[None], state.t[None])
-    one = jax.tree.map(lambda x: x[0], root)
-    entropy = B.outcome_entropy(bp, jax.random.key(2), one.context, one.payload, one.step, params)
-    return entropy, B.info_gain_prior(bp, jax.random.key(2), root, model, params, 0.5).prior[0]
-
-  legal = np.asarray(env_actions.distinct_actions(obs))
-  entropy, mixed = map(np.asarray, gains(known))
-  np.testing.assert_allclose(entropy, 0.0, atol=1e-6)
-  np.testing.assert_allclose(mixed, legal / legal.sum(), rtol=1e-6)
-  entropy, mixed = map(np.asarray, gains(prior))
-  dip = int(params.end_trial_action) + 2  # Stone 0 into potion 0.
-  assert entropy[0] == 0.0 and entropy[dip] > 0.5, entropy
-  assert (entropy <= np.log(B.INFO_PRIOR_DRAWS) + 1e-5).all()
-  np.testing.assert_allclose(mixed.sum(), 1.0, rtol=1e-6)
-  assert (mixed[~legal] == 0).all() and mixed[dip] > mixed[0]

@@ -95,17 +95,9 @@ def _no_history_cut(planner: str, search_config: SearchConfig, why: str) -> None
                      f"particles; {why}: expected False.")
 
 
-def no_info_prior(planner: str, search_config: SearchConfig) -> None:
-  if search_config.info_prior:
-    raise ValueError(f"{planner}: search_config.info_prior={search_config.info_prior} weighs "
-                     "the Bayes root's outcome entropies, which this planner does not draw: "
-                     "expected 0.")
-
-
 def learned_adapter(net: WorldModel, search_config: SearchConfig, distinct_only: bool = True,
                     root_buckets: int = 4, belief_particles: int = 0) -> ModelAdapter:
   """The learned world model `net` as a `ModelAdapter` (see `learned_planner`)."""
-  no_info_prior("learned_planner", search_config)
   leaf_values = _learned_leaf_values(net, search_config)
   if belief_particles and leaf_values != "revealed":
     raise ValueError(f"learned_planner: belief_particles={belief_particles} draws the chemistries "
@@ -249,13 +241,8 @@ def bayes_adapter(env_params: EnvParams, search_config: SearchConfig,
                                 values_lib.model_value_discount(search_config))
 
   def root_of(params, key, posterior, obs, t):
-    root = bayes_lib.bayes_root(params, key, posterior[None], obs[None], jnp.reshape(t, (1,)),
+    return bayes_lib.bayes_root(params, key, posterior[None], obs[None], jnp.reshape(t, (1,)),
                                 capacity)
-    if not search_config.info_prior:
-      return root
-    # Its own key: the particles and the search draw what they draw without the prior.
-    return bayes_lib.info_gain_prior(params, jax.random.fold_in(key, 0x696E666F), root, model,
-                                     env_params, search_config.info_prior)
 
   def init(params, key, env_params_):
     del key, env_params_
@@ -323,7 +310,6 @@ def true_chemistry_adapter(env_params: EnvParams, search_config: SearchConfig,
                            distinct_only: bool = True) -> ModelAdapter:
   """The true-chemistry model as a `ModelAdapter` (privileged; see `oracle_planner`)."""
   _no_history_cut("oracle_planner", search_config, "it knows the chemistry")
-  no_info_prior("oracle_planner", search_config)
   model = true_chemistry.true_chemistry_model(env_params, distinct_only,
                                               values_lib.model_value_discount(search_config))
 

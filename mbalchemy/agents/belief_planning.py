@@ -98,7 +98,6 @@ def belief_adapter(net: WorldModel, env_params: EnvParams, search_config: Search
   if not belief_particles:
     raise ValueError("belief_planner: belief_particles=0; expected the particles per search "
                      "(e.g. 1024) that carry the learned belief to the exact model's tree.")
-  adapters.no_info_prior("belief_planner", search_config)
   if not search_config.history_cut:
     raise ValueError("belief_planner: search_config.history_cut=False; the exact model's tree "
                      "takes the kept particles as a posterior, so they must explain the real "

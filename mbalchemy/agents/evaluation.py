@@ -46,14 +46,11 @@ def planner_rows(expansions, search_config, *, checkpoint: str | None, checkpoin
   With `leaf_value="learned"` (the learned model's value head) the Bayes- and oracle-model
   rows use "revealed", the value that head estimates the posterior mean of; and with
   `history_cut` (the learned root's particles cut by the real history) they search without it:
-  their root beliefs are the exact posterior after that history already. The oracle-model
-  rows search without `info_prior` (the Bayes root's outcome entropies; the learned planner
-  refuses it).
+  their root beliefs are the exact posterior after that history already.
   """
   reference_config = dataclasses.replace(
       search_config, history_cut=False,
       leaf_value="revealed" if search_config.leaf_value == "learned" else search_config.leaf_value)
-  oracle_config = dataclasses.replace(reference_config, info_prior=0.0)
   from mbalchemy.agents import adapters  # Imported lazily: pulls in the model and the search.
   rows = []
   if checkpoint:
@@ -98,7 +95,7 @@ def planner_rows(expansions, search_config, *, checkpoint: str | None, checkpoin
                                           capacity=capacity)))
   if oracle_planner:
     for e in expansions:
-      rows.append(sweep.Row(f"oracle_planner_{e}", adapters.oracle_planner(env_params, oracle_config, e,
+      rows.append(sweep.Row(f"oracle_planner_{e}", adapters.oracle_planner(env_params, reference_config, e,
                                                                       distinct_only, reuse_subtree),
                             None,
                             sweep.RowInfo(label=f"Oracle-model planner (# expansions {e:,})",

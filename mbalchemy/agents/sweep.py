@@ -189,8 +189,10 @@ def _read_json(path: str, what: str):
 #  22: the same night, `root_prior` retired (commit 40511f7 holds it): a version-21 file that
 #      ran it at 0 reads as version 22; one that weighed plan votes cannot be resumed;
 #  23: the same night, with the search's `info_prior` (version 22 searched from a uniform prior
-#      at the root: 0).
-FORMAT_VERSION = 23
+#      at the root: 0);
+#  24: the same night, `info_prior` retired (commit 1cda55d holds it): a version-23 file that
+#      ran it at 0 reads as version 24; one that weighed outcome entropies cannot be resumed.
+FORMAT_VERSION = 24
 FORMAT_KEY = formats.FORMAT_KEY
 
 # Version 1 -> 2: what a search ran with before each of these `SearchConfig` fields existed
@@ -277,7 +279,8 @@ _UPGRADES = {
     19: _retire("reject_unexplained", False, "038efa5", "2026-12-24"),
     20: _unchanged,  # `root_prior`, retired by the next step.
     21: _retire("root_prior", 0.0, "40511f7", "2026-12-24"),
-    22: _added("info_prior", 0.0),
+    22: _unchanged,  # `info_prior`, retired by the next step.
+    23: _retire("info_prior", 0.0, "1cda55d", "2026-12-24"),
 }
 
 

@@ -93,13 +93,6 @@ class SearchConfig:
       action; the other steps play the search's. What a search with exact
       leaf values converges to when the belief is certain, without its
       sampling noise. Planners whose roots have no support refuse True.
-    info_prior: w in [0, 1], a planner option read by the Bayes planner: the
-      root's selection score weighs its exploration term by the prior
-      (1 - w) * uniform + w * gain over the legal actions (`Root.prior`),
-      the gain of an action being the entropy of its next observation under
-      posterior draws, normalised to sum 1 (uniform if no action is
-      uncertain; `mbalchemy.search.models.posterior.info_gain_prior`). 0:
-      Algorithm 1's uniform prior. The other planners refuse w > 0.
   """
   num_samples: int = 3
   discount: float = 0.99
@@ -124,7 +117,6 @@ class SearchConfig:
   max_backup_support: int = 0
   history_cut: bool = False
   certain_plan: bool = False
-  info_prior: float = 0.0
 
   BACKUPS = ("mean", "max")
   PLAYED_ACTIONS = ("visits", "value")
@@ -168,9 +160,6 @@ class SearchConfig:
            "first_trial_budget", "an int >= 1")
     _check(isinstance(self.history_cut, bool), "history_cut", "a bool")
     _check(isinstance(self.certain_plan, bool), "certain_plan", "a bool")
-    _check(0.0 <= self.info_prior <= 1.0, "info_prior", "a float in [0, 1]")
-    _check(self.info_prior == 0.0 or self.root_selection == "uct", "info_prior",
-           "0 unless root_selection='uct' (the Gumbel root has no selection score)")
     _check(isinstance(self.max_backup_support, int) and self.max_backup_support >= 0,
            "max_backup_support", "an int >= 0")
     _check(self.max_backup_support == 0 or (self.backup == "mean"
