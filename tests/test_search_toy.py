@@ -158,7 +158,8 @@ def test_certain_roots_back_up_by_max_and_play_the_best_q():
 def test_the_certain_search_switch_refuses_what_it_cannot_switch():
   for bad in (dict(max_backup_support=-1), dict(max_backup_support=1.5),
               dict(max_backup_support=1, backup="max", played_action="value"),
-              dict(max_backup_support=1, played_action="value"),
               dict(max_backup_support=1, root_selection="gumbel")):
     with pytest.raises(ValueError, match=r"SearchConfig.max_backup_support=.*expected"):
       S.SearchConfig(**bad)
+  # The best Q played everywhere, the max backup where the root is certain: nothing to refuse.
+  assert S.SearchConfig(max_backup_support=1, played_action="value").played_action == "value"

@@ -163,10 +163,9 @@ class SearchConfig:
     _check(isinstance(self.max_backup_support, int) and self.max_backup_support >= 0,
            "max_backup_support", "an int >= 0")
     _check(self.max_backup_support == 0 or (self.backup == "mean"
-                                            and self.played_action == "visits"
                                             and self.root_selection == "uct"),
-           "max_backup_support", "0 unless backup='mean', played_action='visits' and "
-           "root_selection='uct' (it switches those searches to the max backup and the best Q)")
+           "max_backup_support", "0 unless backup='mean' and root_selection='uct' (it switches "
+           "those searches to the max backup and the best Q)")
 
   @property
   def path_length(self) -> int:
