@@ -62,3 +62,6 @@ def test_the_search_spends_its_root_visits_where_the_prior_points():
   with pytest.raises(ValueError, match=r"root.prior has shape \(16, 2\)"):
     search(_mdp(), jax.random.key(0), root._replace(prior=jnp.asarray(prior[:, :2])), model,
            config, 60)
+  with pytest.raises(ValueError, match="the Gumbel root has none"):
+    S.search(_mdp(), jax.random.key(0), root._replace(prior=jnp.asarray(prior)), model,
+             S.SearchConfig(num_samples=4, episode_length=2, root_selection="gumbel"), 60)
