@@ -30,15 +30,7 @@ def test_a_uniform_prior_scores_as_algorithm_1_and_a_prior_moves_the_bonus():
   assert got[1] == values[1]  # No prior, no bonus.
 
 
-def _mdp():
-  p = np.zeros((3, 3, 3), np.float32)
-  p[0] = [[.25, .75, 0], [0, .5, .5], [1, 0, 0]]
-  p[1] = [[0, 0, 1], [.5, .5, 0], [.25, 0, .75]]
-  p[2] = [[.75, .25, 0], [0, 0, 1], [0, .5, .5]]
-  r = np.zeros((3, 3, 3), np.float32)
-  r[:, :, 1], r[:, :, 2] = 1.0, -0.5
-  r[0, 2, 0], r[2, 1, 2] = 0.8, 2.0
-  return toy.TabularMDP(jnp.asarray(p), jnp.asarray(r))
+_mdp = toy.three_state_mdp
 
 
 def test_the_search_spends_its_root_visits_where_the_prior_points():

@@ -15,16 +15,7 @@ _search = jax.jit(S.search, static_argnames=("model", "config", "num_expansions"
                   compiler_options={"xla_backend_optimization_level": 0})
 
 
-def _mdp():
-  """3 states, 3 actions; every probability is a multiple of 1/4."""
-  p = np.zeros((3, 3, 3), np.float32)
-  p[0] = [[.25, .75, 0], [0, .5, .5], [1, 0, 0]]
-  p[1] = [[0, 0, 1], [.5, .5, 0], [.25, 0, .75]]
-  p[2] = [[.75, .25, 0], [0, 0, 1], [0, .5, .5]]
-  r = np.zeros((3, 3, 3), np.float32)
-  r[:, :, 1], r[:, :, 2] = 1.0, -0.5  # Reward of arriving in state 1 / 2.
-  r[0, 2, 0], r[2, 1, 2] = 0.8, 2.0
-  return toy.TabularMDP(jnp.asarray(p), jnp.asarray(r))
+_mdp = toy.three_state_mdp
 
 
 def test_exact_q_values_by_hand():

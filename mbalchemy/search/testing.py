@@ -28,6 +28,20 @@ class TabularMDP(NamedTuple):
   rewards: chex.Array  # [S, A, S]
 
 
+def three_state_mdp() -> TabularMDP:
+  """3 states, 3 actions, every probability a multiple of 1/4 (so K = 4 systematic samples hold
+  the exact expectation); rewards 1 for arriving in state 1, -0.5 in state 2, and two special
+  transitions (0, 2, 0) worth 0.8 and (2, 1, 2) worth 2."""
+  p = np.zeros((3, 3, 3), np.float32)
+  p[0] = [[.25, .75, 0], [0, .5, .5], [1, 0, 0]]
+  p[1] = [[0, 0, 1], [.5, .5, 0], [.25, 0, .75]]
+  p[2] = [[.75, .25, 0], [0, 0, 1], [0, .5, .5]]
+  r = np.zeros((3, 3, 3), np.float32)
+  r[:, :, 1], r[:, :, 2] = 1.0, -0.5  # Reward of arriving in state 1 / 2.
+  r[0, 2, 0], r[2, 1, 2] = 0.8, 2.0
+  return TabularMDP(jnp.asarray(p), jnp.asarray(r))
+
+
 @functools.lru_cache(maxsize=None)
 def toy_model(num_actions: int, systematic: bool = False) -> protocol.SearchModel:
   """A `SearchModel` whose decision payload is the int32 state id.
