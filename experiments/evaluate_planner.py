@@ -14,6 +14,9 @@ and results.png. Rerunning with the same --output_dir resumes; other settings ar
 Over machines (a job array on a shared file system): `--task_index=$SLURM_ARRAY_TASK_ID
 --num_tasks=N` makes each task compute its share of the chunks into the same --output_dir; the
 task that finds every chunk present writes the table (or rerun once with the defaults).
+`--queue` instead lets any number of processes (local, or tasks on a shared file system) take
+the missing chunks one at a time as they free up, e.g. one a core:
+`for k in 0 1; do MBALCHEMY_CPU_DEVICES=1 taskset -c $k python ... --queue & done`.
 """
 
 from __future__ import annotations
@@ -59,6 +62,9 @@ _SEARCH = search_flags.define()
 _TASK_INDEX = flags.DEFINE_integer("task_index", 0, "This task's index in a job array "
                                    "(e.g. $SLURM_ARRAY_TASK_ID).", lower_bound=0)
 _NUM_TASKS = flags.DEFINE_integer("num_tasks", 1, "Tasks sharing the sweep's chunks.", lower_bound=1)
+_QUEUE = flags.DEFINE_bool("queue", False, "Share the sweep with any number of processes started "
+                           "the same way: each claims the next missing chunk nobody holds "
+                           "(<chunk>.json.claim), so they stay balanced. Not with --num_tasks.")
 def parse_expansions(values) -> list[int]:
   try:
     out = [int(v) for v in values]
@@ -72,6 +78,11 @@ def parse_expansions(values) -> list[int]:
 def main(argv):
   if len(argv) > 1:
     raise app.UsageError(f"unexpected arguments: {argv[1:]}")
+  if _TASK_INDEX.value >= _NUM_TASKS.value:
+    raise app.UsageError(f"--task_index={_TASK_INDEX.value} must be < --num_tasks={_NUM_TASKS.value}")
+  if _QUEUE.value and _NUM_TASKS.value > 1:
+    raise app.UsageError(f"--queue with --num_tasks={_NUM_TASKS.value}: a queue hands out the "
+                         "chunks by claims; give one or the other")
   train.quiet_checkpoint_logs()
   # A sweep continued with other budgets keeps its earlier rows in the table.
   expansions = sorted(set(parse_expansions(_EXPANSIONS.value))
@@ -103,13 +114,12 @@ def main(argv):
   if not rows:
     raise app.UsageError("nothing to evaluate: give --checkpoint, --bayes_planner, --oracle_planner or "
                          "--baselines")
-  if _TASK_INDEX.value >= _NUM_TASKS.value:
-    raise app.UsageError(f"--task_index={_TASK_INDEX.value} must be < --num_tasks={_NUM_TASKS.value}")
   done = evaluation.run(_OUTPUT_DIR.value, settings, rows, task_index=_TASK_INDEX.value,
-                        num_tasks=_NUM_TASKS.value)
+                        num_tasks=_NUM_TASKS.value, queue=_QUEUE.value)
   if len(done) < len(rows):
-    print(f"task {_TASK_INDEX.value} of {_NUM_TASKS.value}: its chunks are done; the table is "
-          "written by the task that finds every chunk (or rerun without --task_index).")
+    who = "this process" if _QUEUE.value else f"task {_TASK_INDEX.value} of {_NUM_TASKS.value}"
+    print(f"{who}: its chunks are done; the table is written by the task that finds every "
+          "chunk (or rerun without --task_index or --queue).")
     return
   with open(f"{_OUTPUT_DIR.value}/results.md") as f:
     print(f.read())

@@ -30,6 +30,8 @@ def test_bench_search_names_the_missing_mctx_extra(monkeypatch, capsys):
     (["evaluate_planner.py", "--checkpoint=/nonexistent/run", "--expansions=2", "--first=1",
       "--output_dir=/tmp/never"], "no checkpoints under /nonexistent/run"),
     (["evaluate_planner.py", "--expansions=0", "--output_dir=/tmp/never"], "--expansions must be"),
+    (["evaluate_planner.py", "--queue", "--num_tasks=2", "--output_dir=/tmp/never"],
+     "--queue with --num_tasks=2"),
     (["evaluate_planner.py", "--bayes_capacity=100", "--output_dir=/tmp/never"],
      "--bayes_capacity=100 must be a multiple of 32"),
     (["evaluate_planner.py", "--search=configs/search.py:nosuch", "--output_dir=/tmp/never"],

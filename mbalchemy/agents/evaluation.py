@@ -115,12 +115,12 @@ def baseline_rows():
 
 
 def run(output_dir: str, settings: dict, rows, *, progress=True, stop_after_chunks=None,
-        task_index: int = 0, num_tasks: int = 1) -> dict:
+        task_index: int = 0, num_tasks: int = 1, queue: bool = False) -> dict:
   """Runs the sweep (this task's share of it, `sweep.run_rows`) and, once every chunk is
   present, writes results.json, results.md and results.png in output_dir."""
   results = sweep.run_rows(output_dir, settings, rows, progress=progress,
                            stop_after_chunks=stop_after_chunks, task_index=task_index,
-                           num_tasks=num_tasks)
+                           num_tasks=num_tasks, queue=queue)
   if len(results) < len(rows):
     return results  # Stopped early, or other tasks' chunks are missing: no table yet.
   episodes = (f"evaluation set, first {settings.get('first') or 1000}" if settings["evaluation_set"]

@@ -11,16 +11,18 @@ with other settings is an error, never a silent mix.
 Every chunk's randomness is `fold_in(seed, row, chunk start)`: results do not
 depend on where a sweep was interrupted, nor on which process computed a chunk.
 
-Across machines (a job array, e.g. SLURM's `--array=0-7`): task i of n computes the
-chunks whose index in the (row, chunk) enumeration is i mod n, into the same
-directory on a shared file system, and reads the chunks others finished; the task
-that finds every chunk present (or a final run with n = 1) returns all rows.
+Across processes or machines, two ways. A job array (e.g. SLURM's `--array=0-7`): task i
+of n computes the chunks whose index in the (row, chunk) enumeration is i mod n, into the same
+directory on a shared file system, and reads the chunks others finished. A work queue
+(`queue=True`): each process claims the next missing chunk nobody holds
+(`mbalchemy.agents.sweep_chunks`), so the processes stay balanced however the finished chunks
+fall. Either way the task that finds every chunk present (or a final run) returns all rows.
+The settings and their format versions: `mbalchemy.agents.sweep_settings`.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 import time
 import zlib
@@ -28,17 +30,23 @@ import zlib
 import jax
 import numpy as np
 import tqdm
+from absl import logging
 from jax.sharding import Mesh
 
 from mbalchemy import env as aenv
-from mbalchemy import formats
 from mbalchemy import sharding
 from mbalchemy.agents.rollout import reset_batch, reset_fixed_batch, rollout_on_mesh
 from mbalchemy.agents.base import Policy
 from mbalchemy.agents.report import summarize
+from mbalchemy.agents import sweep_chunks
+from mbalchemy.agents.sweep_settings import (
+    FORMAT_KEY, FORMAT_VERSION, LABELS, SETTINGS_FILE, check_settings, saved_expansions,
+    upgrade_settings)
 from mbalchemy.env import evaluation_set
 
-SETTINGS_FILE = "settings.json"
+__all__ = ["FORMAT_KEY", "FORMAT_VERSION", "LABELS", "SETTINGS_FILE", "Row", "RowInfo",
+           "check_settings", "episodes_from_settings", "run_rows", "saved_expansions",
+           "upgrade_settings"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -99,238 +107,24 @@ def episodes_from_settings(settings: dict):
   return params, jax.device_get(states.chemistry), jax.device_get(states.items)
 
 
-# Settings a sweep may grow: more planner budgets are more rows on the same episodes.
-GROWING = ("expansions",)
-
-
-def first_grows(saved: dict, settings: dict) -> bool:
-  """Whether `settings` continue `saved` on more of the evaluation set's first episodes: the
-  saved chunks are then the new sweep's first ones, which holds when every saved chunk is full
-  (the saved count a multiple of the batch; the batch itself must not change). None is all
-  1,000 episodes."""
-  old, new, batch = saved.get("first"), settings.get("first"), settings.get("batch")
-  if not (saved.get("evaluation_set") and settings.get("evaluation_set")):
-    return False
-  if not isinstance(old, int) or not isinstance(batch, int) or saved.get("batch") != batch:
-    return False
-  return old % batch == 0 and (new is None or (isinstance(new, int) and new > old))
-# Labels saved beside the settings that do not define the results (the search preset's name:
-# two presets with the same values are the same sweep); the first run's label is kept.
-LABELS = ("search_preset",)
-
-
-def saved_expansions(output_dir: str) -> list[int]:
-  """The budgets of the sweep saved in output_dir ([] if none): a rerun that asks for other
-  budgets adds rows beside them (`check_settings`)."""
-  path = os.path.join(output_dir, SETTINGS_FILE)
-  if not os.path.exists(path):
-    return []
-  return list(_read_json(path, "the sweep's settings").get("expansions") or [])
-
-
-def _read_json(path: str, what: str):
-  """A JSON file of a sweep; a truncated or corrupt one raises ValueError naming it and what to
-  do (nothing else in the directory is touched)."""
-  try:
-    with open(path) as f:
-      return json.load(f)
-  except (json.JSONDecodeError, UnicodeDecodeError) as e:
-    fix = ("delete it to recompute that chunk (the other chunks are kept)" if "chunk" in what
-           else "restore it (e.g. from git) or use another --output_dir")
-    raise ValueError(f"{path}: {what} is corrupt or truncated ({e}); {fix}") from e
-
-
-# Format versions of settings.json. A change to what saved settings mean (a search field added,
-# renamed or retired) bumps `FORMAT_VERSION` and adds one upgrade step from the version before.
-#   1: every settings.json written before versions (no "format_version" field; the search fields
-#      below were added along the way);
-#   2: the settings of 2026-12-17, with "format_version": 2 (and `played_action`, which
-#      version 1 tied to the backup);
-#   3: the settings of 2026-12-22, with the search's `first_trial_budget` (version 2 spent the
-#      same budget at every step: 1);
-#   4: the settings of 2026-12-22 (evening), with the search's `open_loop_weight` (version 3
-#      priced a revealed leaf by its revealed value alone: 0);
-#   5: the settings of 2026-12-23, with the search's `max_backup_support` (version 4 backed up
-#      every search alike: 0);
-#   6: the settings of 2026-12-23 (night), with the search's `pool_merged_values` (version 5
-#      priced a merged child by its first sample's value: False);
-#   7: the same night, `pool_merged_values` retired (commit ddcab18 holds it): a version-6 file
-#      that ran it off reads as version 7; one that ran it on cannot be resumed;
-#   8: the same night, `open_loop_weight` retired (commit 58ccfb0 holds it): likewise, a file
-#      that ran it at 0 reads as version 8, one that mixed open-loop values cannot be resumed;
-#   9: the settings of 2026-12-23 (late), with the search's `noop_ends_trial` (version 8
-#      searched below a no-op like below any action: False);
-#  10: the same night, `noop_ends_trial` retired (commit 0c4c60f holds it): a version-9 file
-#      that ran it off reads as version 10; one that ran it on cannot be resumed; and the leaf
-#      value "guess" retired (commit 73d8bad holds it): a file of any version that ran it
-#      cannot be resumed;
-#  11: the settings of 2026-12-24, with the search's `leaf_draws` (version 10 priced a revealed
-#      leaf by the producing particle alone: 1);
-#  12: the same day, `leaf_draws` retired (commit 6533c66 holds it): a version-11 file that ran
-#      it at 1 reads as version 12; one that averaged more draws cannot be resumed;
-#  13: the same day, with the search's `support_share` (version 12 counted every distinct
-#      chemistry among the learned root's belief particles: 0);
-#  14: the same day, `support_share` retired (commit 7b4dbbf holds it): a version-13 file that
-#      ran it at 0 reads as version 14; one that shared the support cannot be resumed;
-#  15: the same day, with the search's `history_cut` (version 14 let the real history reach the
-#      learned root's belief particles only through the head: False);
-#  16: the settings of 2026-12-24 (later), with the planners' `certain_plan` (version 15 played
-#      the search's action at every step: False);
-#  17: the settings of 2026-12-24 (latest), with the search's `particle_weights` (version 16
-#      drew a leaf's particle uniformly among the kept ones: "uniform");
-#  18: the same day, `particle_weights` retired (commit e2fc7dd holds it): a version-17 file
-#      that ran it "uniform" reads as version 18; one that weighted cannot be resumed;
-#  19: the settings of 2026-12-24 (evening), with the search's `reject_unexplained` (version
-#      18 kept every sample of a learned expansion: False);
-#  20: the same evening, `reject_unexplained` retired (commit 038efa5 holds it): a version-19
-#      file that ran it off reads as version 20; one that rejected cannot be resumed;
-#  21: the settings of 2026-12-24 (night), with the search's `root_prior` (version 20 searched
-#      from a uniform prior at the root: 0);
-#  22: the same night, `root_prior` retired (commit 40511f7 holds it): a version-21 file that
-#      ran it at 0 reads as version 22; one that weighed plan votes cannot be resumed;
-#  23: the same night, with the search's `info_prior` (version 22 searched from a uniform prior
-#      at the root: 0);
-#  24: the same night, `info_prior` retired (commit 1cda55d holds it): a version-23 file that
-#      ran it at 0 reads as version 24; one that weighed outcome entropies cannot be resumed.
-FORMAT_VERSION = 24
-FORMAT_KEY = formats.FORMAT_KEY
-
-# Version 1 -> 2: what a search ran with before each of these `SearchConfig` fields existed
-# (fixed, whatever the defaults become).
-_V1_SEARCH_DEFAULTS = {"horizon": "episode", "trial_length": 20, "leaf_value": "zero",
-                       "root_selection": "uct", "gumbel_actions": 16, "gumbel_c_visit": 50.0,
-                       "gumbel_c_scale": 0.1, "backup": "mean"}
-
-
-def _upgrade_from_v1(saved: dict) -> dict:
-  if isinstance(saved.get("search"), dict):
-    search = {**_V1_SEARCH_DEFAULTS, **saved["search"]}
-    # Version 1 played the action of highest Q exactly when the backup was the Bellman one.
-    search.setdefault("played_action", "value" if search["backup"] == "max" else "visits")
-    saved["search"] = search
-  return saved
-
-
-def _added(field: str, default):
-  """The upgrade step that adds a search switch: an older file ran it at `default`."""
-  def step(saved: dict) -> dict:
-    if isinstance(saved.get("search"), dict):
-      saved["search"] = {field: default, **saved["search"]}
-    return saved
-  return step
-
-
-def _unchanged(saved: dict) -> dict:
-  """The step into a version that added a switch the next version retires again."""
-  return saved
-
-
-def _refuse_retired(field: str, value, commit: str, date: str):
-  raise ValueError(f"the sweep ran with search.{field}={value!r}, a switch retired on "
-                   f"{date} (commit {commit} holds it); it cannot be resumed by this code")
-
-
-def _retire(field: str, off, commit: str, date: str):
-  """The upgrade step that drops a retired search switch: a file that ran it `off` reads as the
-  next version; one that ran it otherwise is refused, naming the switch and its commit."""
-  def step(saved: dict) -> dict:
-    if isinstance(saved.get("search"), dict) and field in saved["search"]:
-      value = saved["search"].pop(field)
-      if value != off:
-        _refuse_retired(field, value, commit, date)
-    return saved
-  return step
-
-
-def _retire_value(field: str, value, commit: str, date: str):
-  """The upgrade step that refuses a file whose search ran a since-retired `value` of `field`."""
-  def step(saved: dict) -> dict:
-    if isinstance(saved.get("search"), dict) and saved["search"].get(field) == value:
-      _refuse_retired(field, value, commit, date)
-    return saved
-  return step
-
-
-def _upgrade_from_v9(saved: dict) -> dict:
-  saved = _retire("noop_ends_trial", False, "0c4c60f", "2026-12-23")(saved)
-  return _retire_value("leaf_value", "guess", "73d8bad", "2026-12-23")(saved)
-
-
-# Version v -> the step that makes it v + 1.
-_UPGRADES = {
-    1: _upgrade_from_v1,
-    2: _added("first_trial_budget", 1),
-    3: _added("open_loop_weight", 0.0),
-    4: _added("max_backup_support", 0),
-    5: _unchanged,  # `pool_merged_values`, retired by the next step.
-    6: _retire("pool_merged_values", False, "ddcab18", "2026-12-23"),
-    7: _retire("open_loop_weight", 0.0, "58ccfb0", "2026-12-23"),
-    8: _unchanged,  # `noop_ends_trial`, retired by the next step.
-    9: _upgrade_from_v9,
-    10: _unchanged,  # `leaf_draws`.
-    11: _retire("leaf_draws", 1, "6533c66", "2026-12-24"),
-    12: _unchanged,  # `support_share`.
-    13: _retire("support_share", 0.0, "7b4dbbf", "2026-12-24"),
-    14: _added("history_cut", False),
-    15: _added("certain_plan", False),
-    16: _unchanged,  # `particle_weights`, retired by the next step.
-    17: _retire("particle_weights", "uniform", "e2fc7dd", "2026-12-24"),
-    18: _unchanged,  # `reject_unexplained`, retired by the next step.
-    19: _retire("reject_unexplained", False, "038efa5", "2026-12-24"),
-    20: _unchanged,  # `root_prior`, retired by the next step.
-    21: _retire("root_prior", 0.0, "40511f7", "2026-12-24"),
-    22: _unchanged,  # `info_prior`, retired by the next step.
-    23: _retire("info_prior", 0.0, "1cda55d", "2026-12-24"),
-}
-
-
-def upgrade_settings(saved: dict, path: str = SETTINGS_FILE) -> dict:
-  """Saved settings as the current version's (without the version field), step by step."""
-  return formats.upgrade(saved, FORMAT_VERSION, _UPGRADES, path)
-
-
-def check_settings(output_dir: str, settings: dict) -> None:
-  """Writes settings.json (with its format version), or raises ValueError if the directory
-  holds other settings (an older version's are upgraded first: `upgrade_settings`).
-
-  The `GROWING` lists may grow (a sweep continued with more budgets): the saved ones must be
-  part of the requested ones, which are then saved. So may `first`, on the evaluation set,
-  when every saved chunk is full (`first_grows`).
-  """
-  os.makedirs(output_dir, exist_ok=True)
-  path = os.path.join(output_dir, SETTINGS_FILE)
-  settings = json.loads(json.dumps(settings))
-  if os.path.exists(path):
-    saved = upgrade_settings(_read_json(path, "the sweep's settings"), path)
-    ckpt, wanted = saved.get("checkpoint"), settings.get("checkpoint")
-    if (isinstance(ckpt, str) and isinstance(wanted, str) and os.path.isabs(ckpt)
-        and not os.path.isabs(wanted) and ckpt.endswith(os.sep + wanted)):
-      saved["checkpoint"] = wanted  # Saved as an absolute path in another clone.
-    grows = lambda k: (k in GROWING and isinstance(saved.get(k), list)
-                       and isinstance(settings.get(k), list) and set(saved[k]) <= set(settings[k]))
-    diff = {k: (saved.get(k), settings.get(k)) for k in set(saved) | set(settings)
-            if saved.get(k) != settings.get(k) and not grows(k) and k not in LABELS
-            and not (k == "first" and first_grows(saved, settings))}
-    if diff:
-      raise ValueError(f"{output_dir} holds a sweep with other settings (saved, requested): {diff}; "
-                       "use another --output_dir or the same settings")
-    strip = lambda d: {k: v for k, v in d.items() if k not in LABELS}
-    if strip(saved) == strip(settings):
-      return
-  # Atomic: the tasks of a job array may start at once (they write the same file).
-  tmp = f"{path}.{os.getpid()}.tmp"
-  with open(tmp, "w") as f:
-    json.dump({**settings, FORMAT_KEY: FORMAT_VERSION}, f, indent=1, sort_keys=True)
-  os.replace(tmp, path)
-
-
-def _chunk_path(output_dir, row_name, start):
-  return os.path.join(output_dir, "chunks", row_name, f"{start:06d}.json")
+def _compute_chunk(row, policy_params, settings, start, stop, chemistry, items, env_params,
+                   mesh) -> dict:
+  """One chunk of a row: its episodes [start, stop) played under the chunk's own key."""
+  take = lambda tree: jax.tree.map(lambda x: np.asarray(x)[start:stop], tree)
+  states = reset_fixed_batch(take(chemistry), take(items), env_params)[1]
+  key = jax.random.fold_in(jax.random.fold_in(jax.random.key(settings["seed"]),
+                                              zlib.crc32(row.name.encode())), start)
+  t0 = time.perf_counter()
+  # Padded to a multiple of the device count and unpadded (`rollout_on_mesh`).
+  res = rollout_on_mesh(row.policy, key, states, env_params, policy_params, mesh)
+  return {"start": start, "trial_returns": res.trial_returns.tolist(),
+          "wall_s": time.perf_counter() - t0}
 
 
 def run_rows(output_dir: str, settings: dict, rows: list[Row], *, progress: bool = True,
              mesh: Mesh | None = None, stop_after_chunks: int | None = None,
-             task_index: int = 0, num_tasks: int = 1) -> dict[str, dict]:
+             task_index: int = 0, num_tasks: int = 1, queue: bool = False,
+             stale_after_s: float | None = None) -> dict[str, dict]:
   """Runs (or resumes) every row on the sweep's episodes.
 
   Args:
@@ -342,6 +136,11 @@ def run_rows(output_dir: str, settings: dict, rows: list[Row], *, progress: bool
     stop_after_chunks: stop after computing this many new chunks (tests of resumption).
     task_index, num_tasks: this process computes only the missing chunks whose index in the
       (row, chunk) enumeration is task_index mod num_tasks (a job array over machines).
+    queue: instead, take the missing chunks one at a time by claiming them
+      (`sweep_chunks.try_claim`), so that any number of processes sharing output_dir divide the
+      work as it comes, however unevenly the chunks are already done or take.
+    stale_after_s: in a queue, another host's claim older than this is taken over (None: only
+      the claims of this host's dead processes are).
 
   Returns:
     {row name: {"trial_returns" [N, 10], "wall_s", **summary}} for the rows whose chunks are
@@ -350,46 +149,44 @@ def run_rows(output_dir: str, settings: dict, rows: list[Row], *, progress: bool
   if not (isinstance(num_tasks, int) and num_tasks >= 1 and 0 <= task_index < num_tasks):
     raise ValueError(f"task_index={task_index}, num_tasks={num_tasks}: expected num_tasks >= 1 "
                      "and 0 <= task_index < num_tasks")
+  if queue and num_tasks != 1:
+    raise ValueError(f"queue=True with num_tasks={num_tasks}: a queue hands out the chunks by "
+                     "claims, not by task index; give one or the other")
   check_settings(output_dir, settings)
   env_params, chemistry, items = episodes_from_settings(settings)
   n, batch = int(items.stones.shape[0]), settings["batch"]
   mesh = mesh or sharding.data_mesh()
   replicated = sharding.replicated(mesh)
-  reset = reset_fixed_batch
-  computed, results, index = 0, {}, -1
+  computed, results, index, held = 0, {}, -1, []
   for row in rows:
     # Replicated on the mesh once per row (restored parameters are committed to one device,
     # which jit refuses to mix with the sharded states).
     policy_params = jax.device_put(row.policy_params, replicated)
     trial_returns, wall = [], 0.0
-    starts = list(range(0, n, batch))
     complete = True
-    for start in tqdm.tqdm(starts, desc=row.name, unit="chunk", disable=not progress):
+    for start in tqdm.tqdm(range(0, n, batch), desc=row.name, unit="chunk", disable=not progress):
       index += 1
-      path = _chunk_path(output_dir, row.name, start)
-      if not os.path.exists(path) and index % num_tasks != task_index:
-        complete = False  # Another task's chunk, not finished yet.
-        continue
-      if os.path.exists(path):
-        chunk = _read_json(path, "a result chunk")
-      else:
-        if stop_after_chunks is not None and computed >= stop_after_chunks:
+      path = sweep_chunks.chunk_path(output_dir, row.name, start)
+      if not os.path.exists(path):
+        mine = queue or index % num_tasks == task_index
+        if mine and stop_after_chunks is not None and computed >= stop_after_chunks:
           return results
-        stop = min(start + batch, n)
-        take = lambda tree: jax.tree.map(lambda x: np.asarray(x)[start:stop], tree)
-        states = reset(take(chemistry), take(items), env_params)[1]
-        key = jax.random.fold_in(jax.random.fold_in(jax.random.key(settings["seed"]),
-                                                    zlib.crc32(row.name.encode())), start)
-        t0 = time.perf_counter()
-        # Padded to a multiple of the device count and unpadded (`rollout_on_mesh`).
-        res = rollout_on_mesh(row.policy, key, states, env_params, policy_params, mesh)
-        chunk = {"start": start, "trial_returns": res.trial_returns.tolist(),
-                 "wall_s": time.perf_counter() - t0}
-        os.makedirs(os.path.dirname(path), exist_ok=True)
-        with open(path + ".tmp", "w") as f:
-          json.dump(chunk, f)
-        os.replace(path + ".tmp", path)
+        if mine and queue:
+          mine = sweep_chunks.try_claim(path, stale_after_s=stale_after_s)
+        if not mine:
+          complete = False  # Another task's chunk, not finished yet.
+          if queue and (holder := sweep_chunks.read_claim(path)) is not None:
+            held.append((path, holder))
+          continue
+        try:
+          sweep_chunks.write_chunk(path, _compute_chunk(
+              row, policy_params, settings, start, min(start + batch, n), chemistry, items,
+              env_params, mesh))
+        finally:
+          if queue:
+            sweep_chunks.release(path)
         computed += 1
+      chunk = sweep_chunks.read_chunk(path)
       trial_returns.extend(chunk["trial_returns"])
       wall += chunk["wall_s"]
     if not complete:
@@ -397,4 +194,8 @@ def run_rows(output_dir: str, settings: dict, rows: list[Row], *, progress: bool
     tr = np.asarray(trial_returns, np.float64)
     results[row.name] = {"trial_returns": tr, "wall_s": wall, **row.info.as_dict(),
                          **summarize(tr.sum(1), tr)}
+  for path, holder in held:
+    logging.info("%s: held by pid %s on %s since %s (delete the .claim file if that task is "
+                 "gone)", path, holder.get("pid"), holder.get("host"),
+                 time.strftime("%Y-%m-%d %H:%M", time.localtime(float(holder.get("time") or 0))))
   return results
