@@ -37,7 +37,7 @@ from mbalchemy.model import belief as belief_lib
 from mbalchemy.model import inference
 from mbalchemy.model import memory as M
 from mbalchemy.model.world_model import WorldModel
-from mbalchemy.search.models import learned
+from mbalchemy.search.models import learned_belief
 from mbalchemy.search.models import particles as P
 from mbalchemy.search.models import posterior
 from mbalchemy.train import loop
@@ -63,7 +63,7 @@ def main(argv):
                          f"in 0..{C.EPISODE_LENGTH - 1} and at least one episode")
   net, params, _ = loop.restore_params(_CHECKPOINT.value)
   try:
-    learned.check_particle_head(net)
+    learned_belief.check_particle_head(net)
   except ValueError as e:
     raise app.UsageError(str(e)) from e
   batch = data.validation_batch(data.DatasetSpec(), 0, _EPISODES.value)

@@ -60,6 +60,7 @@ from mbalchemy import search as S
 from mbalchemy.env import constants
 from mbalchemy.model import testing
 from mbalchemy.search.models import learned
+from mbalchemy.search.models import learned_belief
 from mbalchemy.search.models import learned_mctx
 from mbalchemy.search import models as M
 
@@ -146,7 +147,7 @@ def bench_ours(net, params, context, obs, rew, config, num_expansions, repeats, 
   root = learned.learned_root(context, obs, rew, memory)
   leaf = config.leaf_value if config.leaf_value in ("learned", "revealed") else None
   if belief_particles:  # The root's particles, drawn once per search (untimed).
-    root = jax.jit(learned.with_belief_particles, static_argnums=(0, 4))(
+    root = jax.jit(learned_belief.with_belief_particles, static_argnums=(0, 4))(
         net, params, jax.random.key(2), root, belief_particles)
   model = learned.learned_model(net, distinct_only=False, leaf_values=leaf,  # All 40 actions.
                                 belief_particles=belief_particles)

@@ -17,6 +17,7 @@ from mbalchemy.agents import adapters
 from mbalchemy.env import optimum
 from mbalchemy.model import bayes, belief, inference, memory as M, testing
 from mbalchemy.search.models import learned
+from mbalchemy.search.models import learned_belief
 from mbalchemy.search.models import particles as P
 from mbalchemy.search.models import posterior
 
@@ -216,7 +217,7 @@ def test_in_the_tree_masks_follow_the_path_and_values_come_from_the_mask():
   table = M.sequence_memory(jax.nn.one_hot(obs[:, :hist + 1], wm.MAX_VOCAB), act[:, :hist + 1])
   b = np.arange(2)
   root = learned.learned_root(cache, obs[b, lengths], rew[b, lengths], table[b, lengths])
-  root = learned.with_belief_particles(NET, params, jax.random.key(3), root, 64)
+  root = learned_belief.with_belief_particles(NET, params, jax.random.key(3), root, 64)
   np.testing.assert_array_equal(root.support, jax.vmap(P.distinct_count)(root.context.particles))
   model = learned.learned_model(NET, distinct_only=False, leaf_values="revealed",
                                 belief_particles=64)

@@ -35,6 +35,7 @@ from mbalchemy.model.world_model import WorldModel
 from mbalchemy.search import values as values_lib
 from mbalchemy.search.config import SearchConfig
 from mbalchemy.search.models import learned
+from mbalchemy.search.models import learned_belief
 from mbalchemy.search.models import particles as particles_lib
 from mbalchemy.search.models import posterior as bayes_lib
 from mbalchemy.search.models import true_chemistry
@@ -150,7 +151,7 @@ def learned_adapter(net: WorldModel, search_config: SearchConfig, distinct_only:
     if belief_particles:
       k_root, key = jax.random.split(key)
       # With the cut: only the particles that explain steps 0..t-1 (root.step = t).
-      root = learned.with_belief_particles(
+      root = learned_belief.with_belief_particles(
           net, params, k_root, root, belief_particles,
           (seen_obs, seen_actions) if search_config.history_cut else None)
     return LearnedBelief(history=history, prev_obs=obs_ids, prev_reward=reward_id,

@@ -51,6 +51,7 @@ from mbalchemy.model.world_model import WorldModel
 from mbalchemy.search import protocol
 from mbalchemy.search.models import alchemy
 from mbalchemy.search.models import particles as particles_lib
+from mbalchemy.search.models.learned_belief import check_particle_head
 
 # Default path length D for searches with the learned model: the search helper
 # observed depths 6-13 at 1,250 expansions; each expansion gathers D token KVs.
@@ -69,8 +70,9 @@ class Token(NamedTuple):
     reward: int8 `[...]` reward id.
     memory: for a model whose conditioning has a state (`conditioning.has_state`), the packed
       outcome memory after the history's last observation (`mbalchemy.model.memory`, uint32 `[..., WORDS]`); None otherwise.
-    mask: with belief particles (`with_belief_particles`), the particles that explain the path
-      from the root (`mbalchemy.search.models.particles`, uint32 `[..., N / 32]`); else None.
+    mask: with belief particles (`learned_belief.with_belief_particles`), the particles that
+      explain the path from the root (`mbalchemy.search.models.particles`, uint32
+      `[..., N / 32]`); else None.
   """
   obs: chex.Array  # [..., 39] int8
   reward: chex.Array  # [...] int8
@@ -87,7 +89,7 @@ class RootContext(NamedTuple):
     values: per layer, `[..., H, L, Dh]` values, likewise.
     length: int32 `[...]`, number of tokens (= the step t of the root).
     particles: a search's chemistry particles drawn from the belief head at the root
-      (`with_belief_particles`), or None (the agent's history never holds them).
+      (`learned_belief.with_belief_particles`), or None (the agent's history never holds them).
   """
   keys: tuple[chex.Array, ...]  # num_layers x [..., H, L, Dh]
   values: tuple[chex.Array, ...]  # num_layers x [..., H, L, Dh]
@@ -248,51 +250,6 @@ def learned_root(context, obs, reward, memory=None) -> protocol.Root:
   return protocol.Root(payload=payload, step=context.length, context=context)
 
 
-def with_belief_particles(net: WorldModel, params, key: chex.PRNGKey, root: protocol.Root,
-                          num: int, history=None) -> protocol.Root:
-  """`root` (batched, from `learned_root`) with `num` chemistry particles per search drawn from
-  the belief head after the real history, for `learned_model(..., belief_particles=num)`,
-  and its `support`: the number of distinct chemistries among them.
-
-  `history`: None, or the real (obs floats [T + 1, 39], actions int [T]) shared by the batch:
-  the root's mask then keeps only the particles that explain its first `root.step` steps
-  (`particles.condition_on_history`; `SearchConfig.history_cut`), and the support counts those.
-
-  The head must read the memory alone (`ModelConfig.belief_inputs="memory"`): it then needs
-  no e_{t-1}, which the root does not hold (and which does not exist at t = 0).
-  """
-  check_particle_head(net)
-  particles_lib.check_count(num)
-  if root.payload.memory is None:
-    raise ValueError("with_belief_particles: the root has no outcome memory "
-                     "(learned_root(..., memory=...)), which the belief head reads.")
-  table = memory_lib.unpack(root.payload.memory)
-  logits = net.apply(params, None, jnp.asarray(root.payload.obs, jnp.int32), table, root.step,
-                     method=WorldModel.belief)
-  batch = root.step.shape[0]
-  draws = jax.vmap(lambda lg, k: particles_lib.draw(lg, k, num, net.config.belief_frame))(
-      logits, jax.random.split(key, batch))
-  mask = jnp.broadcast_to(particles_lib.all_mask(num), (batch, num // 32))
-  if history is not None:
-    obs, actions = history
-    mask = jax.vmap(particles_lib.condition_on_history, in_axes=(0, 0, None, None, 0))(
-        draws, mask, obs, actions, root.step)
-  # The root's support: the distinct chemistries among the particles it keeps (the head's
-  # belief, not the truth; `SearchConfig.max_backup_support` reads it).
-  return root._replace(payload=root.payload._replace(mask=mask),
-                       context=root.context._replace(particles=draws),
-                       support=jax.vmap(particles_lib.distinct_count)(draws, mask))
-
-
-def check_particle_head(net: WorldModel) -> None:
-  c = net.config
-  if not (c.belief_head and c.belief_inputs == "memory"):
-    raise ValueError("belief particles need a belief head that reads the memory alone "
-                     f"(ModelConfig.belief_head=True, belief_inputs='memory'; got belief_head="
-                     f"{c.belief_head}, belief_inputs={c.belief_inputs!r}), e.g. the checkpoint "
-                     "artifacts/cpu_world_model_icl_belief.")
-
-
 # ---------------------------------------------------------------------------- the model
 
 
@@ -384,7 +341,7 @@ def learned_model(net: WorldModel, episode_length: int = constants.EPISODE_LENGT
     if belief_particles:
       if node.payload.mask is None or context.particles is None:
         raise ValueError("learned_model(belief_particles=N): the root needs its particles "
-                         "(learned.with_belief_particles).")
+                         "(learned_belief.with_belief_particles).")
       obs, child_obs = enc.decode_obs(node.payload.obs), enc.decode_obs(obs_ids)
       child_mask = jax.vmap(lambda o: particles_lib.condition(
           context.particles, node.payload.mask, obs, action, o, node.step + 1))(child_obs)
