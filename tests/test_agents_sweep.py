@@ -220,7 +220,7 @@ def test_settings_carry_their_format_version_and_version_1_is_upgraded(tmp_path)
   settings = {"seed": 0, "batch": 2, "search": dataclasses.asdict(SearchConfig())}
   sweep.check_settings(str(tmp_path / "new"), settings)
   saved = json.loads((tmp_path / "new" / sweep.SETTINGS_FILE).read_text())
-  assert saved[sweep.FORMAT_KEY] == sweep.FORMAT_VERSION == 24
+  assert saved[sweep.FORMAT_KEY] == sweep.FORMAT_VERSION == 25
   assert sweep.upgrade_settings(saved) == settings
   sweep.check_settings(str(tmp_path / "new"), settings)  # Resumes.
   lacking = dict(saved, search={k: v for k, v in saved["search"].items() if k != "backup"})
@@ -239,11 +239,11 @@ def test_settings_carry_their_format_version_and_version_1_is_upgraded(tmp_path)
   with pytest.raises(ValueError, match="other settings"):
     sweep.check_settings(str(tmp_path / "max"), dict(settings, search=dict(
         bellman, played_action="visits")))
-  (tmp_path / "v25").mkdir()
-  (tmp_path / "v25" / sweep.SETTINGS_FILE).write_text(json.dumps({**saved, sweep.FORMAT_KEY: 25}))
+  (tmp_path / "v26").mkdir()
+  (tmp_path / "v26" / sweep.SETTINGS_FILE).write_text(json.dumps({**saved, sweep.FORMAT_KEY: 26}))
   with pytest.raises(ValueError,
-                     match=r"v25/settings.json has format_version=25.*versions 1 to 24"):
-    sweep.check_settings(str(tmp_path / "v25"), settings)
+                     match=r"v26/settings.json has format_version=26.*versions 1 to 25"):
+    sweep.check_settings(str(tmp_path / "v26"), settings)
 
 
 # Version v lacked one search field: its sweeps resume with the value it ran with, and only so.
@@ -253,6 +253,7 @@ _FIELD_ADDED = [
     (4, "max_backup_support", {}, {"max_backup_support": 1}),  # Every search backed up alike.
     (14, "history_cut", {}, {"history_cut": True}),  # The particles the head gave.
     (15, "certain_plan", {}, {"certain_plan": True}),  # The search's action at every step.
+    (24, "cash_top", {}, {"cash_top": True}),  # The search's action beside a +15 stone.
 ]
 
 

@@ -109,8 +109,10 @@ def read_json(path: str, what: str):
 #  23: the same night, with the search's `info_prior` (version 22 searched from a uniform prior
 #      at the root: 0);
 #  24: the same night, `info_prior` retired (commit 1cda55d holds it): a version-23 file that
-#      ran it at 0 reads as version 24; one that weighed outcome entropies cannot be resumed.
-FORMAT_VERSION = 24
+#      ran it at 0 reads as version 24; one that weighed outcome entropies cannot be resumed;
+#  25: the settings of 2026-12-24 (late), with the planners' `cash_top` (version 24 played the
+#      search's action beside a stone at the best corner: False).
+FORMAT_VERSION = 25
 FORMAT_KEY = formats.FORMAT_KEY
 
 # Version 1 -> 2: what a search ran with before each of these `SearchConfig` fields existed
@@ -199,6 +201,7 @@ _UPGRADES = {
     21: _retire("root_prior", 0.0, "40511f7", "2026-12-24"),
     22: _unchanged,  # `info_prior`, retired by the next step.
     23: _retire("info_prior", 0.0, "1cda55d", "2026-12-24"),
+    24: _added("cash_top", False),
 }
 
 
