@@ -36,7 +36,6 @@ import jax.numpy as jnp
 from flax import struct
 
 from mbalchemy.agents.base import Policy
-from mbalchemy.env import actions as actions_lib
 from mbalchemy.env import constants as C
 from mbalchemy.env import plans
 from mbalchemy.search import protocol
@@ -170,15 +169,11 @@ def model_planner(adapter: ModelAdapter, search_config: SearchConfig, num_expans
 
   def certain_or(action, params, key, root, obs, t, env_params):
     """With `certain_plan`: a root of support 1 plays its chemistry's plan, not `action`.
-    The plan's state draws from its own key, so the search's draws do not change. With
-    `cash_top`: a stone at the best corner is cashed first, whatever the two say."""
-    if search_config.certain_plan:
-      state = adapter.certain_state(params, jax.random.fold_in(key, 0x5EED), root, obs, t)
-      action = jnp.where(root.support[0] == 1, plans.next_action(state, env_params), action)
-    if search_config.cash_top:
-      top, cash = actions_lib.top_stone_cash(obs, env_params)
-      action = jnp.where(top, cash, action)
-    return action
+    The plan's state draws from its own key, so the search's draws do not change."""
+    if not search_config.certain_plan:
+      return action
+    state = adapter.certain_state(params, jax.random.fold_in(key, 0x5EED), root, obs, t)
+    return jnp.where(root.support[0] == 1, plans.next_action(state, env_params), action)
 
   def act(params, key, state: PlannerState, obs, reward, t, env_state, env_params):
     belief, root, key = adapter.observe(params, key, state.belief, state.prev_action, obs, reward,

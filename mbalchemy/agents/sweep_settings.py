@@ -111,8 +111,10 @@ def read_json(path: str, what: str):
 #  24: the same night, `info_prior` retired (commit 1cda55d holds it): a version-23 file that
 #      ran it at 0 reads as version 24; one that weighed outcome entropies cannot be resumed;
 #  25: the settings of 2026-12-24 (late), with the planners' `cash_top` (version 24 played the
-#      search's action beside a stone at the best corner: False).
-FORMAT_VERSION = 25
+#      search's action beside a stone at the best corner: False);
+#  26: the same night, `cash_top` retired (commit 4154c01 holds it): a version-25 file that ran
+#      it off reads as version 26; one that cashed the top stones cannot be resumed.
+FORMAT_VERSION = 26
 FORMAT_KEY = formats.FORMAT_KEY
 
 # Version 1 -> 2: what a search ran with before each of these `SearchConfig` fields existed
@@ -201,7 +203,8 @@ _UPGRADES = {
     21: _retire("root_prior", 0.0, "40511f7", "2026-12-24"),
     22: _unchanged,  # `info_prior`, retired by the next step.
     23: _retire("info_prior", 0.0, "1cda55d", "2026-12-24"),
-    24: _added("cash_top", False),
+    24: _unchanged,  # `cash_top`, retired by the next step.
+    25: _retire("cash_top", False, "4154c01", "2026-12-24"),
 }
 
 

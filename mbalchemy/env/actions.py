@@ -23,7 +23,6 @@ import jax.numpy as jnp
 
 from mbalchemy.env import constants as C
 from mbalchemy.env.alchemy import split_observation
-from mbalchemy.env.levels import EnvParams
 
 
 def distinct_actions(obs: chex.Array, num_actions: int = C.NUM_ACTIONS) -> chex.Array:
@@ -52,22 +51,3 @@ def distinct_actions(obs: chex.Array, num_actions: int = C.NUM_ACTIONS) -> chex.
   stone_actions = stone_left[:, None] & per_stone[None, :]             # [3, 13]
   fixed = jnp.ones((1 + num_actions - C.NUM_ACTIONS,), bool)           # no-op (+ end trial)
   return jnp.concatenate([fixed, stone_actions.reshape(-1)])
-
-
-def top_stone_cash(obs: chex.Array, env_params: EnvParams) -> tuple[chex.Array, chex.Array]:
-  """Whether a stone of the observation is at the best corner of the latent cube, and the
-  action that puts the first such stone into the cauldron.
-
-  A stone's reward indicator is 1 exactly at the corner worth +15 (`C.INDICATOR_BY_VERTEX`);
-  every potion moves a stone there down or leaves it, so cashing it now gets the most it can
-  give. Reads only the observation.
-
-  Returns:
-    (bool [], int32 []: the cauldron action of the first such stone, 0 (the no-op) if none).
-  """
-  chex.assert_shape(obs, (C.OBS_DIM,))
-  stones, _ = split_observation(obs)
-  top = (stones[:, 4] == 0) & (stones[:, 3] == float(C.INDICATOR_BY_VERTEX.max()))
-  first = jnp.argmax(top).astype(jnp.int32)
-  action = int(env_params.end_trial_action) + 1 + C.ACTIONS_PER_STONE * first
-  return jnp.any(top), jnp.where(jnp.any(top), action, 0).astype(jnp.int32)

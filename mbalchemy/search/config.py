@@ -93,11 +93,6 @@ class SearchConfig:
       action; the other steps play the search's. What a search with exact
       leaf values converges to when the belief is certain, without its
       sampling noise. Planners whose roots have no support refuse True.
-    cash_top: a planner option: at a real step whose observation shows a
-      stone at the best corner (reward indicator 1: +15, which no potion can
-      raise), put the first such stone into the cauldron instead of playing
-      the search's action (`mbalchemy.env.actions.top_stone_cash`). Keeping it
-      could only lower it, or spend it as an instrument of an experiment.
   """
   num_samples: int = 3
   discount: float = 0.99
@@ -122,7 +117,6 @@ class SearchConfig:
   max_backup_support: int = 0
   history_cut: bool = False
   certain_plan: bool = False
-  cash_top: bool = False
 
   BACKUPS = ("mean", "max")
   PLAYED_ACTIONS = ("visits", "value")
@@ -166,7 +160,6 @@ class SearchConfig:
            "first_trial_budget", "an int >= 1")
     _check(isinstance(self.history_cut, bool), "history_cut", "a bool")
     _check(isinstance(self.certain_plan, bool), "certain_plan", "a bool")
-    _check(isinstance(self.cash_top, bool), "cash_top", "a bool")
     _check(isinstance(self.max_backup_support, int) and self.max_backup_support >= 0,
            "max_backup_support", "an int >= 0")
     _check(self.max_backup_support == 0 or (self.backup == "mean"
