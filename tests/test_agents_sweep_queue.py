@@ -48,6 +48,15 @@ def test_a_claim_is_exclusive_until_its_holder_is_gone(tmp_path):
   _hold(path, pid=_dead_pid())
   assert sweep_chunks.try_claim(path) and sweep_chunks.read_claim(path)["pid"] == os.getpid()
   sweep_chunks.release(path)
+  # Its pid reused by a later process (our parent, with another start time): stale too; with
+  # the parent's own start time, live.
+  parent_start = sweep_chunks._start_ticks(os.getppid())
+  assert parent_start is not None  # Linux's /proc.
+  _hold(path, start=parent_start)
+  assert not sweep_chunks.try_claim(path)
+  _hold(path, start=parent_start + 1)
+  assert sweep_chunks.try_claim(path)
+  sweep_chunks.release(path)
 
   # Another host's claim is kept, unless older than stale_after_s.
   _hold(path, host="elsewhere", pid=1, time=time.time() - 3600)

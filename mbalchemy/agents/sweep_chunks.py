@@ -7,9 +7,10 @@ chunk or nothing.
 A work queue (`run_rows(queue=True)`): any number of processes or job-array tasks share one
 sweep directory and each takes the next missing chunk that nobody holds, by creating
 `<chunk>.json.claim` with `O_CREAT | O_EXCL` (atomic on local and NFSv3+ file systems). The
-claim names its holder (host, pid, time) and is removed once the chunk is written, or when the
-holder stops with an exception. A claim left by a killed process of this host (its pid is
-gone) is stale and taken over; a claim of another host is kept, since its liveness cannot be
+claim names its holder (host, pid, the process's start time, time) and is removed once the
+chunk is written, or when the holder stops with an exception. A claim left by a killed process
+of this host (its pid is gone, or now names a process that started later) is stale and taken
+over; a claim of another host is kept, since its liveness cannot be
 checked from here, unless it is older than `stale_after_s`. Taking over a stale claim is not
 exclusive: two processes that find it at once may both compute that chunk, which costs time but
 not correctness, since a chunk's key depends on the chunk alone and the second write replaces
@@ -48,18 +49,31 @@ def write_chunk(path: str, chunk: dict) -> None:
   os.replace(tmp, path)
 
 
+def _start_ticks(pid: int) -> int | None:
+  """A process's start time in clock ticks since boot (Linux's /proc/<pid>/stat, field 22), which
+  tells a reused pid from the claim's holder; None where /proc does not say."""
+  try:
+    with open(f"/proc/{pid}/stat") as f:
+      return int(f.read().rsplit(")", 1)[1].split()[19])
+  except (OSError, IndexError, ValueError):
+    return None
+
+
 def _holder() -> dict:
-  return {"host": socket.gethostname(), "pid": os.getpid(), "time": time.time()}
+  return {"host": socket.gethostname(), "pid": os.getpid(), "start": _start_ticks(os.getpid()),
+          "time": time.time()}
 
 
-def _pid_alive(pid: int) -> bool:
+def _pid_alive(pid: int, start: int | None) -> bool:
+  """Whether `pid` runs and is the process that started at `start` (when both are known)."""
   try:
     os.kill(pid, 0)
   except ProcessLookupError:
     return False
   except PermissionError:
-    return True  # Someone else's live process.
-  return True
+    pass  # Someone else's live process.
+  now = _start_ticks(pid)
+  return start is None or now is None or now == start
 
 
 def read_claim(path: str) -> dict | None:
@@ -81,7 +95,7 @@ def read_claim(path: str) -> dict | None:
 
 def is_stale(holder: dict, *, stale_after_s: float | None = None, now: float | None = None) -> bool:
   """Whether a claim's holder is known to be gone: a process of this host whose pid no longer
-  runs, a claim cut short over a minute ago, or any claim older than `stale_after_s`."""
+  runs (or runs another process), a claim cut short over a minute ago, or any claim older than `stale_after_s`."""
   now = time.time() if now is None else now
   if stale_after_s is not None and now - float(holder.get("time") or 0.0) > stale_after_s:
     return True
@@ -90,7 +104,7 @@ def is_stale(holder: dict, *, stale_after_s: float | None = None, now: float | N
   if holder.get("host") != socket.gethostname():
     return False
   pid = holder.get("pid")
-  return not (isinstance(pid, int) and pid != os.getpid() and _pid_alive(pid))
+  return not (isinstance(pid, int) and pid != os.getpid() and _pid_alive(pid, holder.get("start")))
 
 
 def try_claim(path: str, *, stale_after_s: float | None = None) -> bool:
