@@ -89,10 +89,11 @@ def _settings():
 
 
 @pytest.mark.slow
-def test_a_queued_sweep_skips_held_chunks_and_then_equals_one_process(tmp_path):
+def test_a_queued_sweep_skips_held_chunks_and_then_equals_one_process(tmp_path, monkeypatch):
   """With chunk 4 held by a live process, a queued run computes chunks 0 and 8 and returns no
   row; once the holder is gone (its claim stale) a second queued run takes chunk 4 over, and
-  the returns equal an ordinary run's, with no claim left behind."""
+  the returns equal an ordinary run's, with no claim left behind; a chunk held as the run passes
+  it and finished by its holder before the run ends is read, and the run returns the row."""
   rows = evaluation.baseline_rows()[:1]  # The random heuristic.
   whole = sweep.run_rows(str(tmp_path / "one"), _settings(), rows, progress=False)
   out = tmp_path / "queue"
@@ -106,6 +107,23 @@ def test_a_queued_sweep_skips_held_chunks_and_then_equals_one_process(tmp_path):
   np.testing.assert_array_equal(queued[rows[0].name]["trial_returns"],
                                 whole[rows[0].name]["trial_returns"])
   assert sorted(os.listdir(chunks)) == ["000000.json", "000004.json", "000008.json"]
+  # A chunk another process finishes while this one works (chunk 4, held, saved when this one
+  # saves chunk 8) is read at the end: the last process to finish returns the rows.
+  late = tmp_path / "late"
+  late_held = sweep_chunks.chunk_path(str(late), rows[0].name, 4)
+  _hold(late_held)
+  write = sweep_chunks.write_chunk
+
+  def write_and_finish_the_other(path, chunk):
+    write(path, chunk)
+    if path.endswith("000008.json"):
+      write(late_held, {**json.load(open(sweep_chunks.chunk_path(str(out), rows[0].name, 4)))})
+      os.remove(late_held + sweep_chunks.CLAIM_SUFFIX)
+
+  monkeypatch.setattr(sweep_chunks, "write_chunk", write_and_finish_the_other)
+  done = sweep.run_rows(str(late), _settings(), rows, progress=False, queue=True)
+  np.testing.assert_array_equal(done[rows[0].name]["trial_returns"],
+                                whole[rows[0].name]["trial_returns"])
   with pytest.raises(ValueError, match="queue=True with num_tasks=2"):
     sweep.run_rows(str(out), _settings(), rows, progress=False, queue=True, task_index=0,
                    num_tasks=2)

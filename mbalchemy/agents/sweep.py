@@ -194,6 +194,10 @@ def run_rows(output_dir: str, settings: dict, rows: list[Row], *, progress: bool
     tr = np.asarray(trial_returns, np.float64)
     results[row.name] = {"trial_returns": tr, "wall_s": wall, **row.info.as_dict(),
                          **summarize(tr.sum(1), tr)}
+  if queue and held and all(os.path.exists(path) for path, _ in held):
+    # What others held as this process passed is done now (they finished first): read it all.
+    return run_rows(output_dir, settings, rows, progress=progress, mesh=mesh,
+                    stop_after_chunks=stop_after_chunks, queue=True, stale_after_s=stale_after_s)
   for path, holder in held:
     logging.info("%s: held by pid %s on %s since %s (delete the .claim file if that task is "
                  "gone)", path, holder.get("pid"), holder.get("host"),
