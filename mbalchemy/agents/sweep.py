@@ -157,47 +157,56 @@ def run_rows(output_dir: str, settings: dict, rows: list[Row], *, progress: bool
   n, batch = int(items.stones.shape[0]), settings["batch"]
   mesh = mesh or sharding.data_mesh()
   replicated = sharding.replicated(mesh)
-  computed, results, index, held = 0, {}, -1, []
-  for row in rows:
-    # Replicated on the mesh once per row (restored parameters are committed to one device,
-    # which jit refuses to mix with the sharded states).
-    policy_params = jax.device_put(row.policy_params, replicated)
-    trial_returns, wall = [], 0.0
-    complete = True
-    for start in tqdm.tqdm(range(0, n, batch), desc=row.name, unit="chunk", disable=not progress):
-      index += 1
-      path = sweep_chunks.chunk_path(output_dir, row.name, start)
-      if not os.path.exists(path):
-        mine = queue or index % num_tasks == task_index
-        if mine and stop_after_chunks is not None and computed >= stop_after_chunks:
-          return results
-        if mine and queue:
-          mine = sweep_chunks.try_claim(path, stale_after_s=stale_after_s)
-        if not mine:
-          complete = False  # Another task's chunk, not finished yet.
-          if queue and (holder := sweep_chunks.read_claim(path)) is not None:
-            held.append((path, holder))
-          continue
-        try:
-          sweep_chunks.write_chunk(path, _compute_chunk(
-              row, policy_params, settings, start, min(start + batch, n), chemistry, items,
-              env_params, mesh))
-        finally:
-          if queue:
-            sweep_chunks.release(path)
-        computed += 1
-      chunk = sweep_chunks.read_chunk(path)
-      trial_returns.extend(chunk["trial_returns"])
-      wall += chunk["wall_s"]
-    if not complete:
-      continue
-    tr = np.asarray(trial_returns, np.float64)
-    results[row.name] = {"trial_returns": tr, "wall_s": wall, **row.info.as_dict(),
-                         **summarize(tr.sum(1), tr)}
-  if queue and held and all(os.path.exists(path) for path, _ in held):
-    # What others held as this process passed is done now (they finished first): read it all.
-    return run_rows(output_dir, settings, rows, progress=progress, mesh=mesh,
-                    stop_after_chunks=stop_after_chunks, queue=True, stale_after_s=stale_after_s)
+  # Replicated on the mesh once per row (restored parameters are committed to one device,
+  # which jit refuses to mix with the sharded states).
+  params = [jax.device_put(row.policy_params, replicated) for row in rows]
+  computed = 0
+
+  def one_pass():
+    """(complete rows, chunks held by others as they were passed, stopped early)."""
+    nonlocal computed
+    results, index, held = {}, -1, []
+    for row, policy_params in zip(rows, params):
+      trial_returns, wall, complete = [], 0.0, True
+      for start in tqdm.tqdm(range(0, n, batch), desc=row.name, unit="chunk",
+                             disable=not progress):
+        index += 1
+        path = sweep_chunks.chunk_path(output_dir, row.name, start)
+        if os.path.exists(path):
+          chunk = sweep_chunks.read_chunk(path)
+        else:
+          mine = queue or index % num_tasks == task_index
+          if mine and stop_after_chunks is not None and computed >= stop_after_chunks:
+            return results, held, True
+          if mine and queue:
+            mine = sweep_chunks.try_claim(path, stale_after_s=stale_after_s)
+          if not mine:
+            complete = False  # Another task's chunk, not finished yet.
+            if queue and (holder := sweep_chunks.read_claim(path)) is not None:
+              held.append((path, holder))
+            continue
+          try:
+            chunk = _compute_chunk(row, policy_params, settings, start, min(start + batch, n),
+                                   chemistry, items, env_params, mesh)
+            sweep_chunks.write_chunk(path, chunk)
+          finally:
+            if queue:
+              sweep_chunks.release(path)
+          computed += 1
+        trial_returns.extend(chunk["trial_returns"])
+        wall += chunk["wall_s"]
+      if complete:
+        tr = np.asarray(trial_returns, np.float64)
+        results[row.name] = {"trial_returns": tr, "wall_s": wall, **row.info.as_dict(),
+                             **summarize(tr.sum(1), tr)}
+    return results, held, False
+
+  while True:
+    results, held, stopped = one_pass()
+    # What others held as this process passed them may be done now (they finished first):
+    # then one more pass reads it, so the last process to finish returns every row.
+    if stopped or not (held and all(os.path.exists(path) for path, _ in held)):
+      break
   for path, holder in held:
     logging.info("%s: held by pid %s on %s since %s (delete the .claim file if that task is "
                  "gone)", path, holder.get("pid"), holder.get("host"),

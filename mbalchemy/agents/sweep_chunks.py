@@ -24,7 +24,7 @@ import os
 import socket
 import time
 
-from mbalchemy.agents.sweep_settings import read_json
+from mbalchemy.agents.sweep_settings import read_json, write_json
 
 CLAIM_SUFFIX = ".claim"
 _CUT_SHORT_S = 60.0
@@ -43,10 +43,7 @@ def read_chunk(path: str) -> dict:
 def write_chunk(path: str, chunk: dict) -> None:
   """Saves a chunk atomically (readers see all of it or none)."""
   os.makedirs(os.path.dirname(path), exist_ok=True)
-  tmp = f"{path}.{os.getpid()}.tmp"
-  with open(tmp, "w") as f:
-    json.dump(chunk, f)
-  os.replace(tmp, path)
+  write_json(path, chunk)
 
 
 def _start_ticks(pid: int) -> int | None:
@@ -118,10 +115,7 @@ def try_claim(path: str, *, stale_after_s: float | None = None) -> bool:
     holder = read_claim(path)
     if holder is not None and not is_stale(holder, stale_after_s=stale_after_s):
       return False
-    tmp = f"{claim}.{os.getpid()}.tmp"  # Taking over a stale claim: replace it with ours.
-    with open(tmp, "w") as f:
-      json.dump(_holder(), f)
-    os.replace(tmp, claim)
+    write_json(claim, _holder())  # Taking over a stale claim: replace it with ours.
   else:
     with os.fdopen(fd, "w") as f:
       json.dump(_holder(), f)

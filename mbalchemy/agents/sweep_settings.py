@@ -58,6 +58,15 @@ def read_json(path: str, what: str):
     raise ValueError(f"{path}: {what} is corrupt or truncated ({e}); {fix}") from e
 
 
+def write_json(path: str, obj, **dump_kwargs) -> None:
+  """Writes a JSON file atomically (a temporary file of this process, then `os.replace`), so
+  concurrent readers and writers see the whole of one version or none."""
+  tmp = f"{path}.{os.getpid()}.tmp"
+  with open(tmp, "w") as f:
+    json.dump(obj, f, **dump_kwargs)
+  os.replace(tmp, path)
+
+
 # Format versions of settings.json. A change to what saved settings mean (a search field added,
 # renamed or retired) bumps `FORMAT_VERSION` and adds one upgrade step from the version before.
 #   1: every settings.json written before versions (no "format_version" field; the search fields
@@ -242,7 +251,4 @@ def check_settings(output_dir: str, settings: dict) -> None:
     if strip(saved) == strip(settings):
       return
   # Atomic: the tasks of a job array may start at once (they write the same file).
-  tmp = f"{path}.{os.getpid()}.tmp"
-  with open(tmp, "w") as f:
-    json.dump({**settings, FORMAT_KEY: FORMAT_VERSION}, f, indent=1, sort_keys=True)
-  os.replace(tmp, path)
+  write_json(path, {**settings, FORMAT_KEY: FORMAT_VERSION}, indent=1, sort_keys=True)
