@@ -153,12 +153,13 @@ def test_planners_without_a_certain_chemistry_refuse_the_switch():
 
 
 def test_the_batched_planner_step_searches_only_the_uncertain_roots_and_plays_as_the_vmapped():
-  """B = 16 (sub-batch sizes 16, 8, 4, 0): for every count of uncertain roots, in any order,
-  `act_batch` plays exactly what the vmapped `act` plays (the searches draw from their own
-  episode's key), and the certain roots play the plan of their state."""
+  """B = 16 (sub-batch sizes 16, 8, 4, 2, 0): for every count of uncertain roots, in any
+  order, `act_batch` plays exactly what the vmapped `act` plays (the searches draw from their
+  own episode's key), and the certain roots play the plan of their state."""
   from mbalchemy.agents.planner import search_sizes
   batch = 16
-  assert search_sizes(batch) == (16, 8, 4, 0)
+  assert search_sizes(batch) == (16, 8, 4, 2, 0)
+  assert search_sizes(20) == (20, 10, 5, 3, 0) and search_sizes(1) == (1, 0)
   _, states = jax.vmap(aenv.reset, in_axes=(0, None))(jax.random.split(jax.random.key(8), batch),
                                                      ENV)
   # The toy MDP's roots say they are certain where the reward passed in is 0 (support 1,
@@ -179,10 +180,82 @@ def test_the_batched_planner_step_searches_only_the_uncertain_roots_and_plays_as
 
   planned = int(jax.jit(plans.next_action, static_argnums=1)(real, ENV))
   rng = np.random.default_rng(2)
-  for need in (0, 1, 4, 5, 8, 9, 16):
+  for need in (0, 1, 2, 3, 5, 8, 9, 16):
     uncertain = rng.permutation(batch) < need
     got, want = map(np.asarray, both(jax.random.key(need), jnp.asarray(uncertain, jnp.float32),
                                      jnp.int32(3)))
     np.testing.assert_array_equal(got, want, err_msg=f"{need} uncertain")
     assert (got[~uncertain] == planned).all()
   assert (got != planned).any()  # The searches do not all play the plan's action.
+
+
+def test_roots_with_one_legal_action_play_it_without_a_search_and_as_the_vmapped():
+  """`forced_actions` by hand (one legal action, several, none = all), then B = 16 roots of a
+  toy MDP whose state 3 allows only action 1: in every mix of forced, certain and searched
+  roots `act_batch` plays what the vmapped `act` plays, the forced roots action 1 (the
+  certain ones, forced or not, their plan), and a batch of forced roots runs no search."""
+  from mbalchemy.agents.planner import ModelAdapter, forced_actions, model_planner
+  from mbalchemy.search import testing as toy
+  from mbalchemy.search.search import search as run_search
+  only_one = lambda s: jnp.where(s == 3, jnp.arange(3) == 1, jnp.where(s == 2, False, True))
+  model = toy.toy_model(3)._replace(legal_actions=only_one)
+  forced, action = map(np.asarray, forced_actions(model, jnp.array([3, 0, 2, 3], jnp.int32)))
+  np.testing.assert_array_equal(forced, [True, False, False, True])
+  np.testing.assert_array_equal(action, [1, 0, 0, 1])
+  assert not np.asarray(forced_actions(toy.toy_model(3), jnp.array([3, 3]))[0]).any()
+
+  rng = np.random.default_rng(5)
+  p = rng.dirichlet(np.ones(4), size=(4, 3)).astype(np.float32)
+  mdp = toy.TabularMDP(jnp.asarray(p), jnp.asarray(rng.normal(size=(4, 3, 4)), jnp.float32))
+  batch = 16
+  _, states = jax.vmap(aenv.reset, in_axes=(0, None))(jax.random.split(jax.random.key(9), batch),
+                                                     ENV)
+  real = jax.tree.map(lambda x: x[0], states)
+
+  def observe(params, key, belief, prev_action, obs, reward, t, env_state):
+    # reward bit 0: the root is state 3 (forced), else 0; bit 1: the root is certain.
+    kind = reward.astype(jnp.int32)
+    payload = jnp.where(kind % 2 == 1, 3, 0)[None].astype(jnp.int32)
+    support = jnp.where(kind >= 2, 1, 2)[None]
+    return belief, S.Root(payload=payload, step=jnp.full(1, t, jnp.int32), context=(),
+                          support=support), key
+
+  config = S.SearchConfig(certain_plan=True)
+  searches = []  # One entry per root searched (the callback runs per vmapped search).
+
+  def counted_search(params, key, root, tree, t, budget):
+    jax.debug.callback(lambda step: searches.append(1), root.step)
+    return run_search(params, key, root, model, config, budget, tree=tree)
+
+  adapter = ModelAdapter(name="forced_toy", model=model,
+                         init=lambda params, key, env_params: jnp.int32(0), observe=observe,
+                         search=counted_search,
+                         certain_state=lambda params, key, root, obs, t: real)
+  policy = model_planner(adapter, config, 6)
+  init = jax.vmap(policy.init, in_axes=(None, 0, None))
+  vmapped = jax.vmap(policy.act, in_axes=(None, 0, 0, 0, 0, None, 0, None))
+
+  def play(act):
+    @_fast
+    def run(key, kinds, t):
+      keys = jax.random.split(key, batch)
+      return act(mdp, keys, init(mdp, keys, ENV), jnp.zeros((batch, 39)), kinds, t, states,
+                 ENV)[0]
+    return lambda *args: np.asarray(jax.block_until_ready(run(*args)))
+
+  batched, everyone = play(policy.act_batch), play(vmapped)
+  planned = int(jax.jit(plans.next_action, static_argnums=1)(real, ENV))
+  assert planned != 1  # The plan's action tells a certain root from a forced one.
+  cases = ((0, 0), (2, 2), (3, 4), (5, 8), (8, 8), (9, 16), (16, 16))  # (searched, size)
+  for seed, (searched, size) in enumerate(cases):
+    kinds = rng.integers(1, 4, size=batch)  # forced, certain, or both
+    kinds[rng.permutation(batch)[:searched]] = 0
+    args = (jax.random.key(seed), jnp.asarray(kinds, jnp.float32), jnp.int32(3))
+    want = everyone(*args)
+    jax.effects_barrier()
+    searches.clear()  # The batched step searches the smallest sub-batch that holds the roots
+    got = batched(*args)  # neither forced nor certain.
+    jax.effects_barrier()
+    assert len(searches) == size, (searched, len(searches))
+    np.testing.assert_array_equal(got, want, err_msg=f"{searched} searched")
+    assert (got[kinds == 1] == 1).all() and (got[kinds >= 2] == planned).all()

@@ -18,9 +18,10 @@ the vmapped act is a batch of B searches exactly as `search` itself vmaps one se
 roots: one model call per expansion for all B x K samples, inside one `fori_loop` over
 expansions (verified on the jaxpr in `tests/test_agents_planner.py`). With
 `SearchConfig.certain_plan` the planner also has a batched step (`Policy.act_batch`, which the
-rollout then calls): the roots whose belief holds one chemistry play its plan, and only the
-others' searches run, gathered into a smaller static sub-batch (`search_sizes`); it plays what
-the vmapped `act` plays.
+rollout then calls): the roots whose belief holds one chemistry play its plan, the roots with one
+legal action (`forced_actions`: every stone used, so only the no-op is distinct) play it, and
+only the others' searches run, gathered into a smaller static sub-batch (`search_sizes`); it
+plays what the vmapped `act` plays.
 
 Use: `agents.evaluate_fixed(learned_planner(net, config, 100), key, env_params, es.chemistry,
 es.items, policy_params=params)` returns per-episode and per-trial returns.
@@ -200,14 +201,17 @@ def model_planner(adapter: ModelAdapter, search_config: SearchConfig, num_expans
     observe = jax.vmap(adapter.observe, in_axes=(None, 0, 0, 0, 0, 0, None, 0))
 
     def act_batch(params, keys, state: PlannerState, obs, reward, t, env_state, env_params):
-      """`act` for B episodes at once: the certain roots play their plan, and only the others'
-      searches run, gathered into the smallest of the sizes `search_sizes(B)` that holds
-      them (a `lax.switch` on their count, which is unbatched here: a real branch)."""
+      """`act` for B episodes at once: the certain roots play their plan, the roots with one
+      legal action play it, and only the others' searches run, gathered into the smallest of
+      the sizes `search_sizes(B)` that holds them (a `lax.switch` on their count, which is
+      unbatched here: a real branch)."""
       belief, root, key = observe(params, keys, state.belief, state.prev_action, obs, reward,
                                   t, env_state)
       certain = root.support[:, 0] == 1
+      forced, forced_action = forced_actions(model, only_of_batch_axis(root.payload))
+      skip = certain | forced
       sizes = search_sizes(certain.shape[0])
-      order = jnp.argsort(certain, stable=True)  # The roots that need a search first.
+      order = jnp.argsort(skip, stable=True)  # The roots that need a search first.
 
       def searched(size):
         def run():
@@ -219,9 +223,10 @@ def model_planner(adapter: ModelAdapter, search_config: SearchConfig, num_expans
           return jnp.zeros(certain.shape, jnp.int32).at[take].set(out.astype(jnp.int32))
         return run
 
-      need = jnp.sum(~certain)
+      need = jnp.sum(~skip)
       branch = jnp.sum(jnp.asarray(sizes) >= need) - 1  # The smallest size >= need.
       action = jax.lax.switch(branch, [searched(size) for size in sizes])
+      action = jnp.where(forced, forced_action, action)
       action = jax.vmap(lambda a, k, r, o: certain_or(a, params, k, r, o, t, env_params))(
           action, key, root, obs)
       return action, PlannerState(belief=belief, prev_action=action)
@@ -234,8 +239,38 @@ def model_planner(adapter: ModelAdapter, search_config: SearchConfig, num_expans
                 privileged=adapter.privileged, act_batch=batched)
 
 
+def only_of_batch_axis(tree):
+  """Drops the batch-of-one axis (axis 1) of B vmapped roots' leaves: [B, 1, ...] -> [B, ...]."""
+  return jax.tree.map(lambda x: x[:, 0], tree)
+
+
+def forced_actions(model: protocol.SearchModel, payloads) -> tuple[chex.Array, chex.Array]:
+  """The roots whose search has one action to choose from, and that action.
+
+  A search restricted to the model's legal actions (`SearchModel.legal_actions`) puts every
+  visit on a root's only legal action and plays it, whatever its settings, so it need not run:
+  in Symbolic Alchemy with `distinct_only`, a root whose three stones are all in the cauldron
+  has only the no-op left.
+
+  Args:
+    model: the `SearchModel` (all actions legal without `legal_actions`: nothing is forced).
+    payloads: B roots' decision payloads (leaves [B, ...]).
+
+  Returns:
+    (forced bool [B], action int32 [B]: the only legal action where forced, else 0).
+  """
+  batch = jax.tree.leaves(payloads)[0].shape[0]
+  if model.legal_actions is None:
+    return jnp.zeros((batch,), bool), jnp.zeros((batch,), jnp.int32)
+  legal = jax.vmap(lambda p: jnp.asarray(model.legal_actions(p), bool))(payloads)
+  legal = legal | ~jnp.any(legal, axis=-1, keepdims=True)  # Nothing legal: everything is.
+  forced = jnp.sum(legal, axis=-1) == 1
+  return forced, jnp.where(forced, jnp.argmax(legal, axis=-1), 0).astype(jnp.int32)
+
+
 def search_sizes(batch: int) -> tuple[int, ...]:
-  """The sub-batch sizes a batched planner step may search (`certain_plan`): B, B / 2 and B / 4
-  (rounded up, each once), then 0 (every root certain): (20, 10, 5, 0), (1, 0). Each size is
-  one more compiled search."""
-  return tuple(sorted({batch, -(-batch // 2), -(-batch // 4)}, reverse=True)) + (0,)
+  """The sub-batch sizes a batched planner step may search (`certain_plan`): B, B / 2, B / 4 and
+  B / 8 (rounded up, each once), then 0 (no root to search): (20, 10, 5, 3, 0), (16, 8, 4, 2,
+  0), (1, 0). Each size is one more compiled search; B / 8 is there for the late trials, where
+  one to three roots of 20 still search (BUILD.md, "Searching only the roots that need it")."""
+  return tuple(sorted({-(-batch // k) for k in (1, 2, 4, 8)}, reverse=True)) + (0,)
