@@ -44,6 +44,7 @@ from mbalchemy.search import reuse as reuse_lib
 from mbalchemy.search.config import SearchConfig
 from mbalchemy.search.search import SearchOutput
 from mbalchemy.search.search import init_trees
+from mbalchemy.search.search import legal_mask
 from mbalchemy.search.search import search as run_search
 from mbalchemy.search.tree import Tree
 
@@ -208,7 +209,7 @@ def model_planner(adapter: ModelAdapter, search_config: SearchConfig, num_expans
       belief, root, key = observe(params, keys, state.belief, state.prev_action, obs, reward,
                                   t, env_state)
       certain = root.support[:, 0] == 1
-      forced, forced_action = forced_actions(model, only_of_batch_axis(root.payload))
+      forced, forced_action = forced_actions(model, jax.vmap(only_of_batch)(root.payload))
       skip = certain | forced
       sizes = search_sizes(certain.shape[0])
       order = jnp.argsort(skip, stable=True)  # The roots that need a search first.
@@ -239,11 +240,6 @@ def model_planner(adapter: ModelAdapter, search_config: SearchConfig, num_expans
                 privileged=adapter.privileged, act_batch=batched)
 
 
-def only_of_batch_axis(tree):
-  """Drops the batch-of-one axis (axis 1) of B vmapped roots' leaves: [B, 1, ...] -> [B, ...]."""
-  return jax.tree.map(lambda x: x[:, 0], tree)
-
-
 def forced_actions(model: protocol.SearchModel, payloads) -> tuple[chex.Array, chex.Array]:
   """The roots whose search has one action to choose from, and that action.
 
@@ -259,11 +255,10 @@ def forced_actions(model: protocol.SearchModel, payloads) -> tuple[chex.Array, c
   Returns:
     (forced bool [B], action int32 [B]: the only legal action where forced, else 0).
   """
-  batch = jax.tree.leaves(payloads)[0].shape[0]
   if model.legal_actions is None:
+    batch = jax.tree.leaves(payloads)[0].shape[0]
     return jnp.zeros((batch,), bool), jnp.zeros((batch,), jnp.int32)
-  legal = jax.vmap(lambda p: jnp.asarray(model.legal_actions(p), bool))(payloads)
-  legal = legal | ~jnp.any(legal, axis=-1, keepdims=True)  # Nothing legal: everything is.
+  legal = jax.vmap(lambda p: legal_mask(model, p))(payloads)  # The search's own mask.
   forced = jnp.sum(legal, axis=-1) == 1
   return forced, jnp.where(forced, jnp.argmax(legal, axis=-1), 0).astype(jnp.int32)
 

@@ -179,8 +179,8 @@ def _check_expansion(tree: Tree, out: protocol.Expansion) -> None:
         fail(f"a {name} leaf", jnp.shape(g), expected)
 
 
-def _legal(model: protocol.SearchModel, payload: Any) -> chex.Array | None:
-  """The model's legal-action mask of one decision payload (None: all legal)."""
+def legal_mask(model: protocol.SearchModel, payload: Any) -> chex.Array | None:
+  """The legal-action mask of one decision payload as the search uses it (None: all legal)."""
   if model.legal_actions is None:
     return None
   legal = jnp.asarray(model.legal_actions(payload), bool)
@@ -219,7 +219,7 @@ def _write_expansion(tree: Tree, index: chex.Array, path: backup_lib.Path,
   if model.legal_actions is None:
     legal = jnp.ones((num_samples, tree.num_actions), bool)
   else:
-    legal = jax.vmap(functools.partial(_legal, model))(out.child_payloads)
+    legal = jax.vmap(functools.partial(legal_mask, model))(out.child_payloads)
   kept = weights > 0  # Slots of merged-away samples stay empty (but payload).
   tree = tree.replace(
       decision_parent=put_block(tree.decision_parent,
@@ -258,7 +258,7 @@ def _search_one(params: Any, key: chex.PRNGKey, root: protocol.Root,
     chance_template = model.init_chance_payload(params, root.context)
     tree = tree_lib.init_tree(root.payload, root.step, chance_template,
                               model.num_actions, config.num_samples, num_expansions,
-                              _legal(model, root.payload))
+                              legal_mask(model, root.payload))
     offset = jnp.int32(0)
   else:  # Continue a (re-rooted) tree: the new chance nodes go after the ones it holds.
     offset = reuse_lib.num_chance_nodes(tree)
@@ -321,7 +321,7 @@ def init_trees(params: Any, root: protocol.Root, model: protocol.SearchModel,
   def one(r):
     return tree_lib.init_tree(r.payload, r.step, model.init_chance_payload(params, r.context),
                               model.num_actions, config.num_samples, capacity,
-                              _legal(model, r.payload))
+                              legal_mask(model, r.payload))
   return jax.vmap(one)(root._replace(step=jnp.asarray(root.step, jnp.int32)))
 
 
