@@ -184,6 +184,11 @@ class ObsHead(nn.Module):
 
     if extra is None:
       extra = jnp.zeros((enc.OBS_DIM, table.shape[-1]), table.dtype)
+    # The GRU inputs of the copy-and-edit head, split into the three gates before the loop:
+    # XLA CPU emits a loop fusion that reads a dynamic slice of the scanned array *and* a
+    # slice of its last axis (the gate split) as scalar code, ~10x slower than either alone
+    # (the GRU update of B 64 searches' K = 3 draws: 126 us a step against 12 us, 2026-12-25).
+    extra_gates = split_gates(extra.astype(table.dtype))  # 3 x [39, G]
     # Per dim: the indicator input's weights [4, 3G] (zeros except at the stones' indicator
     # dims), read from the last three drawn ids (the stone's features).
     ind_w = (jnp.einsum("sig,sd->dig", self.indicator_w, jnp.asarray(_INDICATOR_DIMS))
@@ -195,20 +200,24 @@ class ObsHead(nn.Module):
       prev = last3[:, 2]
       # A one-hot product, not table_d[prev]: XLA CPU gathers are slow inside loops.
       # One [K, V] x [V, 3G] product (K rows are few; the split is cheap at this size).
-      x_proj = jax.nn.one_hot(prev, enc.MAX_VOCAB, dtype=table_d.dtype) @ table_d + extra_d
+      x_gates = tuple(x + e for x, e in zip(
+          split_gates(jax.nn.one_hot(prev, enc.MAX_VOCAB, dtype=table_d.dtype) @ table_d),
+          extra_d))
       if indicators is not None:
         f = jax.nn.one_hot(last3, memory_lib.FEATURE_IDS, dtype=table_d.dtype)  # [K, 3, 3]
         key = jnp.einsum("ka,kb,kc->kabc", f[:, 0], f[:, 1], f[:, 2]).reshape(
             (-1, memory_lib.NUM_KEYS))
-        x_proj = x_proj + (key @ indicators.astype(table_d.dtype)) @ ind_w_d
-      s = gru_cell(s, split_gates(x_proj), w_h, b_h)
+        # The row of the stone's key, as a one-hot sum (exact): under the search's vmap a
+        # product with the per-search table is a batched dot, slower than this at [K, 27, 4].
+        seen = jnp.sum(key[:, :, None] * indicators.astype(table_d.dtype)[None], axis=1)
+        x_gates = tuple(x + i for x, i in zip(x_gates, split_gates(seen @ ind_w_d)))
+      s = gru_cell(s, x_gates, w_h, b_h)
       ids = prng.categorical(base_d + s @ rw_d + rb_d, u_d)  # [K]
       return (s, jnp.concatenate([last3[:, 1:], ids[:, None]], axis=1)), ids
 
     num_samples = u.shape[1]
     carry0 = (jnp.broadcast_to(s0, (num_samples,) + s0.shape),
               jnp.zeros((num_samples, 3), jnp.int32))
-    xs = (u, base, self.readout_w, self.readout_b, table, extra.astype(table.dtype),
-          ind_w.astype(table.dtype))
+    xs = (u, base, self.readout_w, self.readout_b, table, extra_gates, ind_w.astype(table.dtype))
     _, ids = jax.lax.scan(body, carry0, xs)  # [39, K]
     return ids.T
