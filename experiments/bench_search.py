@@ -7,6 +7,8 @@ same search with the exact Bayesian model and the oracle model.
   python experiments/bench_search.py --root_capacity=125    # the planner's 4 root buckets
   python experiments/bench_search.py --checkpoint=artifacts/cpu_world_model_icl --nomctx \
       --batch_sizes=64 --expansions=1250                   # a trained model beside the Bayes one
+  python experiments/bench_search.py --checkpoint=artifacts/cpu_world_model_icl_belief --nomctx \
+      --models=learned --batch_sizes=20 --expansions=250 --trace_ops=25   # its costliest ops
 
 For each batch size B (searches in lockstep) and budget E (expansions per
 search), with the paper-size Transformer (random weights; or a trained checkpoint with
@@ -44,6 +46,7 @@ import cpu_devices  # noqa: F401  (first: one XLA CPU device per core)
 import dataclasses
 import functools
 import os
+import tempfile
 import time
 
 import jax
@@ -52,6 +55,7 @@ import numpy as np
 from absl import app, flags
 
 import cli  # one-line errors for bad input (experiments/cli.py)
+import op_profile  # a profiler trace read back as a table of ops
 import search_flags  # --search=configs/search.py:<preset>
 from jax.sharding import Mesh
 
@@ -91,6 +95,10 @@ _SEARCH = search_flags.define()  # Every model's search (a value / belief head f
 _PROFILE = flags.DEFINE_bool("profile", False, "Also time the parts of one learned expansion "
                               "(token step, sampler, children's memories, leaf values) for each B, "
                               "on one device.")
+_TRACE_OPS = flags.DEFINE_integer(
+    "trace_ops", 0, "After timing each learned cell, trace one more search with the profiler and "
+    "print its N costliest ops by self time, with their JAX source (`op_profile`); 0: no trace.",
+    lower_bound=0)
 _DEVICES = flags.DEFINE_integer("devices", None, "Split the B searches over at most this many "
                                 "local devices (default: all; the largest count dividing B).",
                                 lower_bound=1)
@@ -156,6 +164,14 @@ def bench_ours(net, params, context, obs, rew, config, num_expansions, repeats, 
   compiled = fn.lower(*args, model=model, config=config, num_expansions=num_expansions,
                       mesh=mesh).compile()
   wall, out = _timed(lambda *a: compiled(*a), args, repeats)
+  if _TRACE_OPS.value:
+    with tempfile.TemporaryDirectory() as trace_dir:
+      with jax.profiler.trace(trace_dir, create_perfetto_trace=True):
+        jax.block_until_ready(compiled(*args))
+      stats = op_profile.self_times(op_profile.read_events(trace_dir))
+    print(f"# ops of one traced search, B={jnp.shape(obs)[0]} E={num_expansions}:\n"
+          + op_profile.top_ops_table(stats, op_profile.op_names(compiled.as_text()),
+                                     _TRACE_OPS.value) + "\n", flush=True)
   sizes = S.bytes_per_expansion(out.tree)
   depth = int(np.asarray(out.tree.decision_depth).max())
   return wall, sizes, depth

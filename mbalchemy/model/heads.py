@@ -196,7 +196,7 @@ class ObsHead(nn.Module):
 
     def body(carry, xs):
       s, last3 = carry  # [K, G], int32[K, 3] local ids of the previous three dimensions
-      u_d, base_d, rw_d, rb_d, table_d, extra_d, ind_w_d = xs
+      u_d, base_d, rw_d, rb_d, table_d, extra_d, ind_w_d, is_indicator_d = xs
       prev = last3[:, 2]
       # A one-hot product, not table_d[prev]: XLA CPU gathers are slow inside loops.
       # One [K, V] x [V, 3G] product (K rows are few; the split is cheap at this size).
@@ -204,13 +204,19 @@ class ObsHead(nn.Module):
           split_gates(jax.nn.one_hot(prev, enc.MAX_VOCAB, dtype=table_d.dtype) @ table_d),
           extra_d))
       if indicators is not None:
-        f = jax.nn.one_hot(last3, memory_lib.FEATURE_IDS, dtype=table_d.dtype)  # [K, 3, 3]
-        key = jnp.einsum("ka,kb,kc->kabc", f[:, 0], f[:, 1], f[:, 2]).reshape(
-            (-1, memory_lib.NUM_KEYS))
-        # The row of the stone's key, as a one-hot sum (exact): under the search's vmap a
-        # product with the per-search table is a batched dot, slower than this at [K, 27, 4].
-        seen = jnp.sum(key[:, :, None] * indicators.astype(table_d.dtype)[None], axis=1)
-        x_gates = tuple(x + i for x, i in zip(x_gates, split_gates(seen @ ind_w_d)))
+
+        def add_indicator(x_gates):
+          f = jax.nn.one_hot(last3, memory_lib.FEATURE_IDS, dtype=table_d.dtype)  # [K, 3, 3]
+          key = jnp.einsum("ka,kb,kc->kabc", f[:, 0], f[:, 1], f[:, 2]).reshape(
+              (-1, memory_lib.NUM_KEYS))
+          # The row of the stone's key, as a one-hot sum (exact): under the search's vmap a
+          # product with the per-search table is a batched dot, slower at [K, 27, 4].
+          seen = jnp.sum(key[:, :, None] * indicators.astype(table_d.dtype)[None], axis=1)
+          return tuple(x + i for x, i in zip(x_gates, split_gates(seen @ ind_w_d)))
+
+        # Only the 3 indicator dims read it (elsewhere ind_w_d is zero). The dim's flag is
+        # not batched, so under vmap this stays a branch, not a select of both.
+        x_gates = jax.lax.cond(is_indicator_d, add_indicator, lambda x_gates: x_gates, x_gates)
       s = gru_cell(s, x_gates, w_h, b_h)
       ids = prng.categorical(base_d + s @ rw_d + rb_d, u_d)  # [K]
       return (s, jnp.concatenate([last3[:, 1:], ids[:, None]], axis=1)), ids
@@ -218,6 +224,7 @@ class ObsHead(nn.Module):
     num_samples = u.shape[1]
     carry0 = (jnp.broadcast_to(s0, (num_samples,) + s0.shape),
               jnp.zeros((num_samples, 3), jnp.int32))
-    xs = (u, base, self.readout_w, self.readout_b, table, extra_gates, ind_w.astype(table.dtype))
+    xs = (u, base, self.readout_w, self.readout_b, table, extra_gates, ind_w.astype(table.dtype),
+          jnp.asarray(_INDICATOR_DIMS.any(axis=0)))
     _, ids = jax.lax.scan(body, carry0, xs)  # [39, K]
     return ids.T
