@@ -84,6 +84,31 @@ def test_update_chain_equals_sequence_memory_and_packing_round_trips(episodes):
   np.testing.assert_array_equal(M.unpack(packed), bits)
 
 
+
+def test_the_packed_update_sets_the_bits_of_the_float_update(episodes):
+  """`update_packed` (the tree's children) chained over real episodes gives the packed tables of
+  the hand-written reference; on random ids (used items, no-ops, cauldron actions, trial
+  starts, a random earlier table) it equals `pack(update_ids(...))` word for word."""
+  obs, actions = episodes
+  for b in range(2):
+    packed, tables = jnp.zeros((M.WORDS,), jnp.uint32), []
+    step = jax.jit(M.update_packed)
+    for t in range(40):
+      packed = step(packed, obs[b, max(t - 1, 0)], actions[b, max(t - 1, 0)], obs[b, t], t)
+      tables.append(packed)
+    np.testing.assert_array_equal(np.stack(tables), np.asarray(
+        M.pack(jnp.asarray(_reference(obs[b, :40], actions[b, :40])))))
+  from mbalchemy.model import testing  # pylint: disable=import-outside-toplevel
+  rng = np.random.default_rng(4)
+  n = 2000
+  prev, now = (jnp.asarray(testing.random_obs_ids(rng, (n,))) for _ in range(2))
+  acts, pos = jnp.asarray(rng.integers(0, 40, n)), jnp.asarray(rng.integers(0, 200, n))
+  earlier = jax.vmap(M.pack)(jnp.asarray((rng.random((n, M.MEMORY_SIZE)) < 0.05), jnp.float32))
+  fast = jax.jit(jax.vmap(M.update_packed))(earlier, prev, acts, now, pos)
+  slow = jax.jit(jax.vmap(lambda *x: M.pack(M.update_ids(*x))))(earlier, prev, acts, now, pos)
+  np.testing.assert_array_equal(fast, slow)
+  assert int(jnp.any(fast != earlier, axis=1).sum()) > n // 2  # the transitions write bits
+
 @pytest.mark.slow
 def test_a_recorded_outcome_is_the_outcome(episodes):
   """The dynamics are a function of (colour, perceived stone) within an episode: wherever the

@@ -156,6 +156,28 @@ def test_pick_is_uniform_over_the_set_bits():
   np.testing.assert_allclose(np.bincount(picks, minlength=64)[[3, 7, 40]] / 3000, 1 / 3, atol=0.03)
 
 
+
+@pytest.mark.parametrize("num,density", [(32, 1.0), (64, 0.02), (1024, 0.001), (1024, 0.4),
+                                         (1024, 1.0)])
+def test_pick_is_the_first_position_whose_running_count_exceeds_the_uniform(num, density):
+  """`pick` reads the mask word by word; it equals the definition on the unpacked bits: with
+  u = uniform(key) * count, the first position whose running count of set bits exceeds u
+  (the last position if none does), for 64 masks of each size and density, and `mask_count`
+  is the number of set bits."""
+  rng = np.random.default_rng(num + int(1000 * density))
+  bits = rng.random((64, num)) < density
+  bits[np.arange(64), rng.integers(0, num, 64)] = True  # at least one set bit
+  masks = jax.vmap(posterior.pack_mask)(jnp.asarray(bits))
+  keys = jax.random.split(jax.random.key(num), 64)
+  picks = np.asarray(jax.jit(jax.vmap(P.pick))(masks, keys))
+  u = np.asarray(jax.vmap(jax.random.uniform)(jax.random.split(jax.random.key(num), 64)))
+  for b in range(64):
+    running = np.cumsum(bits[b])
+    above = np.nonzero(running > np.float32(u[b]) * np.float32(running[-1]))[0]
+    assert picks[b] == (above[0] if above.size else num - 1)
+    assert bits[b, picks[b]]
+  np.testing.assert_array_equal(np.asarray(jax.vmap(P.mask_count)(masks)), bits.sum(1))
+
 def test_draws_follow_the_heads_marginals_in_the_latent_frame():
   """A head peaked on one chemistry in the perceived frame: every draw is that chemistry
   (mapped back to the latent frame); flat logits: the stone map's 8 values about equally."""

@@ -140,6 +140,50 @@ def update_ids(packed: jax.Array, prev_obs_ids, prev_action, obs_ids, position) 
   return update(unpack(packed), onehot(prev_obs_ids), prev_action, onehot(obs_ids), position)
 
 
+
+def update_packed(packed: jax.Array, prev_obs_ids, prev_action, obs_ids, position) -> jax.Array:
+  """`pack(update_ids(...))` without the float table: the (at most 6) bits the transition sets,
+  ORed into the words (unbatched in the items; vmap it). The planner's tree stores packed
+  tables, and an expansion that does not read its children's tables needs no more.
+
+  Args:
+    packed: uint32[WORDS] the table after token t-1.
+    prev_obs_ids, obs_ids: int[39] o_{t-1}, o_t; prev_action: int[] a_{t-1}; position: int[] t.
+
+  Returns:
+    uint32[WORDS], equal to `pack(update_ids(packed, prev_obs_ids, prev_action, obs_ids,
+    position))`.
+  """
+  prev, now = (jnp.asarray(x, jnp.int32) for x in (prev_obs_ids, obs_ids))
+  stones = lambda ids: ids[:C.NUM_STONES * C.STONE_FEATURES].reshape(C.NUM_STONES, -1)  # [3, 5]
+
+  def key_of(features):  # [..., 3] ids -> key in [0, 27), valid iff every id is in [0, 3)
+    ok = jnp.all((features >= 0) & (features < FEATURE_IDS), axis=-1)
+    return features[..., 0] * 9 + features[..., 1] * 3 + features[..., 2], ok
+
+  # Outcome: colour c of potion p, key k of stone s before the dip, its features v_f after.
+  a = jnp.asarray(prev_action, jnp.int32) - 1
+  s, r = a // C.ACTIONS_PER_STONE, a % C.ACTIONS_PER_STONE
+  dip = (a >= 0) & (r >= 1) & _not_trial_start(position)
+  s = jnp.clip(s, 0, C.NUM_STONES - 1)
+  colour = prev[C.NUM_STONES * C.STONE_FEATURES + C.POTION_FEATURES * jnp.clip(r - 1, 0, 11)]
+  key, key_ok = key_of(stones(prev)[s, :3])
+  after = stones(now)[s, :3]  # [3]
+  outcome_ok = dip & (colour >= 0) & (colour < NUM_COLOURS) & key_ok
+  outcome_bits = colour * 243 + key * 9 + 3 * jnp.arange(3) + after  # [3]
+  outcome_ok = outcome_ok & (after >= 0) & (after < FEATURE_IDS)
+  # Indicators: the key and indicator id of every stone of o_t.
+  keys, keys_ok = key_of(stones(now)[:, :3])
+  indicator = stones(now)[:, 3]
+  indicator_bits = OUTCOME_SIZE + keys * INDICATOR_IDS + indicator  # [3]
+  indicator_ok = keys_ok & (indicator >= 0) & (indicator < INDICATOR_IDS)
+  bits = jnp.concatenate([outcome_bits, indicator_bits])  # [6]
+  ok = jnp.concatenate([outcome_ok, indicator_ok])
+  word = jnp.where(ok, bits // 32, -1)
+  one = jnp.left_shift(jnp.uint32(1), (bits % 32).astype(jnp.uint32))
+  hits = jnp.where(word[None, :] == jnp.arange(WORDS)[:, None], one[None, :], jnp.uint32(0))
+  return packed | jax.lax.reduce(hits, jnp.uint32(0), jax.lax.bitwise_or, (1,))
+
 def _outcome_table(memory):
   return memory[..., :OUTCOME_SIZE].reshape(memory.shape[:-1] + (NUM_COLOURS, NUM_KEYS, 9))
 

@@ -333,9 +333,10 @@ def learned_model(net: WorldModel, episode_length: int = constants.EPISODE_LENGT
                                                 obs=node.payload.obs, action=action, memory=table)
     child_table = child_memory = None
     if use_memory:  # Each child's table: this one plus the transition to its observation.
-      child_table = memory_lib.update_ids(node.payload.memory, node.payload.obs, action, obs_ids,
-                                          node.step + 1)
-      child_memory = memory_lib.pack(child_table)
+      child_memory = jax.vmap(memory_lib.update_packed, in_axes=(None, None, None, 0, None))(
+          node.payload.memory, node.payload.obs, action, obs_ids, node.step + 1)
+      if leaf_values is not None and not belief_particles:  # The heads read the children's.
+        child_table = memory_lib.unpack(child_memory)
     child_values = child_mask = None
     e_k = jnp.broadcast_to(e, (num_samples,) + e.shape)  # Children share e_t, not o_{t+1}.
     if belief_particles:

@@ -115,14 +115,28 @@ def condition_on_history(particles: BeliefParticles, mask: chex.Array, obs: chex
 
 def mask_count(mask: chex.Array) -> chex.Array:
   """int32 []: the particles set in a packed mask."""
-  return jnp.sum(posterior.unpack_mask(mask), dtype=jnp.int32)
+  return jnp.sum(jax.lax.population_count(mask), dtype=jnp.int32)
 
 
 def pick(mask: chex.Array, key: chex.PRNGKey) -> chex.Array:
-  """int32 []: one particle drawn uniformly among the set bits of `mask` (which has one)."""
-  counts = jnp.cumsum(posterior.unpack_mask(mask).astype(jnp.int32))
+  """int32 []: one particle drawn uniformly among the set bits of `mask` (which has one).
+
+  With u uniform in [0, count), the particle is the first position whose running count of set
+  bits exceeds u, i.e. the (floor(u) + 1)-th set bit (the last position if rounding makes
+  u = count). Found word by word: the words whose running popcount stays <= u are passed
+  whole, and only the word where it exceeds u is unpacked (32 bits, not N: an expansion
+  picks one particle per child)."""
+  words = mask.shape[0]
+  per_word = jax.lax.population_count(mask).astype(jnp.int32)
+  counts = jnp.cumsum(per_word)  # set bits in words 0..w
   u = jax.random.uniform(key) * counts[-1]
-  return jnp.minimum(jnp.searchsorted(counts, u, side="right"), counts.shape[0] - 1)
+  passed = jnp.sum(counts <= u, dtype=jnp.int32)  # words wholly at or below u
+  word = mask[jnp.minimum(passed, words - 1)]
+  before = jnp.where(passed > 0, counts[jnp.maximum(passed - 1, 0)], 0)
+  bits = ((word >> jnp.arange(32, dtype=jnp.uint32)) & 1).astype(jnp.int32)
+  inner = jnp.sum(before + jnp.cumsum(bits) <= u, dtype=jnp.int32)
+  index = jnp.where(passed < words, 32 * passed + inner, 32 * words)
+  return jnp.minimum(index, 32 * words - 1)
 
 
 def revealed_value(particles: BeliefParticles, mask: chex.Array, key: chex.PRNGKey,
