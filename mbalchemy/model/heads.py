@@ -200,7 +200,7 @@ class ObsHead(nn.Module):
       prev = last3[:, 2]
       # A one-hot product, not table_d[prev]: XLA CPU gathers are slow inside loops.
       # One [K, V] x [V, 3G] product (K rows are few; the split is cheap at this size).
-      x_gates = tuple(x + e for x, e in zip(
+      x_gates = tuple(x + x_extra for x, x_extra in zip(
           split_gates(jax.nn.one_hot(prev, enc.MAX_VOCAB, dtype=table_d.dtype) @ table_d),
           extra_d))
       if indicators is not None:
