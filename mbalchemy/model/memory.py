@@ -159,18 +159,20 @@ def update_packed(packed: jax.Array, prev_obs_ids, prev_action, obs_ids, positio
 
   def key_of(features):  # [..., 3] ids -> key in [0, 27), valid iff every id is in [0, 3)
     ok = jnp.all((features >= 0) & (features < FEATURE_IDS), axis=-1)
-    return features[..., 0] * 9 + features[..., 1] * 3 + features[..., 2], ok
+    key = (features[..., 0] * FEATURE_IDS + features[..., 1]) * FEATURE_IDS + features[..., 2]
+    return key, ok
 
   # Outcome: colour c of potion p, key k of stone s before the dip, its features v_f after.
   a = jnp.asarray(prev_action, jnp.int32) - 1
   s, r = a // C.ACTIONS_PER_STONE, a % C.ACTIONS_PER_STONE
   dip = (a >= 0) & (r >= 1) & _not_trial_start(position)
   s = jnp.clip(s, 0, C.NUM_STONES - 1)
-  colour = prev[C.NUM_STONES * C.STONE_FEATURES + C.POTION_FEATURES * jnp.clip(r - 1, 0, 11)]
+  colour = prev[C.NUM_STONES * C.STONE_FEATURES + C.POTION_FEATURES * jnp.clip(r - 1, 0, C.NUM_POTIONS - 1)]
   key, key_ok = key_of(stones(prev)[s, :3])
   after = stones(now)[s, :3]  # [3]
   outcome_ok = dip & (colour >= 0) & (colour < NUM_COLOURS) & key_ok
-  outcome_bits = colour * 243 + key * 9 + 3 * jnp.arange(3) + after  # [3]
+  # Entry (c, k, f, v) of the [6, 27, 3, 3] outcome table, for the features f = 0, 1, 2.
+  outcome_bits = ((colour * NUM_KEYS + key) * 3 + jnp.arange(3)) * FEATURE_IDS + after
   outcome_ok = outcome_ok & (after >= 0) & (after < FEATURE_IDS)
   # Indicators: the key and indicator id of every stone of o_t.
   keys, keys_ok = key_of(stones(now)[:, :3])
@@ -183,6 +185,7 @@ def update_packed(packed: jax.Array, prev_obs_ids, prev_action, obs_ids, positio
   one = jnp.left_shift(jnp.uint32(1), (bits % 32).astype(jnp.uint32))
   hits = jnp.where(word[None, :] == jnp.arange(WORDS)[:, None], one[None, :], jnp.uint32(0))
   return packed | jax.lax.reduce(hits, jnp.uint32(0), jax.lax.bitwise_or, (1,))
+
 
 def _outcome_table(memory):
   return memory[..., :OUTCOME_SIZE].reshape(memory.shape[:-1] + (NUM_COLOURS, NUM_KEYS, 9))
