@@ -133,10 +133,11 @@ def pick(mask: chex.Array, key: chex.PRNGKey) -> chex.Array:
   passed = jnp.sum(counts <= u, dtype=jnp.int32)  # words wholly at or below u
   word = mask[jnp.minimum(passed, words - 1)]
   before = jnp.where(passed > 0, counts[jnp.maximum(passed - 1, 0)], 0)
-  bits = ((word >> jnp.arange(32, dtype=jnp.uint32)) & 1).astype(jnp.int32)
+  bits = posterior.unpack_mask(word[None]).astype(jnp.int32)  # [32]
+  width = bits.shape[0]
   inner = jnp.sum(before + jnp.cumsum(bits) <= u, dtype=jnp.int32)
-  index = jnp.where(passed < words, 32 * passed + inner, 32 * words)
-  return jnp.minimum(index, 32 * words - 1)
+  index = jnp.where(passed < words, width * passed + inner, width * words)
+  return jnp.minimum(index, width * words - 1)
 
 
 def revealed_value(particles: BeliefParticles, mask: chex.Array, key: chex.PRNGKey,
