@@ -122,8 +122,10 @@ def write_json(path: str, obj, **dump_kwargs) -> None:
 #  25: the settings of 2026-12-24 (late), with the planners' `cash_top` (version 24 played the
 #      search's action beside a stone at the best corner: False);
 #  26: the same night, `cash_top` retired (commit 4154c01 holds it): a version-25 file that ran
-#      it off reads as version 26; one that cashed the top stones cannot be resumed.
-FORMAT_VERSION = 26
+#      it off reads as version 26; one that cashed the top stones cannot be resumed;
+#  27: the settings of 2026-12-25, with the search's `enumerate_outcomes` (version 26 drew the
+#      Bayes model's K outcomes: False).
+FORMAT_VERSION = 27
 FORMAT_KEY = formats.FORMAT_KEY
 
 # Version 1 -> 2: what a search ran with before each of these `SearchConfig` fields existed
@@ -214,6 +216,7 @@ _UPGRADES = {
     23: _retire("info_prior", 0.0, "1cda55d", "2026-12-24"),
     24: _unchanged,  # `cash_top`, retired by the next step.
     25: _retire("cash_top", False, "4154c01", "2026-12-24"),
+    26: _added("enumerate_outcomes", False),
 }
 
 
