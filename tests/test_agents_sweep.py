@@ -220,7 +220,7 @@ def test_settings_carry_their_format_version_and_version_1_is_upgraded(tmp_path)
   settings = {"seed": 0, "batch": 2, "search": dataclasses.asdict(SearchConfig())}
   sweep.check_settings(str(tmp_path / "new"), settings)
   saved = json.loads((tmp_path / "new" / sweep.SETTINGS_FILE).read_text())
-  assert saved[sweep.FORMAT_KEY] == sweep.FORMAT_VERSION == 27
+  assert saved[sweep.FORMAT_KEY] == sweep.FORMAT_VERSION == 28
   assert sweep.upgrade_settings(saved) == settings
   sweep.check_settings(str(tmp_path / "new"), settings)  # Resumes.
   lacking = dict(saved, search={k: v for k, v in saved["search"].items() if k != "backup"})
@@ -239,11 +239,11 @@ def test_settings_carry_their_format_version_and_version_1_is_upgraded(tmp_path)
   with pytest.raises(ValueError, match="other settings"):
     sweep.check_settings(str(tmp_path / "max"), dict(settings, search=dict(
         bellman, played_action="visits")))
-  (tmp_path / "v28").mkdir()
-  (tmp_path / "v28" / sweep.SETTINGS_FILE).write_text(json.dumps({**saved, sweep.FORMAT_KEY: 28}))
+  (tmp_path / "v29").mkdir()
+  (tmp_path / "v29" / sweep.SETTINGS_FILE).write_text(json.dumps({**saved, sweep.FORMAT_KEY: 29}))
   with pytest.raises(ValueError,
-                     match=r"v28/settings.json has format_version=28.*versions 1 to 27"):
-    sweep.check_settings(str(tmp_path / "v28"), settings)
+                     match=r"v29/settings.json has format_version=29.*versions 1 to 28"):
+    sweep.check_settings(str(tmp_path / "v29"), settings)
 
 
 # Version v lacked one search field: its sweeps resume with the value it ran with, and only so.
@@ -253,7 +253,6 @@ _FIELD_ADDED = [
     (4, "max_backup_support", {}, {"max_backup_support": 1}),  # Every search backed up alike.
     (14, "history_cut", {}, {"history_cut": True}),  # The particles the head gave.
     (15, "certain_plan", {}, {"certain_plan": True}),  # The search's action at every step.
-    (26, "enumerate_outcomes", {}, {"enumerate_outcomes": True}),  # K drawn outcomes.
 ]
 
 
@@ -278,7 +277,8 @@ _RETIRED = [(6, "pool_merged_values", False, True), (7, "open_loop_weight", 0.0,
             (11, "leaf_draws", 1, 4), (13, "support_share", 0.0, 0.1),
             (17, "particle_weights", "uniform", "posterior"),
             (19, "reject_unexplained", False, True), (21, "root_prior", 0.0, 0.5),
-            (23, "info_prior", 0.0, 0.5), (25, "cash_top", False, True)]
+            (23, "info_prior", 0.0, 0.5), (25, "cash_top", False, True),
+            (27, "enumerate_outcomes", False, True)]
 
 
 @pytest.mark.parametrize("version,field,off,on", _RETIRED, ids=[r[1] for r in _RETIRED])

@@ -182,8 +182,8 @@ def _exact_predictive(mask, o, t, action):
 
 
 @functools.lru_cache(maxsize=None)
-def _expand(num_samples, enumerate_dips=False):
-  model = B.bayes_model(PARAMS, True, None, enumerate_dips)
+def _expand(num_samples):
+  model = B.bayes_model(PARAMS, True)
 
   def run(bp, key, context, payload, step, action):
     node = S.NodeView(payload=payload, step=step, depth=jnp.int32(0), ancestor_chance=(),
@@ -193,13 +193,16 @@ def _expand(num_samples, enumerate_dips=False):
   return _fast(run)
 
 
-@functools.lru_cache(maxsize=None)
-def _uncertain_dip():
-  """(masks, t, action, exact predictive) of episode 0's first step with 8 <= |support| <= N
-  and a dip whose outcome is uncertain."""
+@pytest.mark.slow
+def test_expansion_samples_the_exact_posterior_predictive():
+  """At a real history whose posterior fits in the particles, a dip with several possible
+  outcomes: the particles' predictive equals the exact one (to 1e-5), the sample frequencies
+  of 20,000 draws match it (|error| < 5 s.e.), and each child's particle mask is the exact
+  posterior after the sampled step."""
   bp = _bp()
   obs, actions, _ = _episodes()
   masks = np.asarray(_posteriors(bp, obs[0], actions[0]))
+  # The first step with 8 <= |support| <= N with a dip whose outcome is uncertain.
   sizes = masks.sum(1)
   for t in np.flatnonzero((sizes <= B.DEFAULT_CAPACITY) & (sizes >= 8)):
     o = obs[0, t]
@@ -213,32 +216,6 @@ def _uncertain_dip():
     if len(exact) >= 2:
       break
   assert len(exact) >= 2, "no uncertain dip found"
-  return masks, t, action, exact
-
-
-def _child_masks_are_the_posterior(masks, t, o, action, root, payloads, num):
-  """Each of the first `num` children's masks is the exact posterior after its step."""
-  bp = _bp()
-  child_masks = np.asarray(jax.vmap(B.unpack_mask)(payloads.mask[:num]))
-  nxt = np.asarray(payloads.obs)
-  update = _fast(B.update_mask)
-  index = np.asarray(root.context.index)
-  filled = np.isfinite(np.asarray(root.context.log_weight))
-  for k in range(num):
-    full = np.asarray(update(bp, masks[t], o, action, nxt[k], t + 1))
-    np.testing.assert_array_equal(child_masks[k], filled & full[index])
-
-
-@pytest.mark.slow
-def test_expansion_samples_the_exact_posterior_predictive():
-  """At a real history whose posterior fits in the particles, a dip with several possible
-  outcomes: the particles' predictive equals the exact one (to 1e-5), the sample frequencies
-  of 20,000 draws match it (|error| < 5 s.e.), and each child's particle mask is the exact
-  posterior after the sampled step."""
-  bp = _bp()
-  obs, _, _ = _episodes()
-  masks, t, action, exact = _uncertain_dip()
-  o = obs[0, t]
   _, root = _root_at(0, t)
   # Exactly: the particles' probabilities, summed by the observation each one predicts.
   probs = np.asarray(B.particle_probs(root.context, root.payload.mask))
@@ -258,34 +235,13 @@ def test_expansion_samples_the_exact_posterior_predictive():
     freq = np.mean([r.tobytes() == row for r in nxt])
     assert abs(freq - p) < 5 * np.sqrt(p * (1 - p) / len(nxt)) + 1e-9, (freq, p)
   # Children's masks: the posterior after (o, action, sample), on the particles' hypotheses.
-  _child_masks_are_the_posterior(masks, t, o, action, root, out.child_payloads, 50)
-
-
-@pytest.mark.slow
-def test_enumerated_outcomes_are_the_exact_predictive():
-  """`enumerate_dips`: the uncertain dip's children are its outcomes, most probable first, with
-  the exact posterior probabilities (to 1e-5; they sum to 1 when they fit in K), each child's
-  mask the posterior after its outcome; empty slots repeat
-  the first with probability 0. A no-op has one outcome of probability 1."""
-  obs, _, _ = _episodes()
-  masks, t, action, exact = _uncertain_dip()
-  o = obs[0, t]
-  _, root = _root_at(0, t)
-  num = 6
-  assert len(exact) <= num
-  out = _expand(num, True)(_bp(), jax.random.key(3), root.context, root.payload, jnp.int32(t),
-                           action)
-  probs, nxt = np.asarray(out.probs), np.asarray(out.child_payloads.obs)
-  listed = int((probs > 0).sum())
-  assert listed == len(exact) and np.all(np.diff(probs) <= 0)
-  for k in range(listed):
-    assert probs[k] == pytest.approx(exact[nxt[k].tobytes()], abs=1e-5)
-  assert len({nxt[k].tobytes() for k in range(listed)}) == listed
-  assert probs.sum() == pytest.approx(1.0, abs=1e-5)
-  np.testing.assert_array_equal(nxt[listed:], np.broadcast_to(nxt[0], nxt[listed:].shape))
-  _child_masks_are_the_posterior(masks, t, o, action, root, out.child_payloads, num)
-  noop = _expand(num, True)(_bp(), jax.random.key(3), root.context, root.payload, jnp.int32(t), 0)
-  np.testing.assert_allclose(np.asarray(noop.probs), [1.0] + [0.0] * (num - 1), atol=1e-4)
+  child_masks = np.asarray(jax.vmap(B.unpack_mask)(out.child_payloads.mask[:50]))
+  update = _fast(B.update_mask)
+  index = np.asarray(root.context.index)
+  filled = np.isfinite(np.asarray(root.context.log_weight))
+  for k in range(50):
+    full = np.asarray(update(bp, masks[t], o, action, nxt[k], t + 1))
+    np.testing.assert_array_equal(child_masks[k], filled & full[index])
 
 
 @pytest.mark.slow
@@ -319,44 +275,24 @@ def test_trial_start_draws_fresh_items_from_the_posterior():
 
 
 @functools.lru_cache(maxsize=None)
-def _search_from(i, t, num_expansions=60, enumerate_dips=False):
+def _search_from(i, t, num_expansions=60):
   mask, root = _root_at(i, t)
   root = jax.tree.map(lambda x: x[None], root)
   run = _fast(S.search, static_argnames=("model", "config", "num_expansions"))
-  out = run(_bp(), jax.random.key(i), root, B.bayes_model(PARAMS, True, None, enumerate_dips),
-            S.SearchConfig(), num_expansions)
+  out = run(_bp(), jax.random.key(i), root, B.bayes_model(PARAMS, True), S.SearchConfig(),
+            num_expansions)
   return mask, root, jax.tree.map(lambda x: np.asarray(x[0]), out)
 
 
 @pytest.mark.slow
-def test_enumerated_tree_weights_are_the_outcome_probabilities():
-  """A search with `enumerate_dips` from step 5: at every chance node, each kept child's share
-  of the weights is the posterior probability of its outcome given the parent's path (its mask's
-  mass over the parent's, renormalised over the kept children; to 1e-4, the weights' rounding)."""
-  mask, root, out = _search_from(2, 5, 60, True)
-  tree = out.tree
-  log_w = np.asarray(root.context.log_weight[0])
-  mass = lambda words: np.exp(log_w[np.asarray(B.unpack_mask(words))]).sum()
-  checked = 0
-  for c in np.flatnonzero(tree.chance_parent != S.Tree.NO_PARENT):
-    w = tree.chance_weights[c].astype(float)
-    kids = 1 + c * tree.num_samples + np.flatnonzero(w > 0)
-    p = np.array([mass(tree.decision_payload.mask[d]) for d in kids])
-    np.testing.assert_allclose(w[w > 0] / w.sum(), p / p.sum(), atol=1e-4)
-    checked += len(kids) > 1
-  assert checked >= 5
-
-
-@pytest.mark.slow
 def test_every_tree_node_holds_the_posterior_of_its_path():
-  """For every decision node of three searches (from step 5 and from the end of trial 1, and
-  from step 5 with enumerated outcomes): its particle mask is the exact posterior after the
-  real history and the node's path."""
+  """For every decision node of two searches (from step 5 and from the end of trial 1): its
+  particle mask is the exact posterior after the real history and the node's path."""
   bp = _bp()
   update = _fast(B.update_mask)
   checked = 0
-  for i, t, enumerate_dips in ((2, 5, False), (3, 19, False), (2, 5, True)):
-    mask, root, out = _search_from(i, t, 60, enumerate_dips)
+  for i, t in ((2, 5), (3, 19)):
+    mask, root, out = _search_from(i, t)
     tree = out.tree
     index = np.asarray(root.context.index[0])
     filled = np.isfinite(np.asarray(root.context.log_weight[0]))

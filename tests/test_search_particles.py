@@ -144,9 +144,6 @@ def test_the_learned_planner_with_history_cut_roots_its_particles_in_the_history
   for planner in (adapters.bayes_planner, adapters.oracle_planner):
     with pytest.raises(ValueError, match="history_cut=True cuts the learned root"):
       planner(aenv.make_params(), cut_config, 2)
-  # The Bayes model's enumerated outcomes: the learned planner draws its own, so it refuses.
-  with pytest.raises(ValueError, match="enumerate_outcomes=True lists the Bayes model's"):
-    adapters.learned_planner(NET, dataclasses.replace(config, enumerate_outcomes=True), 2)
 
 
 def test_pick_is_uniform_over_the_set_bits():

@@ -95,22 +95,6 @@ def test_merge_weights_compare_every_leaf_and_entry():
   np.testing.assert_array_equal(S.merge_weights((obs, ids), jnp.zeros(3)), [1, 1, 1])
 
 
-def test_merge_weights_with_outcome_probabilities():
-  """With `probs`, a group's first sample gets the group's share of the probability on
-  `PROB_WEIGHT_SCALE`: by hand, keys a b a c with probabilities .2 .3 .1 0 give a .3 and
-  b .3 of .6 (half each) and c nothing; a tiny positive share keeps weight 1."""
-  scale = sel.PROB_WEIGHT_SCALE
-  weights = S.merge_weights(jnp.array([1, 2, 1, 3]), jnp.zeros(4), jnp.array([0.2, 0.3, 0.1, 0.0]))
-  np.testing.assert_array_equal(weights, [scale // 2, scale // 2, 0, 0])
-  assert weights.dtype == jnp.int32
-  weights = S.merge_weights(jnp.array([1, 2, 3]), jnp.zeros(3), jnp.array([0.75, 0.25, 1e-9]))
-  np.testing.assert_array_equal(weights, [0.75 * scale, 0.25 * scale, 1])
-  # Equal probabilities give the counts' proportions.
-  np.testing.assert_array_equal(
-      S.merge_weights(jnp.array([5, 3, 5]), jnp.zeros(3), jnp.full(3, 0.5)),
-      np.array([2, 1, 0]) * scale // 3 + np.array([1, 0, 0]))
-
-
 def test_root_action_probs():
   visits = jnp.array([0, 1, 4, 0])
   np.testing.assert_allclose(S.root_action_probs(visits, 0.5),

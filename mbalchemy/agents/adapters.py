@@ -100,10 +100,6 @@ def learned_adapter(net: WorldModel, search_config: SearchConfig, distinct_only:
                     root_buckets: int = 4, belief_particles: int = 0) -> ModelAdapter:
   """The learned world model `net` as a `ModelAdapter` (see `learned_planner`)."""
   leaf_values = _learned_leaf_values(net, search_config)
-  if search_config.enumerate_outcomes:
-    raise ValueError("learned_planner: search_config.enumerate_outcomes=True lists the Bayes "
-                     "model's outcomes with their posterior probabilities; the learned model "
-                     "draws its outcomes from the observation head: expected False.")
   if belief_particles and leaf_values != "revealed":
     raise ValueError(f"learned_planner: belief_particles={belief_particles} draws the chemistries "
                      "of revealed leaf values; expected search_config.leaf_value='revealed', got "
@@ -243,8 +239,7 @@ def bayes_adapter(env_params: EnvParams, search_config: SearchConfig,
   """The exact Bayesian model as a `ModelAdapter` (see `bayes_planner`)."""
   _no_history_cut("bayes_planner", search_config, "its posterior is the exact one")
   model = bayes_lib.bayes_model(env_params, distinct_only,
-                                values_lib.model_value_discount(search_config),
-                                search_config.enumerate_outcomes)
+                                values_lib.model_value_discount(search_config))
 
   def root_of(params, key, posterior, obs, t):
     return bayes_lib.bayes_root(params, key, posterior[None], obs[None], jnp.reshape(t, (1,)),

@@ -21,8 +21,6 @@ skip its KV history would save one Transformer step per real step, small beside 
 
 from __future__ import annotations
 
-import dataclasses
-
 import functools
 from typing import NamedTuple
 
@@ -104,12 +102,10 @@ def belief_adapter(net: WorldModel, env_params: EnvParams, search_config: Search
     raise ValueError("belief_planner: search_config.history_cut=False; the exact model's tree "
                      "takes the kept particles as a posterior, so they must explain the real "
                      "history: expected True.")
-  learned = adapters.learned_adapter(  # Its roots only: the tree is the exact model's.
-      net, dataclasses.replace(search_config, enumerate_outcomes=False), distinct_only,
-      root_buckets=1, belief_particles=belief_particles)
+  learned = adapters.learned_adapter(net, search_config, distinct_only, root_buckets=1,
+                                     belief_particles=belief_particles)
   model = posterior.bayes_model(env_params, distinct_only,
-                                values_lib.model_value_discount(search_config),
-                                search_config.enumerate_outcomes)
+                                values_lib.model_value_discount(search_config))
   index_of = hypothesis_index_table(env_params)
 
   def init(params, key, env_params_):

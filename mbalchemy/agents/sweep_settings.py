@@ -124,8 +124,10 @@ def write_json(path: str, obj, **dump_kwargs) -> None:
 #  26: the same night, `cash_top` retired (commit 4154c01 holds it): a version-25 file that ran
 #      it off reads as version 26; one that cashed the top stones cannot be resumed;
 #  27: the settings of 2026-12-25, with the search's `enumerate_outcomes` (version 26 drew the
-#      Bayes model's K outcomes: False).
-FORMAT_VERSION = 27
+#      Bayes model's K outcomes: False);
+#  28: the same day, `enumerate_outcomes` retired (commit 47a6090 holds it): a version-27 file
+#      that ran it off reads as version 28; one that enumerated cannot be resumed.
+FORMAT_VERSION = 28
 FORMAT_KEY = formats.FORMAT_KEY
 
 # Version 1 -> 2: what a search ran with before each of these `SearchConfig` fields existed
@@ -216,7 +218,8 @@ _UPGRADES = {
     23: _retire("info_prior", 0.0, "1cda55d", "2026-12-24"),
     24: _unchanged,  # `cash_top`, retired by the next step.
     25: _retire("cash_top", False, "4154c01", "2026-12-24"),
-    26: _added("enumerate_outcomes", False),
+    26: _unchanged,  # `enumerate_outcomes`, retired by the next step.
+    27: _retire("enumerate_outcomes", False, "47a6090", "2026-12-25"),
 }
 
 

@@ -138,27 +138,17 @@ def sample_weighted(weights: chex.Array, u: chex.Array) -> chex.Array:
   return jnp.minimum(k, last).astype(jnp.int32)
 
 
-# With outcome probabilities (`Expansion.probs`), a chance node's weights are integers on this
-# scale (the tree's weights stay int32, so drawn and enumerated samples share one layout).
-PROB_WEIGHT_SCALE = 1 << 16
-
-
-def merge_weights(merge_keys: Any, rewards: chex.Array,
-                  probs: chex.Array | None = None) -> chex.Array:
-  """Merges identical samples: the count (or probability) of each first occurrence.
+def merge_weights(merge_keys: Any, rewards: chex.Array) -> chex.Array:
+  """Merges identical samples: the count of each first occurrence.
 
   Samples j and k are identical iff every leaf of `merge_keys` is equal at j
   and k (all trailing entries) and rewards[j] == rewards[k]. The first sample
   of each group gets the group's size, the others 0, so the weights always sum
   to K and the weighted mean of anything equals the plain mean over samples.
-  With `probs`, the first sample of a group gets instead the group's share of
-  the total probability, as an integer on `PROB_WEIGHT_SCALE` (at least 1 for
-  a positive share); a group of probability 0 gets 0.
 
   Args:
     merge_keys: pytree with leaves `[K, ...]` (any dtype, compared exactly).
     rewards: float `[K]`.
-    probs: optional non-negative float `[K]`, not all zero (`Expansion.probs`).
 
   Returns:
     int32 `[K]` weights.
@@ -171,13 +161,7 @@ def merge_weights(merge_keys: Any, rewards: chex.Array,
     same &= jnp.all(flat[:, None, :] == flat[None, :, :], axis=-1)
   earlier = jnp.tril(jnp.ones((num, num), bool), k=-1)  # earlier[k, j]: j < k.
   is_first = ~jnp.any(same & earlier, axis=1)
-  if probs is None:
-    return jnp.where(is_first, jnp.sum(same, axis=1), 0).astype(jnp.int32)
-  chex.assert_shape(probs, (num,))
-  group = jnp.sum(jnp.where(same, jnp.asarray(probs, jnp.float32)[None, :], 0.0), axis=1)
-  share = group / jnp.maximum(jnp.sum(jnp.where(is_first, group, 0.0)), 1e-30)
-  scaled = jnp.where(share > 0, jnp.maximum(jnp.round(share * PROB_WEIGHT_SCALE), 1), 0)
-  return jnp.where(is_first, scaled, 0).astype(jnp.int32)
+  return jnp.where(is_first, jnp.sum(same, axis=1), 0).astype(jnp.int32)
 
 
 def root_action_probs(visits: chex.Array, temperature: float,

@@ -93,12 +93,6 @@ class SearchConfig:
       action; the other steps play the search's. What a search with exact
       leaf values converges to when the belief is certain, without its
       sampling noise. Planners whose roots have no support refuse True.
-    enumerate_outcomes: the Bayes model's chance nodes hold the K most probable
-      outcomes of a dip with their exact posterior probabilities as weights
-      (`posterior.enumerate_outcomes`, `Expansion.probs`) instead of K draws
-      weighted by their counts. The oracle model's steps are deterministic inside
-      a trial (nothing to enumerate: it ignores the switch); the learned planner,
-      whose outcomes come from its observation head, refuses True.
   """
   num_samples: int = 3
   discount: float = 0.99
@@ -123,7 +117,6 @@ class SearchConfig:
   max_backup_support: int = 0
   history_cut: bool = False
   certain_plan: bool = False
-  enumerate_outcomes: bool = False
 
   BACKUPS = ("mean", "max")
   PLAYED_ACTIONS = ("visits", "value")
@@ -167,7 +160,6 @@ class SearchConfig:
            "first_trial_budget", "an int >= 1")
     _check(isinstance(self.history_cut, bool), "history_cut", "a bool")
     _check(isinstance(self.certain_plan, bool), "certain_plan", "a bool")
-    _check(isinstance(self.enumerate_outcomes, bool), "enumerate_outcomes", "a bool")
     _check(isinstance(self.max_backup_support, int) and self.max_backup_support >= 0,
            "max_backup_support", "an int >= 0")
     _check(self.max_backup_support == 0 or (self.backup == "mean"

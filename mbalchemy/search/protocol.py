@@ -136,11 +136,6 @@ class Expansion(NamedTuple):
       child's value, used as its leaf value under `SearchConfig.leaf_value=
       "revealed"` (e.g. `mbalchemy.env.optimum.trial_value` under the
       chemistry that produced the sample). None: the model gives none.
-    probs: optional float32 `[K]`: the probability of each sample's outcome, for a model
-      that enumerates its outcomes instead of drawing them (e.g. the K most probable); a
-      merged group gets the sum of its members' probabilities, a zero leaves the slot empty,
-      and the chance node's weights are these probabilities renormalised over the samples
-      (`action_selection.merge_weights`). None: the samples are draws, each of weight 1.
   """
   child_payloads: Payload  # [K, ...]
   rewards: chex.Array  # [K]
@@ -148,7 +143,6 @@ class Expansion(NamedTuple):
   merge_keys: Any  # [K, ...]
   terminal: chex.Array | None = None  # [K] bool
   values: chex.Array | None = None  # [K] float32
-  probs: chex.Array | None = None  # [K] float32
 
 
 # expand(params, key, root_context, node, action, num_samples) -> Expansion.

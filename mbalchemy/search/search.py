@@ -158,7 +158,7 @@ def _check_expansion(tree: Tree, out: protocol.Expansion) -> None:
                     "expected an Expansion.")
   if jnp.shape(out.rewards) != (num_samples,):
     fail("rewards", jnp.shape(out.rewards), (num_samples,))
-  for name in ("terminal", "values", "probs"):
+  for name in ("terminal", "values"):
     got = getattr(out, name)
     if got is not None and jnp.shape(got) != (num_samples,):
       fail(name, jnp.shape(got), (num_samples,))
@@ -198,7 +198,7 @@ def _write_expansion(tree: Tree, index: chex.Array, path: backup_lib.Path,
   _check_expansion(tree, out)
   num_samples = tree.num_samples
   live = ~path.terminal
-  weights = action_selection.merge_weights(out.merge_keys, out.rewards, out.probs)
+  weights = action_selection.merge_weights(out.merge_keys, out.rewards)
   weights = jnp.where(live, weights, 0)
   rewards = out.rewards.astype(jnp.float32)
   mean_reward = jnp.sum(weights * rewards) / jnp.maximum(jnp.sum(weights), 1)

@@ -180,46 +180,9 @@ def draw_particles(context: Particles, mask: chex.Array, key: chex.PRNGKey,
   return jnp.minimum(jnp.searchsorted(cdf, u, side="right"), cdf.shape[0] - 1)
 
 
-# Observable codes of a stone after a dip (`bayes.stone_code`: 27 feature codes x 4 indicators).
-_NUM_OUTCOMES = 4 * 27
-
-
-def enumerate_outcomes(context: Particles, mask: chex.Array, obs: chex.Array,
-                       action: chex.Array, key: chex.PRNGKey,
-                       num_samples: int) -> tuple[chex.Array, chex.Array]:
-  """The K most probable outcomes of (node, action), each with one particle that makes it.
-
-  Inside a trial a dip's outcome is the stone code after it (`bayes.dip_table`), a function of
-  the chemistry; any other action has one outcome. The posterior mass of each code among the
-  node's particles is exact; each chosen code gets one particle drawn from those that make it,
-  in proportion to their weights (its revealed value is one draw of that outcome's).
-
-  Args:
-    context: the search's particles; mask: the node's packed mask; obs: float32[39] o;
-    action: int32 []; key: for the particles' draws; num_samples: K.
-
-  Returns:
-    (slot int32[K], prob float32[K]): the particle of each outcome and the outcome's posterior
-    probability; slots past the number of outcomes repeat slot 0 with probability 0.
-  """
-  probs = particle_probs(context, mask)
-  is_dip, row, _ = bayes.dip_of(obs, action)
-  codes = jnp.where(is_dip, jnp.clip(context.dips[row].astype(jnp.int32), 0,
-                                     _NUM_OUTCOMES - 1), 0)
-  mass = jax.ops.segment_sum(probs, codes, num_segments=_NUM_OUTCOMES)
-  prob, code = jax.lax.top_k(mass, num_samples)
-  within = jnp.where(codes[None, :] == code[:, None], probs[None, :], 0.0)  # [K, N]
-  cdf = jnp.cumsum(within, axis=1)
-  u = jax.random.uniform(key, (num_samples, 1)) * cdf[:, -1:]
-  slot = jnp.minimum(jnp.sum(cdf <= u, axis=1), probs.shape[0] - 1)
-  slot = jnp.where(prob > 0, slot, slot[0]).astype(jnp.int32)
-  return slot, jnp.where(prob > 0, prob, 0.0)
-
-
 @functools.lru_cache(maxsize=None)
 def bayes_model(env_params: aenv.EnvParams, distinct_only: bool = True,
-                value_discount: float | None = None,
-                enumerate_dips: bool = False) -> protocol.SearchModel:
+                value_discount: float | None = None) -> protocol.SearchModel:
   """A `SearchModel` that samples the exact posterior predictive (particles as above).
 
   Cached: equal arguments give the same object, so jitted searches are reused. Pass
@@ -232,9 +195,6 @@ def bayes_model(env_params: aenv.EnvParams, distinct_only: bool = True,
       the rest of its trial (`mbalchemy.env.optimum.trial_value`, at this discount) under the
       particle that produced it, a one-draw estimate of the value of perfect information,
       for `SearchConfig.leaf_value="revealed"`.
-    enumerate_dips: inside a trial, the K children are the K most probable outcomes with
-      their exact posterior probabilities (`enumerate_outcomes`, `Expansion.probs`), not K
-      draws; a step into a new trial still draws its fresh items.
   """
   def expand(params: BayesParams, key, context: Particles, node: protocol.NodeView, action,
              num_samples: int) -> protocol.Expansion:
@@ -242,12 +202,6 @@ def bayes_model(env_params: aenv.EnvParams, distinct_only: bool = True,
     k_pick, k_items = jax.random.split(key)
     slot = draw_particles(context, node.payload.mask, k_pick, (num_samples,))
     start = new_trial(node.step + 1)
-    probs = None
-    if enumerate_dips:
-      listed, prob = enumerate_outcomes(context, node.payload.mask, obs, action, k_pick,
-                                        num_samples)
-      slot = jnp.where(start, slot, listed)
-      probs = jnp.where(start, 1.0, prob)
 
     def sample(n, k):
       state = state_under(params, context.index[n], k, obs, node.step)
@@ -265,7 +219,7 @@ def bayes_model(env_params: aenv.EnvParams, distinct_only: bool = True,
     return protocol.Expansion(child_payloads=BayesNode(obs=next_obs, mask=masks),
                               rewards=rewards.astype(jnp.float32), chance_payload=(),
                               merge_keys=next_obs, terminal=done,
-                              values=None if value_discount is None else values, probs=probs)
+                              values=None if value_discount is None else values)
 
   return alchemy.search_model(expand, protocol.no_chance_payload, lambda node: node.obs,
                               distinct_only, env_params.num_actions)
