@@ -73,6 +73,7 @@ def test_the_exact_root_holds_the_kept_particles_by_hand():
   np.testing.assert_array_equal(posterior.unpack_mask(got.payload.mask[0]), rotation == 0)
 
 
+@pytest.mark.slow
 def test_with_the_bayes_models_particles_it_is_the_bayes_root_and_search():
   """The Bayes model's particles of a real posterior too large for 32 slots (3 steps of a
   validation episode: 32 systematic draws, each weight 1), handed over as a learned root's

@@ -152,6 +152,7 @@ def test_planners_without_a_certain_chemistry_refuse_the_switch():
     S.SearchConfig(certain_plan=1)
 
 
+@pytest.mark.slow
 def test_the_batched_planner_step_searches_only_the_uncertain_roots_and_plays_as_the_vmapped():
   """B = 16 (sub-batch sizes 16, 8, 4, 2, 0): for every count of uncertain roots, in any
   order, `act_batch` plays exactly what the vmapped `act` plays (the searches draw from their
