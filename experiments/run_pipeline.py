@@ -130,6 +130,10 @@ def main(argv):
   train.quiet_checkpoint_logs()
   config, workdir = _CONFIG.value, _WORKDIR.value
   t0 = time.perf_counter()
+
+  def stage(k, text):  # Stages 2-4 say when they start.
+    print(f"[{k}/4] at {time.perf_counter() - t0:.0f} s: {text}")
+
   print(f"[1/4] data: {config.data.num_episodes or 'infinite'} uniform-random episodes of "
         f"{config.data.level}, generated on the device by index (seed {config.data.seed})")
   spec = data.DatasetSpec(seed=config.data.seed, level=config.data.level,
@@ -141,7 +145,7 @@ def main(argv):
   print(f"      one batch of {config.train.batch_size} episodes: {time.perf_counter() - start:.3f} s")
 
   model_dir = os.path.join(workdir, "model")
-  print(f"[2/4] at {time.perf_counter() - t0:.0f} s: training a world model from scratch ({config.preset} preset, "
+  stage(2, f"training a world model from scratch ({config.preset} preset, "
         f"{config.train.num_steps} steps) in {model_dir}")
   train.train(config, model_dir)
   net, params, step = train.restore_params(model_dir)
@@ -151,7 +155,7 @@ def main(argv):
 
   eval_dir = os.path.join(workdir, "evaluation")
   trained_name = f"Model trained here ({config.preset}, {step} steps)"
-  print(f"[3/4] at {time.perf_counter() - t0:.0f} s: the planner with that model at {expansions} expansions on the first "
+  stage(3, f"the planner with that model at {expansions} expansions on the first "
         f"{_FIRST.value} evaluation-set episodes")
   _evaluate(os.path.join(eval_dir, "trained_here"), model_dir, step, expansions,
             evaluation.planner_rows(expansions, search.config, checkpoint=model_dir,
@@ -162,7 +166,7 @@ def main(argv):
   if _MODEL.value:
     _, _, model_step = train.restore_params(_MODEL.value)
     model_name = f"Committed model {os.path.basename(os.path.normpath(_MODEL.value))} (step {model_step})"
-    print(f"[4/4] at {time.perf_counter() - t0:.0f} s: the planner with {_MODEL.value}"
+    stage(4, f"the planner with {_MODEL.value}"
           + (", the Bayes-model planner" if _BAYES.value else "")
           + f" and the oracle-model planner at {model_expansions} expansions, the random "
           "heuristic and the exact oracle, same episodes")
@@ -173,8 +177,7 @@ def main(argv):
     _evaluate(os.path.join(eval_dir, "committed"), _MODEL.value, model_step, model_expansions,
               rows + evaluation.baseline_rows(), model_search)
   else:
-    print(f"[4/4] at {time.perf_counter() - t0:.0f} s: "
-          + ("the Bayes-model planner and " if _BAYES.value else "")
+    stage(4, ("the Bayes-model planner and " if _BAYES.value else "")
           + "baselines on the same episodes (no --model)")
     rows = evaluation.planner_rows(model_expansions, model_search.config, checkpoint=None,
                                    oracle_planner=False, env_params=aenv.make_params(),
